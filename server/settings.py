@@ -1,0 +1,86 @@
+"""Server settings, read once from the environment (prefix ``CLASP_``) and overridable by `clasp serve` flags.
+
+Settings are served by the cached `get_settings()` rather than an import-time global, so tests can build their own
+`Settings(...)` and hand it to `create_app` without touching the environment. List settings accept JSON
+(``CLASP_MODELS='["aab","mug"]'``) or a comma-separated string (``CLASP_MODELS=aab,mug``), because the latter is
+what people type in a shell or a compose file.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Annotated, Any
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from shared.limits import DEFAULT_MAX_BODY_BYTES, MAX_PARTICLES, MAX_SAMPLES
+
+__all__ = ["Settings", "get_settings"]
+
+StrList = Annotated[list[str], NoDecode]
+
+
+class Settings(BaseSettings):
+    """Everything the service needs to start; every field has a default that runs a local, loopback-only server."""
+
+    model_config = SettingsConfigDict(env_prefix="CLASP_", env_file=None, extra="ignore")
+
+    # HTTP
+    host: str = Field("127.0.0.1", description="HTTP bind address; loopback unless deliberately exposed")
+    port: int = Field(8000, ge=0, le=65535, description="HTTP port (0 lets the OS pick)")
+    api_token: SecretStr | None = Field(None, description="when set, every /v1 route needs `Bearer <token>`")
+    max_body_bytes: int = Field(DEFAULT_MAX_BODY_BYTES, ge=1, description="request bodies above this get 413")
+
+    # state and models
+    state_dir: Path = Field(Path("clasp-state"), description="holds the SQLite store; scenes survive restarts")
+    models: StrList = Field(default_factory=list, description="networks to load; empty means every shipped one")
+    device: str = Field("cpu", description="torch device the networks run on")
+    torch_threads: int | None = Field(None, ge=1, description="torch intra-op threads; None keeps torch's default")
+
+    # per-request work bounds beyond shared.limits (which the schemas enforce already)
+    max_scenes: int = Field(256, ge=1, description="scenes held at once; creation beyond it is refused")
+    max_particles: int = Field(MAX_PARTICLES, ge=1, le=MAX_PARTICLES, description="num_particles of one scene")
+    max_samples: int = Field(MAX_SAMPLES, ge=1, le=MAX_SAMPLES, description="n of one samples request")
+
+    # Zenoh
+    zenoh_enabled: bool = Field(True, description="start the Zenoh bridge beside HTTP")
+    zenoh_mode: str = Field("peer", description="zenoh session mode: peer (default) or client")
+    zenoh_listen: StrList = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"], description="listen endpoints")
+    zenoh_connect: StrList = Field(default_factory=list, description="endpoints to connect to (e.g. a router)")
+    zenoh_prefix: str = Field("clasp", min_length=1, description="first chunk of every key expression")
+    zenoh_scouting: bool = Field(False, description="multicast scouting; off so tests and robots stay on loopback")
+    zenoh_config: Path | None = Field(None, description="a zenoh JSON5 config file applied before the flags")
+
+    log_level: str = Field("info", description="uvicorn and service log level")
+
+    @field_validator("models", "zenoh_listen", "zenoh_connect", mode="before")
+    @classmethod
+    def _split_list(cls, value: Any) -> Any:
+        """Accept a JSON list or a comma-separated string, since both are natural in env files."""
+        if isinstance(value, str):
+            text = value.strip()
+            if text.startswith("["):
+                import json
+
+                return json.loads(text)
+            return [part.strip() for part in text.split(",") if part.strip()]
+        return value
+
+    @property
+    def store_path(self) -> Path:
+        """The SQLite file under the state directory."""
+        return self.state_dir / "clasp.sqlite3"
+
+    def token(self) -> str | None:
+        """The API token as plain text, or None when auth is off (an empty token also means off)."""
+        if self.api_token is None:
+            return None
+        return self.api_token.get_secret_value() or None
+
+
+@lru_cache
+def get_settings() -> Settings:
+    """The process's settings from the environment, read once."""
+    return Settings()
