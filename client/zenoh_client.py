@@ -1,0 +1,358 @@
+"""`ZenohBeliefClient`: the belief service over Zenoh queryables and pub/sub, with BeliefClient's methods and types.
+
+Requests are the same `client.base.Call`s the HTTP client sends; here a Call becomes a ``get`` on the scene's
+queryable (selector parameters + JSON payload) and the reply (``ok`` or ``err`` with the same error body as HTTP)
+is read by the same parsers. Observations go the robot's way: `publish_observation` puts them on
+``clasp/scenes/{id}/observations`` and the result arrives on ``clasp/scenes/{id}/belief``; `observe` does both and
+waits, so it returns what ``POST …/observations`` returns.
+
+Zenoh declarations propagate asynchronously, so an empty answer right after connecting does not mean nobody is
+there: every request first waits (up to `discovery_timeout`) until a matching queryable or subscriber is known,
+and only then asks once. A request that matched is never re-sent (a create or an observation is not free to
+repeat); one that found nobody raises `TransportError` ("unreachable").
+
+DESIGN §4 gives Zenoh no form of list, delete or models: those methods raise `NotSupported` here.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, TypeVar
+
+import zenoh
+
+from client.base import Call, Calls, SampleFormat, TransportError, as_model, parse_error
+from shared import keys
+from shared.errors import ClaspError
+from shared.schemas import (
+    InformationGainRequest,
+    InformationGainResult,
+    LikelihoodRequest,
+    LikelihoodResult,
+    ModelInfo,
+    Observation,
+    ObservationResult,
+    Occupancy,
+    Samples,
+    SceneCreate,
+    SceneList,
+    SceneSummary,
+)
+
+__all__ = ["BeliefSubscription", "NotSupported", "ZenohBeliefClient", "client_config"]
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+
+DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
+_POLL = 0.02  # seconds between matching checks while waiting for declarations to arrive
+_KEEP_RESULTS = 1024  # belief publications remembered per scene for wait_for_belief
+
+
+class NotSupported(ClaspError):
+    """The operation has no Zenoh form in the wire contract; use the HTTP client for it."""
+
+    status = 501
+    code = "not_supported"
+    codes = ("not_supported",)
+
+
+def client_config(
+    *,
+    connect: Sequence[str] = DEFAULT_CONNECT,
+    listen: Sequence[str] = (),
+    mode: str = "peer",
+    scouting: bool = False,
+    config_file: Path | str | None = None,
+) -> zenoh.Config:
+    """A loopback-friendly session config: file first, then these options (which win)."""
+    conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(scouting))
+    return conf
+
+
+def _wait_until(predicate: Callable[[], bool], timeout: float) -> bool:
+    """Poll a cheap local predicate (matching status) until true or `timeout`; bounded in time by construction."""
+    deadline = time.monotonic() + timeout
+    while True:
+        if predicate():
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(_POLL)
+
+
+class _BeliefLog:
+    """The belief publications of one scene seen so far (bounded), so a waiter can find its seq at any time."""
+
+    def __init__(self) -> None:
+        self.cond = threading.Condition()
+        self.by_seq: OrderedDict[int, ObservationResult] = OrderedDict()
+
+    def add(self, result: ObservationResult) -> None:
+        with self.cond:
+            self.by_seq[result.seq] = result
+            self.by_seq.move_to_end(result.seq)
+            while len(self.by_seq) > _KEEP_RESULTS:
+                self.by_seq.popitem(last=False)
+            self.cond.notify_all()
+
+    def wait(self, seq: int, timeout: float) -> ObservationResult | None:
+        with self.cond:
+            self.cond.wait_for(lambda: seq in self.by_seq, timeout=timeout)
+            return self.by_seq.get(seq)
+
+
+class BeliefSubscription:
+    """A live subscription to one scene's belief publications; `close()` (or ``with``) ends it."""
+
+    def __init__(self, subscriber: zenoh.Subscriber[Any]) -> None:
+        self._subscriber = subscriber
+
+    def close(self) -> None:
+        try:
+            self._subscriber.undeclare()
+        except Exception:  # an already-closed session has nothing left to undeclare
+            log.debug("belief subscriber undeclare failed", exc_info=True)
+
+    def __enter__(self) -> BeliefSubscription:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+
+class ZenohBeliefClient:
+    """Zenoh client. Opens its own peer session (or uses `session=`, which it then does not close).
+
+    `timeout` bounds one query's answer (an update or IG over many candidates takes seconds);
+    `discovery_timeout` bounds the wait for a server's declarations to reach this session.
+    """
+
+    def __init__(
+        self,
+        *,
+        connect: Sequence[str] = DEFAULT_CONNECT,
+        listen: Sequence[str] = (),
+        prefix: str = keys.DEFAULT_PREFIX,
+        mode: str = "peer",
+        scouting: bool = False,
+        config_file: Path | str | None = None,
+        timeout: float = 60.0,
+        discovery_timeout: float = 10.0,
+        session: zenoh.Session | None = None,
+    ) -> None:
+        self._calls = Calls()
+        self._prefix = keys.validate_prefix(prefix)
+        self._timeout = timeout
+        self._discovery = discovery_timeout
+        self._owns_session = session is None
+        conf = client_config(connect=connect, listen=listen, mode=mode, scouting=scouting, config_file=config_file)
+        self._session = session if session is not None else zenoh.open(conf)
+        self._lock = threading.Lock()
+        self._queriers: dict[str, zenoh.Querier] = {}
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._logs: dict[str, _BeliefLog] = {}
+        self._watchers: dict[str, zenoh.Subscriber[Any]] = {}
+
+    @property
+    def session(self) -> zenoh.Session:
+        return self._session
+
+    def __enter__(self) -> ZenohBeliefClient:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        with self._lock:
+            entities = [*self._watchers.values(), *self._queriers.values(), *self._publishers.values()]
+            self._watchers.clear()
+            self._queriers.clear()
+            self._publishers.clear()
+        for entity in entities:
+            try:
+                entity.undeclare()
+            except Exception:  # closing goes on whatever one entity says
+                log.debug("undeclare failed", exc_info=True)
+        if self._owns_session:
+            self._session.close()
+
+    # transport -------------------------------------------------------------------------------------------------
+
+    def _querier(self, key: str) -> zenoh.Querier:
+        with self._lock:
+            querier = self._queriers.get(key)
+            if querier is None:
+                target = zenoh.QueryTarget.BEST_MATCHING
+                querier = self._session.declare_querier(key, target=target, timeout=self._timeout)
+                self._queriers[key] = querier
+            return querier
+
+    def _ask(self, key: str, call: Call[T]) -> T:
+        """One get on `key` once a queryable matches; the first reply is the answer (ok or err)."""
+        querier = self._querier(key)
+        if not _wait_until(lambda: querier.matching_status.matching, self._discovery):
+            raise TransportError(f"{call.name}: no server answers {key} (waited {self._discovery:g} s)")
+        started = time.monotonic()
+        replies = querier.get(parameters=call.params or None, payload=call.body)
+        for reply in replies:
+            ok = reply.ok
+            if ok is not None:
+                return call.parse(ok.payload.to_bytes())
+            err = reply.err
+            if err is not None:
+                raise parse_error(err.payload.to_bytes())
+        if time.monotonic() - started >= self._timeout * 0.9:
+            raise TransportError(f"{call.name}: no answer from {key} in {self._timeout:g} s", code="timeout")
+        raise TransportError(f"{call.name}: the server behind {key} went away before answering")
+
+    def _scene_call(self, call: Call[T]) -> T:
+        assert call.scene_id is not None and call.query is not None
+        return self._ask(keys.query_key(call.scene_id, call.query, self._prefix), call)
+
+    # service methods, in BeliefClient's order ------------------------------------------------------------------
+
+    def healthz(self) -> dict[str, Any]:
+        """Alive = at least one server's liveliness token is visible (waits for it up to discovery_timeout)."""
+        servers = self.servers(wait=True)
+        if not servers:
+            raise TransportError(f"no server token under {keys.all_servers_key(self._prefix)}")
+        return {"status": "ok", "servers": servers}
+
+    def readyz(self) -> dict[str, Any]:
+        """Servers declare their token only once they answer queries, so ready is the same probe as alive."""
+        return self.healthz()
+
+    def models(self) -> list[ModelInfo]:
+        raise NotSupported("models has no Zenoh form (DESIGN §4); use BeliefClient")
+
+    def create_scene(self, req: SceneCreate | Mapping[str, Any]) -> SceneSummary:
+        call = self._calls.create_scene(req)
+        if call.scene_id is None:
+            return self._ask(keys.create_any_key(self._prefix), call)
+        return self._ask(keys.create_key(call.scene_id, self._prefix), call)
+
+    def list_scenes(self) -> SceneList:
+        raise NotSupported("listing scenes has no Zenoh form (DESIGN §4); use BeliefClient")
+
+    def get_scene(self, scene_id: str) -> SceneSummary:
+        return self._scene_call(self._calls.get_scene(scene_id))
+
+    def delete_scene(self, scene_id: str) -> None:
+        raise NotSupported("deleting a scene has no Zenoh form (DESIGN §4); use BeliefClient")
+
+    def observe(self, scene_id: str, obs: Observation | Mapping[str, Any]) -> ObservationResult:
+        """Publish and wait for the belief publication of this seq: what POST …/observations returns over HTTP.
+
+        A rejected observation publishes nothing, so over Zenoh it surfaces as a timeout, not as its error code.
+        """
+        model = as_model(Observation, obs)
+        self.publish_observation(scene_id, model)
+        return self.wait_for_belief(scene_id, model.seq, self._timeout)
+
+    def samples(self, scene_id: str, n: int = 10, format: SampleFormat = "grid") -> Samples:
+        return self._scene_call(self._calls.samples(scene_id, n, format))
+
+    def occupancy(self, scene_id: str) -> Occupancy:
+        return self._scene_call(self._calls.occupancy(scene_id))
+
+    def likelihood(self, scene_id: str, req: LikelihoodRequest | Mapping[str, Any]) -> LikelihoodResult:
+        return self._scene_call(self._calls.likelihood(scene_id, req))
+
+    def information_gain(self, scene_id: str, req: InformationGainRequest | Mapping[str, Any]) -> InformationGainResult:
+        return self._scene_call(self._calls.information_gain(scene_id, req))
+
+    # Zenoh-only: discovery and pub/sub --------------------------------------------------------------------------
+
+    def servers(self, *, wait: bool = False) -> list[str]:
+        """The zids of the servers whose liveliness token is visible; with `wait`, retry up to discovery_timeout."""
+        deadline = time.monotonic() + (self._discovery if wait else 0.0)
+        while True:
+            found = []
+            for reply in self._session.liveliness().get(keys.all_servers_key(self._prefix), timeout=1.0):
+                if reply.ok is not None:
+                    found.append(keys.parse_server_token_key(str(reply.ok.key_expr), self._prefix))
+            if found or time.monotonic() >= deadline:
+                return sorted(found)
+            time.sleep(0.1)
+
+    def publish_observation(self, scene_id: str, obs: Observation | Mapping[str, Any]) -> None:
+        """Put one observation once a server's subscriber matches (so it is not dropped on the floor).
+
+        The scene's belief publications are watched from here on, so `wait_for_belief` finds this seq's result
+        even if it arrives before the caller starts waiting.
+        """
+        model = as_model(Observation, obs)
+        self.watch(scene_id)
+        key = keys.observations_key(scene_id, self._prefix)
+        with self._lock:
+            publisher = self._publishers.get(key)
+            if publisher is None:
+                publisher = self._session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+                self._publishers[key] = publisher
+        if not _wait_until(lambda: publisher.matching_status.matching, self._discovery):
+            raise TransportError(f"no server subscribes to {key} (waited {self._discovery:g} s)")
+        publisher.put(model.model_dump_json(by_alias=True, exclude_none=True))
+
+    def subscribe_belief(self, scene_id: str, callback: Callable[[ObservationResult], Any]) -> BeliefSubscription:
+        """Call `callback` (on a Zenoh thread: keep it short) with every belief publication of the scene."""
+        key = keys.belief_key(scene_id, self._prefix)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                result = ObservationResult.model_validate_json(sample.payload.to_bytes())
+            except ValueError:
+                log.warning("undecodable belief publication on %s", key)
+                return
+            try:
+                callback(result)
+            except Exception:  # a user callback must not break Zenoh's delivery thread
+                log.exception("belief callback failed")
+
+        return BeliefSubscription(self._session.declare_subscriber(key, on_sample))
+
+    def watch(self, scene_id: str) -> None:
+        """Start remembering the scene's belief publications (idempotent); wait_for_belief reads them."""
+        with self._lock:
+            if scene_id in self._watchers:
+                return
+            belief_log = self._logs.setdefault(scene_id, _BeliefLog())
+        subscription = self.subscribe_belief(scene_id, belief_log.add)
+        with self._lock:
+            if scene_id in self._watchers:
+                subscription.close()
+                return
+            self._watchers[scene_id] = subscription._subscriber
+
+    def wait_for_belief(self, scene_id: str, seq: int, timeout: float = 30.0) -> ObservationResult:
+        """The belief publication of `seq`, waiting up to `timeout` seconds (watching the scene from now on).
+
+        Raises TransportError("timeout") when it does not come: the observation was rejected (bad input, stale
+        seq, unknown scene: the server logs and counts it) or never arrived.
+        """
+        self.watch(scene_id)
+        with self._lock:
+            belief_log = self._logs[scene_id]
+        result = belief_log.wait(seq, timeout)
+        if result is None:
+            raise TransportError(f"no belief publication of {scene_id} seq {seq} in {timeout:g} s", code="timeout")
+        return result
+
+    @contextmanager
+    def beliefs(self, scene_id: str) -> Iterator[list[ObservationResult]]:
+        """Collect the scene's belief publications into a list for the duration of the ``with`` block."""
+        seen: list[ObservationResult] = []
+        with self.subscribe_belief(scene_id, seen.append):
+            yield seen

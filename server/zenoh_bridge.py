@@ -1,0 +1,352 @@
+"""The Zenoh adapter over the one `BeliefService` facade (DESIGN §4): a thin translation layer, like the HTTP app.
+
+What it declares, with the default prefix ``clasp`` (keys come from `shared.keys` only):
+
+- a subscriber on ``clasp/scenes/*/observations``: each payload is an Observation JSON; it is applied exactly as
+  ``POST /v1/scenes/{id}/observations`` would apply it. A payload that does not decode is logged and counted,
+  never raised into Zenoh's threads;
+- a listener on the service, so every applied update (from HTTP too) is published on ``clasp/scenes/{id}/belief``;
+- queryables ``clasp/scenes/*/{samples|occupancy|likelihood|information_gain|info}``, ``clasp/scenes/*/create`` and
+  ``clasp/create`` answering with the same JSON as HTTP; errors go through ``reply_err`` with the same error body;
+- a liveliness token ``clasp/servers/{zid}`` for as long as the bridge runs.
+
+Zenoh calls the handlers on its own few threads, so nothing slow runs there: queries go to a small thread pool,
+and observations go to a per-scene FIFO drained by that pool. The FIFO matters: observations of one scene must be
+applied in the order they were published (a later seq applied first would turn the earlier one into a 409), while
+different scenes may update concurrently.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import TYPE_CHECKING, Any
+
+import zenoh
+from pydantic import BaseModel, ValidationError
+
+from shared import keys
+from shared.errors import ClaspError, InvalidInput, PayloadTooLarge, error_from_body, from_validation_error
+from shared.schemas import (
+    InformationGainRequest,
+    LikelihoodRequest,
+    Observation,
+    ObservationResult,
+    SamplesQuery,
+    SceneCreate,
+)
+
+if TYPE_CHECKING:
+    from server.service import BeliefService
+    from server.settings import Settings
+
+__all__ = ["ZenohBridge", "zenoh_config"]
+
+log = logging.getLogger(__name__)
+
+_MAX_PENDING_OBSERVATIONS = 10_000  # across all scenes; beyond it a robot is flooding us and we drop (and count)
+
+
+def zenoh_config(settings: Settings) -> zenoh.Config:
+    """The session config: the file (if any) first, then the settings, so flags override the file.
+
+    With a file, only the settings that were explicitly given (env or flags) override it, so a file that
+    configures e.g. scouting or a router is not silently undone by our loopback defaults.
+    """
+    conf = zenoh.Config.from_file(str(settings.zenoh_config)) if settings.zenoh_config else zenoh.Config()
+    given = settings.model_fields_set if settings.zenoh_config else None
+
+    def wanted(field: str) -> bool:
+        return given is None or field in given
+
+    if wanted("zenoh_mode"):
+        conf.insert_json5("mode", json.dumps(settings.zenoh_mode))
+    if wanted("zenoh_listen"):
+        conf.insert_json5("listen/endpoints", json.dumps(list(settings.zenoh_listen)))
+    if wanted("zenoh_connect"):
+        conf.insert_json5("connect/endpoints", json.dumps(list(settings.zenoh_connect)))
+    if wanted("zenoh_scouting"):
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(settings.zenoh_scouting)))
+    return conf
+
+
+def _dump(model: BaseModel) -> bytes:
+    """The same JSON FastAPI writes for a response_model (aliases, every field)."""
+    return model.model_dump_json(by_alias=True).encode()
+
+
+def _error_body(exc: BaseException) -> dict[str, Any]:
+    """Any failure -> the wire error body, translated here at the one Zenoh boundary."""
+    if isinstance(exc, ClaspError):
+        return exc.to_body()
+    if isinstance(exc, ValidationError):
+        return from_validation_error(exc).to_body()
+    log.exception("zenoh bridge: unexpected error", exc_info=exc)
+    return ClaspError("internal server error").to_body()
+
+
+class ZenohBridge:
+    """Serves one BeliefService over Zenoh; `start()` declares everything, `close()` undeclares it.
+
+    `stats` counts what happened (for /metrics and tests); it is a plain dict read without locking since each
+    counter is only ever incremented under `_lock`.
+    """
+
+    def __init__(self, service: BeliefService, settings: Settings, *, workers: int = 4) -> None:
+        self._service = service
+        self._settings = settings
+        self._prefix = keys.validate_prefix(settings.zenoh_prefix)
+        self._max_payload = int(getattr(settings, "max_body_bytes", 64 * 1024 * 1024))
+        self._workers = workers
+        self._lock = threading.Lock()
+        self._session: zenoh.Session | None = None
+        self._pool: ThreadPoolExecutor | None = None
+        self._declared: list[Any] = []
+        self._queues: dict[str, deque[bytes]] = {}
+        self._draining: set[str] = set()
+        self._pending = 0
+        self._local = threading.local()
+        self._listening = False
+        self.stats: dict[str, int] = dict.fromkeys(
+            (
+                "observations_received",
+                "observations_applied",
+                "observations_rejected",
+                "observations_dropped",
+                "decode_errors",
+                "queries",
+                "query_errors",
+                "beliefs_published",
+            ),
+            0,
+        )
+
+    # lifecycle -------------------------------------------------------------------------------------------------
+
+    @property
+    def zid(self) -> str | None:
+        """This server's Zenoh session id, the last chunk of its liveliness token."""
+        return str(self._session.zid()) if self._session is not None else None
+
+    def start(self) -> None:
+        """Open the session and declare the subscriber, queryables and liveliness token."""
+        if self._session is not None:
+            return
+        self._pool = ThreadPoolExecutor(max_workers=self._workers, thread_name_prefix="zenoh-bridge")
+        session = zenoh.open(zenoh_config(self._settings))
+        self._session = session
+        p = self._prefix
+        self._declared.append(session.declare_subscriber(keys.all_observations_key(p), self._on_observation))
+        for name in keys.QUERY_NAMES:
+            self._declared.append(session.declare_queryable(keys.all_queries_key(name, p), self._on_query))
+        self._declared.append(session.declare_queryable(keys.all_creates_key(p), self._on_query))
+        self._declared.append(session.declare_queryable(keys.create_any_key(p), self._on_query))
+        if not self._listening:  # the facade has no remove_listener: register once, gate on _session
+            self._service.add_listener(self._on_update)
+            self._listening = True
+        # the token last: a client that sees it can query at once
+        self._declared.append(session.liveliness().declare_token(keys.server_token_key(str(session.zid()), p)))
+        log.info("zenoh bridge up: zid %s, listen %s", session.zid(), list(self._settings.zenoh_listen))
+
+    def close(self) -> None:
+        """Withdraw the token first (clients stop finding us), then stop taking work, then finish what runs."""
+        session, self._session = self._session, None
+        if session is None:
+            return
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception:  # closing must go on whatever one entity says
+                log.debug("undeclare failed", exc_info=True)
+        self._declared.clear()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        session.close()
+
+    def __enter__(self) -> ZenohBridge:
+        self.start()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def _count(self, name: str, by: int = 1) -> None:
+        with self._lock:
+            self.stats[name] += by
+
+    def _submit(self, fn: Callable[..., None], *args: Any) -> bool:
+        pool = self._pool
+        if pool is None:
+            return False
+        try:
+            pool.submit(fn, *args)
+        except RuntimeError:  # shut down between the check and the submit
+            return False
+        return True
+
+    # observations ----------------------------------------------------------------------------------------------
+
+    def _on_observation(self, sample: zenoh.Sample) -> None:
+        """Zenoh thread: only enqueue. The scene id comes from the key, so nothing is decoded here."""
+        self._count("observations_received")
+        try:
+            scene_id = keys.parse_observations_key(str(sample.key_expr), self._prefix)
+        except ClaspError:
+            self._count("decode_errors")
+            log.warning("observation on an unusable key %s", sample.key_expr)
+            return
+        payload = sample.payload.to_bytes()
+        with self._lock:
+            if self._pending >= _MAX_PENDING_OBSERVATIONS:
+                self.stats["observations_dropped"] += 1
+                log.error("observation queue full; dropped one for scene %s", scene_id)
+                return
+            self._queues.setdefault(scene_id, deque()).append(payload)
+            self._pending += 1
+            if scene_id in self._draining:
+                return
+            self._draining.add(scene_id)
+        if not self._submit(self._drain, scene_id):
+            with self._lock:
+                self._draining.discard(scene_id)
+
+    def _drain(self, scene_id: str) -> None:
+        """Pool thread: apply the scene's queued observations in arrival order, one at a time."""
+        while True:
+            with self._lock:
+                queue = self._queues.get(scene_id)
+                if not queue or self._session is None:  # done, or closing: what is left was never acknowledged
+                    self._draining.discard(scene_id)
+                    dropped = self._queues.pop(scene_id, None) or ()
+                    self._pending -= len(dropped)
+                    return
+                payload = queue.popleft()
+                self._pending -= 1
+            self._apply(scene_id, payload)
+
+    def _apply(self, scene_id: str, payload: bytes) -> None:
+        if len(payload) > self._max_payload:
+            self._count("decode_errors")
+            log.warning("observation for %s: %d bytes is above the limit", scene_id, len(payload))
+            return
+        try:
+            obs = Observation.model_validate_json(payload)
+        except ValidationError as exc:
+            self._count("decode_errors")
+            log.warning("observation for %s does not decode: %s", scene_id, from_validation_error(exc))
+            return
+        self._local.published = None
+        try:
+            result = self._service.observe(scene_id, obs)
+        except Exception as exc:  # a bad observation must never take the subscriber down
+            self._count("observations_rejected")
+            log.warning("observation %s/%s rejected: %s", scene_id, obs.seq, error_from_body(_error_body(exc)))
+            return
+        self._count("observations_applied")
+        if getattr(self._local, "published", None) != (result.scene_id, result.seq):
+            # a repeated delivery of an applied seq: the service answered from its stored result without telling
+            # its listeners; publish it again so a robot that missed the first publication still learns it
+            self._publish(result)
+
+    def _on_update(self, result: ObservationResult) -> None:
+        """Service listener (any thread, either transport): publish every applied update.
+
+        The service calls its listeners synchronously inside `observe`, so marking the thread tells `_apply`
+        that this observation was fresh (published here) rather than a repeat answered from the store.
+        """
+        self._local.published = (result.scene_id, result.seq)
+        self._publish(result)
+
+    def _publish(self, result: ObservationResult) -> None:
+        session = self._session
+        if session is None:
+            return
+        try:
+            session.put(keys.belief_key(result.scene_id, self._prefix), _dump(result))
+        except Exception:  # a closed session or transient failure must not fail the update
+            log.warning("could not publish the belief of %s", result.scene_id, exc_info=True)
+            return
+        self._count("beliefs_published")
+
+    # queries ---------------------------------------------------------------------------------------------------
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        """Zenoh thread: hand the query to the pool; answer 'unavailable' at once if we are shutting down."""
+        self._count("queries")
+        if not self._submit(self._answer, query):
+            with query:
+                query.reply_err(json.dumps(ClaspError("server shutting down", code="not_ready").to_body()))
+
+    def _answer(self, query: zenoh.Query) -> None:
+        """Pool thread: run the query against the service and reply once, with the result or the error body."""
+        with query:
+            key = str(query.key_expr)
+            try:
+                reply_key, body = self._dispatch(query)
+            except Exception as exc:  # translated into the wire error body, the one boundary
+                self._count("query_errors")
+                try:
+                    query.reply_err(json.dumps(_error_body(exc)))
+                except Exception:  # the querier may have timed out and gone
+                    log.debug("reply_err to %s failed", key, exc_info=True)
+                return
+            try:
+                query.reply(reply_key, body)
+            except Exception:  # as above
+                log.debug("reply to %s failed", key, exc_info=True)
+
+    def _dispatch(self, query: zenoh.Query) -> tuple[str, bytes]:
+        """(reply key, JSON body) for one query; raises ClaspError or ValidationError on bad input."""
+        key = str(query.key_expr)
+        p = self._prefix
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        if len(payload) > self._max_payload:
+            raise PayloadTooLarge(f"query payload of {len(payload)} bytes is above the {self._max_payload} limit")
+        if key == keys.create_any_key(p):
+            req = SceneCreate.model_validate_json(payload or b"{}")
+            summary = self._service.create_scene(req)
+            return key, _dump(summary)
+        if "*" in key or "$" in key:
+            raise InvalidInput(f"query one scene at a time, not {key!r}", code="invalid_request")
+        scene_id, name = keys.parse_query_key(key, p)
+        reply_key = key
+        service = self._service
+        if name == "create":
+            req = SceneCreate.model_validate_json(payload or b"{}")
+            if req.scene_id is None:
+                req = req.model_copy(update={"scene_id": scene_id})
+            elif req.scene_id != scene_id:
+                raise InvalidInput(
+                    f"body scene_id {req.scene_id!r} differs from the key's {scene_id!r}", code="invalid_request"
+                )
+            return reply_key, _dump(service.create_scene(req))
+        if name == "info":
+            return reply_key, _dump(service.get_scene(scene_id))
+        if name == "occupancy":
+            return reply_key, _dump(service.occupancy(scene_id))
+        if name == "samples":
+            sq = _samples_query(query.parameters, payload)
+            return reply_key, _dump(service.samples(scene_id, sq.n, sq.format))
+        if name == "likelihood":
+            return reply_key, _dump(service.likelihood(scene_id, LikelihoodRequest.model_validate_json(payload)))
+        if name == "information_gain":
+            req = InformationGainRequest.model_validate_json(payload)
+            return reply_key, _dump(service.information_gain(scene_id, req))
+        raise InvalidInput(f"unknown query {name!r}", code="invalid_request")
+
+
+def _samples_query(parameters: zenoh.Parameters, payload: bytes) -> SamplesQuery:
+    """n and format from the selector (``samples?n=10;format=grid``) or, if present, a SamplesQuery JSON payload.
+
+    Both go through SamplesQuery, the model the HTTP query string is checked with, so bounds and codes agree.
+    Other selector parameters (Zenoh's own ``_anyke`` etc.) are not ours to reject.
+    """
+    if payload:
+        return SamplesQuery.model_validate_json(payload)
+    given = {name: parameters.get(name) for name in ("n", "format") if parameters.get(name) not in (None, "")}
+    return SamplesQuery.model_validate(given)

@@ -1,0 +1,161 @@
+"""The Zenoh bridge and ZenohBeliefClient against a fake service, in one process over real loopback sessions."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+import zenoh
+from client_fakes import view_create
+
+from client import NotSupported, TransportError, ZenohBeliefClient
+from client.zenoh_client import client_config
+from shared import keys
+from shared.errors import InvalidInput, SceneExists, SceneNotFound
+from shared.schemas import Observation, SceneCreate
+
+pytestmark = pytest.mark.timeout(60)
+
+
+@pytest.fixture
+def zc(bridge, zenoh_endpoint):
+    with ZenohBeliefClient(connect=[zenoh_endpoint], timeout=10.0, discovery_timeout=5.0) as client:
+        yield client
+
+
+def _obs(seq: int, contacts: int = 1) -> dict:
+    return {
+        "seq": seq,
+        "free": [{"points": [[0.0, 0.0, 0.0]]}],
+        "contacts": [{"points": [[0.01, 0.01, 0.01]]}] * contacts,
+    }
+
+
+def test_queries_answer_with_the_service_models(zc, fake_service):
+    summary = zc.create_scene(view_create("s1"))
+    assert summary.scene_id == "s1" and summary.belief_version == 0
+    assert zc.get_scene("s1") == fake_service.get_scene("s1")
+    samples = zc.samples("s1", n=3, format="points")
+    assert len(samples.samples) == 3 and samples.samples[0].objects[0].occupied.b64
+    assert zc.samples("s1").model_dump() == fake_service.samples("s1", 10, "grid").model_dump()
+    assert zc.occupancy("s1") == fake_service.occupancy("s1")
+    lik = zc.likelihood("s1", {"objects": [{"object_id": "a", "occupied": {"points": [[0, 0, 0]]}}]})
+    assert lik.likelihood == 2.0
+    ig = zc.information_gain("s1", {"candidates": [{"id": "c", "waypoints": [{"points": [[0, 0, 0]]}]}]})
+    assert ig.candidates[0].histogram == [0, 1]
+
+
+def test_create_without_id_uses_the_any_key(zc, fake_service):
+    summary = zc.create_scene(view_create(None))
+    assert summary.scene_id in fake_service.scenes
+
+
+def test_errors_carry_the_service_code(zc):
+    zc.create_scene(view_create("s1"))
+    with pytest.raises(SceneExists) as exists:
+        zc.create_scene(view_create("s1"))
+    assert exists.value.code == "scene_exists"
+    with pytest.raises(SceneNotFound) as missing:
+        zc.get_scene("nope")
+    assert missing.value.code == "scene_not_found"
+    with pytest.raises(InvalidInput) as small:
+        zc.samples("s1", n=0)
+    assert small.value.code == "invalid_request"
+    with pytest.raises(InvalidInput) as big:
+        zc.samples("s1", n=100_000)
+    assert big.value.code == "too_large_request"
+
+
+def test_raw_bad_payloads_get_reply_err_bodies(bridge, zenoh_endpoint, fake_service):
+    fake_service.create_scene(SceneCreate.model_validate(view_create("s1")))
+    with zenoh.open(client_config(connect=[zenoh_endpoint])) as session:
+        key = keys.query_key("s1", "likelihood")
+        for payload, code in ((b"{not json", "invalid_request"), (b'{"objects": []}', "invalid_request")):
+            replies = []
+            for _ in range(50):  # declarations propagate asynchronously
+                replies = list(session.get(key, payload=payload, timeout=5.0))
+                if replies:
+                    break
+                time.sleep(0.05)
+            assert len(replies) == 1 and replies[0].err is not None
+            body = json.loads(replies[0].err.payload.to_bytes())
+            assert body["code"] == code and body["message"]
+        wild = list(session.get("clasp/scenes/*/info", timeout=5.0))
+        assert wild and json.loads(wild[0].err.payload.to_bytes())["code"] == "invalid_request"
+
+
+def test_observations_apply_in_order_and_publish_beliefs(zc, fake_service, bridge):
+    zc.create_scene(view_create("s1"))
+    with zc.beliefs("s1") as seen:
+        for seq in range(1, 21):
+            zc.publish_observation("s1", _obs(seq))
+        last = zc.wait_for_belief("s1", 20, timeout=10.0)
+        deadline = time.monotonic() + 5
+        while len(seen) < 20 and time.monotonic() < deadline:
+            time.sleep(0.02)
+    assert last.belief_version == 20
+    assert [r.seq for r in seen] == list(range(1, 21))
+    assert [r.belief_version for r in seen] == list(range(1, 21))
+    assert bridge.stats["observations_applied"] == 20 and bridge.stats["observations_rejected"] == 0
+
+
+def test_observe_returns_the_result_and_repeats_are_republished(zc, fake_service):
+    zc.create_scene(view_create("s1"))
+    first = zc.observe("s1", _obs(5))
+    assert first.seq == 5 and first.belief_version == 1
+    with zc.beliefs("s1") as seen:
+        zc.publish_observation("s1", _obs(5))  # a repeated delivery
+        deadline = time.monotonic() + 5
+        while not seen and time.monotonic() < deadline:
+            time.sleep(0.02)
+    assert seen == [first]
+    assert fake_service.get_scene("s1").belief_version == 1
+
+
+def test_bad_observations_are_counted_and_never_stop_the_subscriber(zc, bridge, fake_service):
+    zc.create_scene(view_create("s1"))
+    zc.observe("s1", _obs(3))
+    zc.session.put(keys.observations_key("s1"), b"\xff not json")
+    zc.session.put(keys.observations_key("s1"), json.dumps({"seq": -1}))
+    zc.publish_observation("s1", _obs(2))  # stale: rejected by the service
+    zc.publish_observation("nope", _obs(1))  # unknown scene
+    with pytest.raises(TransportError) as timeout:
+        zc.wait_for_belief("s1", 2, timeout=0.3)
+    assert timeout.value.code == "timeout"
+    assert zc.observe("s1", _obs(4)).belief_version == 2
+    assert bridge.stats["decode_errors"] == 2
+    assert bridge.stats["observations_rejected"] == 2
+
+
+def test_updates_from_elsewhere_are_published(zc, fake_service):
+    zc.create_scene(view_create("s1"))
+    zc.watch("s1")
+    time.sleep(0.2)  # the watcher's subscriber must reach the bridge before the update is published
+    fake_service.observe("s1", Observation.model_validate(_obs(1)))  # as the HTTP route would
+    assert zc.wait_for_belief("s1", 1, timeout=5.0).belief_version == 1
+
+
+def test_liveliness_token_follows_the_bridge(fake_service, zenoh_endpoint):
+    from server.settings import Settings
+    from server.zenoh_bridge import ZenohBridge
+
+    bridge = ZenohBridge(fake_service, Settings(zenoh_listen=[zenoh_endpoint]), workers=1)
+    bridge.start()
+    with ZenohBeliefClient(connect=[zenoh_endpoint], discovery_timeout=5.0) as client:
+        try:
+            assert client.healthz()["servers"] == [bridge.zid]
+        finally:
+            bridge.close()
+        assert client.servers() == []
+
+
+def test_nobody_there_is_a_transport_error(zenoh_endpoint):
+    with ZenohBeliefClient(connect=[zenoh_endpoint], discovery_timeout=0.3) as client:
+        with pytest.raises(TransportError) as err:
+            client.get_scene("s1")
+        assert err.value.code == "unreachable"
+        with pytest.raises(TransportError):
+            client.publish_observation("s1", _obs(1))
+        with pytest.raises(NotSupported):
+            client.list_scenes()
