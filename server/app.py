@@ -1,0 +1,112 @@
+"""The FastAPI application: `create_app(settings)` wires models, store, service, HTTP and the Zenoh bridge.
+
+Nothing heavy happens at import time: the lifespan loads the networks, opens the store, restores every scene and
+starts the Zenoh bridge, and undoes it all in reverse order on shutdown. Uvicorn starts listening only after the
+lifespan's startup, so a server that answers at all has its scenes back.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import ExitStack, asynccontextmanager
+from typing import Any
+
+import anyio.to_thread
+from fastapi import FastAPI
+
+from server.http import install
+from server.metrics import ServiceMetrics
+from server.service import BeliefService
+from server.settings import Settings, get_settings
+from server.store import SceneStore
+from shared.errors import InvalidInput
+
+__all__ = ["create_app", "load_models"]
+
+log = logging.getLogger(__name__)
+
+_DESCRIPTION = """Shape beliefs over objects from vision and contact (CLASP, CoRL 2021), per scene a particle
+filter over latent shapes. Robots stream observations; planners query samples, occupancy, likelihood and
+information gain. Every error body is `{code, message, detail}` with a stable `code`."""
+
+
+# untrained configs servable by name, so tests and smoke runs need no trained weights
+_UNTRAINED = ("tiny",)
+
+
+def load_models(settings: Settings) -> dict[str, Any]:
+    """The networks named in the settings (every shipped one if none are named), on the settings' device."""
+    from server import models as registry
+
+    shipped = list(registry.shipped_models())
+    names = list(settings.models) or shipped
+    if not names:
+        raise RuntimeError("no models to serve: none shipped and none named (--models)")
+    loaded = {}
+    for name in names:
+        if name in _UNTRAINED and name not in shipped:
+            model = registry.build_untrained("pssnet", name)
+            model.net.to(settings.device)
+        else:
+            try:
+                model = registry.load_model(name, device=settings.device)
+            except (KeyError, FileNotFoundError, ValueError) as exc:
+                raise InvalidInput(f"cannot load model {name!r}: {exc}", code="unknown_model") from exc
+        loaded[name] = model
+        log.info("loaded model %s", name)
+    return loaded
+
+
+def _bridge_class() -> type | None:
+    """The Zenoh bridge, if this build has it (the HTTP side works without it)."""
+    try:
+        from server.zenoh_bridge import ZenohBridge
+    except ModuleNotFoundError as exc:
+        if exc.name not in ("server.zenoh_bridge", "zenoh"):
+            raise
+        log.warning("Zenoh bridge unavailable (%s); serving HTTP only", exc)
+        return None
+    return ZenohBridge
+
+
+def _start(settings: Settings, metrics: ServiceMetrics, stack: ExitStack) -> BeliefService:
+    """Blocking startup, run on a worker thread; everything opened is registered on `stack` for shutdown."""
+    if settings.torch_threads:
+        import torch
+
+        torch.set_num_threads(settings.torch_threads)
+    models = load_models(settings)
+    store = stack.enter_context(SceneStore(settings.store_path))
+    service = BeliefService(settings, models, store, metrics=metrics)
+    stack.callback(service.close)
+    if settings.zenoh_enabled:
+        bridge_cls = _bridge_class()
+        if bridge_cls is not None:
+            bridge = bridge_cls(service, settings)
+            bridge.start()
+            stack.callback(bridge.close)
+    return service
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The app for `settings` (the environment's when None); tests pass their own."""
+    settings = settings or get_settings()
+    metrics = ServiceMetrics()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        with ExitStack() as stack:
+            app.state.service = await anyio.to_thread.run_sync(_start, settings, metrics, stack)
+            try:
+                yield
+            finally:
+                app.state.service = None
+                await anyio.to_thread.run_sync(stack.close)
+
+    app = FastAPI(title="CLASP belief service", version="0.1.0", description=_DESCRIPTION, lifespan=lifespan)
+    app.state.settings = settings
+    app.state.metrics = metrics
+    app.state.service = None
+    install(app, settings, metrics)
+    return app

@@ -1,0 +1,484 @@
+"""The one service facade over the belief engine: every operation of DESIGN §4, written once for both transports.
+
+HTTP (`server.http`) and Zenoh (`server.zenoh_bridge`) are thin adapters that parse the wire schemas, call a
+`BeliefService` method and serialize what it returns; neither holds logic, and this module imports neither FastAPI
+nor Zenoh. Methods are synchronous and thread-safe so the adapters can run them on worker threads.
+
+Concurrency: each scene has an update lock that serializes its observations (the seq order matters) and a state
+lock held only for the instants its belief is read or swapped, so reads of a scene and everything on other scenes
+proceed while an update projects. Nothing is half-applied: an observation is validated, run on a copy of the
+belief, written to the store together with its result in one transaction, and only then swapped in and
+acknowledged. A repeated seq answers from the stored result; listeners hear only about applied updates.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import secrets
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import ValidationError
+
+from server.metrics import ServiceMetrics
+from server.settings import Settings
+from server.store import SceneStore, StoredScene, decode_state, encode_state
+from shared.errors import (
+    ClaspError,
+    InvalidInput,
+    SceneExists,
+    SceneNotFound,
+    SeqConflict,
+    Unavailable,
+    from_validation_error,
+)
+from shared.geometry import Frame, frame_around, view_from_depth
+from shared.keys import new_scene_id
+from shared.limits import MAX_SEED
+from shared.schemas import (
+    InformationGainRequest,
+    InformationGainResult,
+    LikelihoodRequest,
+    LikelihoodResult,
+    ModelInfo,
+    Observation,
+    ObservationResult,
+    Occupancy,
+    SceneCreate,
+    SceneList,
+    SceneObject,
+    SceneSummary,
+)
+from shared.schemas import Samples as SamplesOut
+
+__all__ = ["BeliefService", "Listener"]
+
+log = logging.getLogger(__name__)
+
+Listener = Callable[[ObservationResult], None]
+
+
+@dataclass
+class _Scene:
+    """A scene held in memory. `belief` is replaced (never mutated in place) by observations, under `lock`."""
+
+    scene_id: str
+    request: SceneCreate  # the creation input with its id and seed resolved
+    frames: list[tuple[str, Frame]]
+    belief: Any
+    created_at: datetime
+    results: dict[int, str] = field(default_factory=dict)  # applied seq -> stored result JSON
+    update_lock: threading.Lock = field(default_factory=threading.Lock)
+    lock: threading.RLock = field(default_factory=threading.RLock)
+    deleted: bool = False
+
+    @property
+    def last_seq(self) -> int | None:
+        return max(self.results) if self.results else None
+
+
+class BeliefService:
+    """Holds the loaded models and every scene; the facade both transports call."""
+
+    def __init__(
+        self,
+        settings: Settings,
+        models: dict[str, Any],
+        store: SceneStore,
+        *,
+        metrics: ServiceMetrics | None = None,
+    ) -> None:
+        self._settings = settings
+        self._models = dict(models)
+        self._store = store
+        self._metrics = metrics
+        self._scenes: dict[str, _Scene] = {}
+        self._unavailable: dict[str, str] = {}  # stored scenes that could not be restored, and why
+        self._lock = threading.Lock()
+        self._listeners: list[Listener] = []
+        self._closed = False
+        self._restore()
+
+    # lifecycle ---------------------------------------------------------------------------------------------------
+
+    def ready(self) -> bool:
+        """True while the service holds its models and store; HTTP's /readyz reports it."""
+        return bool(self._models) and not self._closed
+
+    def close(self) -> None:
+        """Stop accepting work; the store is closed by whoever opened it."""
+        self._closed = True
+
+    def add_listener(self, callback: Listener) -> None:
+        """Call `callback(result)` after every applied update, from whichever transport it came (not for repeats)."""
+        with self._lock:
+            self._listeners.append(callback)
+
+    def _restore(self) -> None:
+        """Bring back every stored scene; one that cannot be (its model is not loaded) is reported, not dropped."""
+        for stored in self._store.load_all():
+            try:
+                scene = self._from_store(stored)
+            except Exception as exc:
+                log.error("scene %s not restored: %s", stored.scene_id, exc)
+                self._unavailable[stored.scene_id] = str(exc)
+                continue
+            self._scenes[scene.scene_id] = scene
+            self._on_scene(scene)
+        log.info("restored %d scenes (%d unavailable)", len(self._scenes), len(self._unavailable))
+
+    def _from_store(self, stored: StoredScene) -> _Scene:
+        record = json.loads(stored.request)
+        request = SceneCreate.model_validate(record["request"])
+        model = self._model(request.model)
+        belief = _engine().SceneBelief.from_state(model, decode_state(stored.state))
+        frames = [(f["object_id"], SceneObject.model_validate(f).frame()) for f in record["frames"]]
+        return _Scene(
+            scene_id=stored.scene_id,
+            request=request,
+            frames=frames,
+            belief=belief,
+            created_at=datetime.fromisoformat(record["created_at"]),
+            results={o.seq: o.result for o in stored.observations},
+        )
+
+    # models and scenes -------------------------------------------------------------------------------------------
+
+    def models(self) -> list[ModelInfo]:
+        """Every loaded network, as clients choose them by name."""
+        return [_model_info(name, model) for name, model in sorted(self._models.items())]
+
+    def create_scene(self, req: SceneCreate) -> SceneSummary:
+        """Build the initial belief from vision, persist it, and hold it; 409 scene_exists if the id is taken."""
+        model = self._model(req.model)
+        if req.num_particles > self._settings.max_particles:
+            raise InvalidInput(
+                f"num_particles {req.num_particles}, this server allows at most {self._settings.max_particles}",
+                code="too_large_request",
+            )
+        scene_id = req.scene_id or new_scene_id()
+        seed = req.seed if req.seed is not None else secrets.randbelow(MAX_SEED)
+        request = req.model_copy(update={"scene_id": scene_id, "seed": seed})
+        with self._lock:
+            self._check_free(scene_id)
+            if len(self._scenes) >= self._settings.max_scenes:
+                raise InvalidInput(
+                    f"this server holds {len(self._scenes)} scenes, at most {self._settings.max_scenes}; delete one",
+                    code="too_large_request",
+                )
+        objects = self._object_inputs(request, model)
+        engine = _engine()
+        try:
+            belief = engine.SceneBelief(
+                model, request.method, objects, request.num_particles, seed, settings=request.projection
+            )
+        except ClaspError:
+            raise
+        except (ValueError, TypeError, KeyError) as exc:
+            raise InvalidInput(f"cannot build the belief: {exc}", code="invalid_request") from exc
+        frames = [(o.object_id, o.frame) for o in objects]
+        created_at = datetime.now(UTC)
+        record = {
+            "request": request.model_dump(mode="json"),
+            "frames": [SceneObject.from_frame(oid, fr).model_dump(mode="json") for oid, fr in frames],
+            "created_at": created_at.isoformat(),
+        }
+        scene = _Scene(scene_id, request, frames, belief, created_at)
+        with self._lock:
+            self._check_free(scene_id)
+            if not self._store.add_scene(scene_id, json.dumps(record), int(belief.version), _state(belief)):
+                raise SceneExists(f"scene {scene_id!r} already exists")
+            self._scenes[scene_id] = scene
+        self._on_scene(scene)
+        return self._summary(scene)
+
+    def list_scenes(self) -> SceneList:
+        with self._lock:
+            scenes = list(self._scenes.values())
+        return SceneList(scenes=[self._summary(s) for s in scenes])
+
+    def get_scene(self, scene_id: str) -> SceneSummary:
+        return self._summary(self._scene(scene_id))
+
+    def delete_scene(self, scene_id: str) -> None:
+        """Forget a scene everywhere; waits for an update in flight on it so the store never sees it half-gone."""
+        with self._lock:
+            if scene_id in self._unavailable:
+                self._unavailable.pop(scene_id)
+                self._store.delete_scene(scene_id)
+                return
+        scene = self._scene(scene_id)
+        with scene.update_lock, self._lock:
+            if self._scenes.get(scene_id) is not scene:
+                raise SceneNotFound(f"no scene {scene_id!r}")
+            self._store.delete_scene(scene_id)
+            del self._scenes[scene_id]
+            scene.deleted = True
+            count = len(self._scenes)
+        if self._metrics:
+            self._metrics.on_delete(scene_id)
+            self._metrics.set_scene_count(count)
+
+    # updates -----------------------------------------------------------------------------------------------------
+
+    def observe(self, scene_id: str, obs: Observation) -> ObservationResult:
+        """Apply one observation; idempotent per seq, durable before it returns, then listeners are told."""
+        scene = self._scene(scene_id)
+        with scene.update_lock:
+            if scene.deleted:
+                raise SceneNotFound(f"no scene {scene_id!r}")
+            stored = scene.results.get(obs.seq)
+            if stored is not None:
+                self._count_rejected("repeat")
+                return ObservationResult.model_validate_json(stored)
+            last = scene.last_seq
+            if last is not None and obs.seq <= last:
+                self._count_rejected("stale")
+                raise SeqConflict(
+                    f"seq {obs.seq} was never applied and is not above the last applied seq {last}",
+                    detail={"seq": obs.seq, "last_seq": last},
+                )
+            free = [p.to_array() for p in obs.free]
+            contacts = [p.to_array() for p in obs.contacts]
+            true_contacts = [p.to_array() for p in obs.true_contacts] if obs.true_contacts is not None else None
+            work = self._working_copy(scene)
+            started = time.perf_counter()
+            try:
+                update = work.update(free, contacts, true_contacts)
+            except ClaspError:
+                self._count_rejected("invalid")
+                raise
+            except ValueError as exc:
+                self._count_rejected("invalid")
+                raise InvalidInput(f"observation rejected: {exc}", code="invalid_request") from exc
+            seconds = time.perf_counter() - started
+            result = _observation_result(scene_id, obs.seq, work, update, seconds)
+            result_json = result.model_dump_json()
+            self._store.record_observation(
+                scene_id, obs.seq, obs.model_dump_json(), result_json, int(work.version), _state(work)
+            )
+            with scene.lock:
+                scene.belief = work
+            scene.results[obs.seq] = result_json
+            if self._metrics:
+                self._metrics.on_update(scene_id, seconds, result.particles_after, result.projections_failed)
+            self._notify(result)  # under the update lock, so publications of one scene keep their order
+        return result
+
+    def _working_copy(self, scene: _Scene) -> Any:
+        """An independent belief to update: built from a deep copy of the state, exactly as a restart would."""
+        with scene.lock:
+            state = copy.deepcopy(scene.belief.state_dict())
+        return _engine().SceneBelief.from_state(self._model(scene.request.model), state)
+
+    def _notify(self, result: ObservationResult) -> None:
+        with self._lock:
+            listeners = list(self._listeners)
+        for callback in listeners:
+            try:
+                callback(result)
+            except Exception:  # a listener's failure must not undo or fail an acknowledged update
+                log.exception("belief listener %r failed", callback)
+
+    # queries -----------------------------------------------------------------------------------------------------
+
+    def samples(self, scene_id: str, n: int, format: Literal["grid", "points"] = "grid") -> SamplesOut:
+        """n particles decoded and thresholded at 0.5, per object, in the world frame."""
+        if n > self._settings.max_samples:
+            raise InvalidInput(
+                f"n {n}, this server allows at most {self._settings.max_samples}", code="too_large_request"
+            )
+        if n < 1:
+            raise InvalidInput(f"n must be ≥ 1, got {n}", code="invalid_request")
+        if format not in ("grid", "points"):
+            raise InvalidInput(f"format must be 'grid' or 'points', got {format!r}", code="invalid_request")
+        scene = self._scene(scene_id)
+        with scene.lock:
+            return _as_schema(SamplesOut, scene.belief.samples(n, format=format), scene_id)
+
+    def occupancy(self, scene_id: str) -> Occupancy:
+        """Per object, the mean over particles of thresholded occupancy."""
+        scene = self._scene(scene_id)
+        with scene.lock:
+            return _as_schema(Occupancy, scene.belief.occupancy(), scene_id)
+
+    def likelihood(self, scene_id: str, req: LikelihoodRequest) -> LikelihoodResult:
+        """How well the belief explains a candidate scene (mean over particles of 1 / Chamfer distance)."""
+        scene = self._scene(scene_id)
+        known = {oid for oid, _ in scene.frames}
+        unknown = [o.object_id for o in req.objects if o.object_id not in known]
+        if unknown:
+            raise InvalidInput(f"unknown object ids {unknown}; the scene has {sorted(known)}", code="invalid_request")
+        with scene.lock:
+            return _as_schema(LikelihoodResult, scene.belief.likelihood(req), scene_id)
+
+    def information_gain(self, scene_id: str, req: InformationGainRequest) -> InformationGainResult:
+        """Entropy of each candidate motion's first-contact outcome over the particles."""
+        scene = self._scene(scene_id)
+        with scene.lock:
+            return _as_schema(InformationGainResult, scene.belief.information_gain(req), scene_id)
+
+    # helpers -----------------------------------------------------------------------------------------------------
+
+    def _model(self, name: str) -> Any:
+        model = self._models.get(name)
+        if model is None:
+            raise InvalidInput(
+                f"unknown model {name!r}; this server has {', '.join(sorted(self._models)) or 'none'}",
+                code="unknown_model",
+            )
+        return model
+
+    def _scene(self, scene_id: str) -> _Scene:
+        with self._lock:
+            scene = self._scenes.get(scene_id)
+            reason = self._unavailable.get(scene_id)
+        if scene is not None:
+            return scene
+        if reason is not None:
+            raise Unavailable(f"scene {scene_id!r} is stored but not loaded: {reason}", code="scene_unavailable")
+        raise SceneNotFound(f"no scene {scene_id!r}")
+
+    def _check_free(self, scene_id: str) -> None:
+        if scene_id in self._scenes or scene_id in self._unavailable:
+            raise SceneExists(f"scene {scene_id!r} already exists")
+
+    def _summary(self, scene: _Scene) -> SceneSummary:
+        with scene.lock:
+            belief = scene.belief
+            return SceneSummary(
+                scene_id=scene.scene_id,
+                model=scene.request.model,
+                method=scene.request.method,
+                num_particles=scene.request.num_particles,
+                particles_alive=int(belief.particles_alive),
+                observations=len(scene.results),
+                belief_version=int(belief.version),
+                objects=[SceneObject.from_frame(oid, fr) for oid, fr in scene.frames],
+                projection=_projection_settings(belief),
+                created_at=scene.created_at,
+            )
+
+    def _object_inputs(self, req: SceneCreate, model: Any) -> list[Any]:
+        """The creation's objects as engine inputs; the depth-image form is carved with `shared.geometry`."""
+        engine = _engine()
+        resolution = int(getattr(model, "resolution", 64))
+        expected = (resolution, resolution, resolution)
+        if not req.labelled:
+            out = []
+            for view in req.objects:
+                frame = view.frame()
+                if tuple(frame.shape) != expected:
+                    raise InvalidInput(
+                        f"object {view.object_id!r}: grid shape {list(frame.shape)}, model {req.model!r} "
+                        f"needs {list(expected)}",
+                        code="invalid_shape",
+                    )
+                out.append(
+                    engine.ObjectInput(
+                        view.object_id, frame, view.known_occupied.to_dense(), view.known_free.to_dense()
+                    )
+                )
+            return out
+        assert req.depth_image is not None and req.segmentation is not None  # the schema routes on this
+        camera = req.depth_image.camera()
+        depth = req.depth_image.to_array().astype(np.float64)
+        labels = req.segmentation.to_array(req.depth_image.height, req.depth_image.width)
+        out = []
+        for obj in req.objects:
+            mask = labels == obj.label
+            points = camera.backproject(depth, mask)
+            if len(points) == 0:
+                raise InvalidInput(
+                    f"object {obj.object_id!r} (label {obj.label}) has no valid depth pixels", code="invalid_input"
+                )
+            frame = frame_around(points, voxel_size=req.voxel_size, resolution=resolution, front_margin=resolution // 4)
+            occupied, free = view_from_depth(camera, depth, mask, frame)
+            out.append(engine.ObjectInput(obj.object_id, frame, occupied, free))
+        return out
+
+    def _on_scene(self, scene: _Scene) -> None:
+        if self._metrics:
+            self._metrics.on_scene(scene.scene_id, int(scene.belief.particles_alive))
+            self._metrics.set_scene_count(len(self._scenes))
+
+    def _count_rejected(self, outcome: str) -> None:
+        if self._metrics:
+            self._metrics.on_rejected_update(outcome)
+
+
+# engine boundary: everything below adapts the engine's return values to the wire schemas ---------------------------
+
+
+def _engine() -> Any:
+    """The belief engine package, imported on first use so this module loads even while the engine is being built."""
+    import server.belief as engine
+
+    return engine
+
+
+def _state(belief: Any) -> bytes:
+    return encode_state(belief.state_dict())
+
+
+def _model_info(name: str, model: Any) -> ModelInfo:
+    """The wire row of a loaded model; `kind` is the shape family it was trained on, when its JSON says."""
+    row = dict(model.summary()) if hasattr(model, "summary") else {}
+    meta = getattr(model, "meta", {}) or {}
+    row.setdefault("network", str(getattr(model, "network", "pssnet")))
+    row.setdefault("resolution", int(getattr(model, "resolution", 64)))
+    row.setdefault("latent_size", int(getattr(model, "latent_size", 0)))
+    row.setdefault("parameters", 0)
+    row.setdefault("metrics", dict(getattr(model, "metrics", {}) or {}))
+    row["name"] = name
+    row.setdefault("kind", meta.get("kind") or meta.get("dataset"))
+    row["metrics"] = {k: float(v) for k, v in row["metrics"].items() if isinstance(v, int | float)}
+    return ModelInfo.model_validate(row)
+
+
+def _projection_settings(belief: Any) -> dict[str, Any]:
+    settings = getattr(belief, "settings", None)
+    if settings is None:
+        return {}
+    if hasattr(settings, "asdict"):
+        return dict(settings.asdict())
+    if isinstance(settings, dict):
+        return dict(settings)
+    return {}
+
+
+def _observation_result(scene_id: str, seq: int, belief: Any, update: Any, seconds: float) -> ObservationResult:
+    if isinstance(update, ObservationResult):
+        return update.model_copy(update={"scene_id": scene_id, "seq": seq, "seconds": seconds})
+    fields = update if isinstance(update, dict) else vars(update)
+    after = int(fields.get("particles_after", belief.particles_alive))
+    return ObservationResult(
+        scene_id=scene_id,
+        seq=seq,
+        belief_version=int(belief.version),
+        particles_before=int(fields["particles_before"]),
+        particles_after=after,
+        projections_failed=int(fields.get("projections_failed", 0)),
+        assignments=[list(a) for a in fields.get("assignments", [])],
+        empty=bool(fields.get("empty", after == 0)),
+        seconds=seconds,
+    )
+
+
+def _as_schema(schema: Any, value: Any, scene_id: str) -> Any:
+    """The engine's answer as the wire schema (it may already be one, or a dict of its fields)."""
+    if isinstance(value, schema):
+        return value
+    try:
+        if isinstance(value, dict):
+            return schema.model_validate({"scene_id": scene_id, **value})
+        return schema.model_validate(value, from_attributes=True)
+    except ValidationError as exc:  # an engine answer that is not wire-valid is our bug, not the client's
+        raise ClaspError(f"engine answer is not a valid {schema.__name__}: {from_validation_error(exc)}") from exc

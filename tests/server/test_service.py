@@ -1,0 +1,422 @@
+"""The facade's own contract, independent of the engine's numerics: ids, idempotency, atomicity, durability order,
+listeners, restore and per-scene concurrency. A small fake engine stands in for `server.belief` so these run in
+milliseconds and can fail on purpose; the real engine is exercised end to end in test_http and test_durability."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+
+import server.service as service_mod
+from server.metrics import ServiceMetrics
+from server.service import BeliefService
+from server.settings import Settings
+from server.store import SceneStore
+from shared.errors import InvalidInput, SceneExists, SceneNotFound, SeqConflict, Unavailable
+from shared.geometry import Camera
+from shared.schemas import (
+    DepthImage,
+    InformationGainRequest,
+    LikelihoodRequest,
+    Observation,
+    ObservationResult,
+    PointSet,
+    SceneCreate,
+    Segmentation,
+    VoxelGrid,
+)
+
+R = 8  # the fake model's resolution: small grids keep the test data tiny
+
+
+class FakeModel:
+    resolution = R
+    latent_size = 3
+    network = "fake"
+    meta: dict = {}  # noqa: RUF012
+
+    def summary(self) -> dict:
+        return {
+            "name": "x",
+            "network": "fake",
+            "resolution": R,
+            "latent_size": 3,
+            "parameters": 7,
+            "metrics": {"iou": 1},
+        }
+
+
+class FakeBelief:
+    """Particles are 3-vectors; an update kills the particles whose first coordinate is below the free points' mean x
+    (so outcomes depend on the input and on the seeded RNG); a point with x > 1e6 makes the update raise."""
+
+    gate = threading.Event()  # tests that need an update in flight clear it
+    gate.set()
+
+    def __init__(self, model: Any, method: str, objects: list, num_particles: int, seed: int, settings: Any = None):
+        self.objects = [o.object_id for o in objects]
+        self.frames = [o.frame for o in objects]
+        self.rng = np.random.default_rng(seed)
+        self.z = self.rng.normal(size=(num_particles, 3))
+        self.version = 0
+        self.settings = {"lr": 0.1, **(settings or {})}
+        self.occupied_counts = [int(o.known_occupied.sum()) for o in objects]
+
+    @property
+    def particles_alive(self) -> int:
+        return len(self.z)
+
+    def update(self, free: list, contacts: list, true_contacts: Any) -> dict:
+        FakeBelief.gate.wait(5)
+        pts = np.concatenate(free) if free else np.zeros((0, 3))
+        if len(pts) and pts[:, 0].max() > 1e6:
+            raise ValueError("the fake engine refuses this observation")
+        before = len(self.z)
+        noise = self.rng.normal(size=before) * 0.1
+        keep = self.z[:, 0] + noise >= (pts[:, 0].mean() if len(pts) else -np.inf)
+        self.z = self.z[keep]
+        self.version += 1
+        return {"particles_before": before, "particles_after": len(self.z), "projections_failed": int((~keep).sum())}
+
+    def samples(self, n: int, format: str = "grid") -> dict:
+        idx = self.rng.choice(len(self.z), size=min(n, len(self.z)), replace=False) if len(self.z) else []
+        return {
+            "belief_version": self.version,
+            "empty": len(self.z) == 0,
+            "samples": [
+                {
+                    "particle": int(i),
+                    "objects": [
+                        {"object_id": o, "occupied": PointSet.from_array(self.z[i : i + 1])} for o in self.objects
+                    ],
+                }
+                for i in idx
+            ],
+        }
+
+    def occupancy(self) -> dict:
+        from shared.schemas import OccupancyObject
+
+        objs = [
+            OccupancyObject.from_array(o, f, np.full(f.shape, 0.5))
+            for o, f in zip(self.objects, self.frames, strict=True)
+        ]
+        return {"belief_version": self.version, "objects": objs}
+
+    def likelihood(self, req: LikelihoodRequest) -> dict:
+        cd = [float(abs(z[0]) + 0.01) for z in self.z]
+        return {
+            "belief_version": self.version,
+            "likelihood": float(np.mean([1 / c for c in cd])) if cd else 0.0,
+            "mean_chamfer": float(np.mean(cd)) if cd else None,
+            "chamfer": cd,
+        }
+
+    def information_gain(self, req: InformationGainRequest) -> dict:
+        cands = [
+            {"id": c.id, "information_gain": 0.0, "p_contact": 0.0, "histogram": [0] * len(c.waypoints) + [len(self.z)]}
+            for c in req.candidates
+        ]
+        return {"belief_version": self.version, "candidates": cands}
+
+    def state_dict(self) -> dict:
+        return {
+            "objects": self.objects,
+            "frames": [(f.origin, f.voxel_size, f.shape) for f in self.frames],
+            "rng": self.rng.bit_generator.state,
+            "z": self.z,
+            "version": self.version,
+            "settings": self.settings,
+            "occ": self.occupied_counts,
+        }
+
+    @classmethod
+    def from_state(cls, model: Any, state: dict) -> FakeBelief:
+        from shared.geometry import Frame
+
+        self = cls.__new__(cls)
+        self.objects = list(state["objects"])
+        self.frames = [Frame(origin=tuple(o), voxel_size=v, shape=tuple(s)) for o, v, s in state["frames"]]
+        self.rng = np.random.default_rng()
+        self.rng.bit_generator.state = state["rng"]
+        self.z = np.array(state["z"])
+        self.version = state["version"]
+        self.settings = dict(state["settings"])
+        self.occupied_counts = list(state["occ"])
+        return self
+
+
+@pytest.fixture(autouse=True)
+def fake_engine(monkeypatch: pytest.MonkeyPatch) -> None:
+    engine = SimpleNamespace(
+        SceneBelief=FakeBelief,
+        ObjectInput=lambda object_id, frame, known_occupied, known_free: SimpleNamespace(
+            object_id=object_id, frame=frame, known_occupied=known_occupied, known_free=known_free
+        ),
+    )
+    monkeypatch.setattr(service_mod, "_engine", lambda: engine)
+    FakeBelief.gate.set()
+
+
+def _settings(tmp_path: Path, **kw: Any) -> Settings:
+    return Settings(state_dir=tmp_path, zenoh_enabled=False, **kw)
+
+
+@pytest.fixture
+def make(tmp_path: Path):
+    opened: list[SceneStore] = []
+
+    def build(**kw: Any) -> BeliefService:
+        store = SceneStore(tmp_path / "clasp.sqlite3")
+        opened.append(store)
+        return BeliefService(_settings(tmp_path, **kw), {"fake": FakeModel()}, store, metrics=ServiceMetrics())
+
+    yield build
+    for s in opened:
+        s.close()
+
+
+def _grid(occ: list[tuple[int, int, int]], origin=(0.0, 0.0, 0.0)) -> dict:
+    return VoxelGrid.from_dense(_dense(occ), origin, 0.01).model_dump()
+
+
+def _dense(occ: list[tuple[int, int, int]]) -> np.ndarray:
+    g = np.zeros((R, R, R), dtype=bool)
+    for i in occ:
+        g[i] = True
+    return g
+
+
+def _create(scene_id: str | None = "s1", seed: int | None = 1, n: int = 20, **kw: Any) -> SceneCreate:
+    obj = {"object_id": "box", "known_occupied": _grid([(3, 3, 3)]), "known_free": _grid([(0, 3, 3), (1, 3, 3)])}
+    return SceneCreate.model_validate(
+        {"scene_id": scene_id, "model": "fake", "num_particles": n, "seed": seed, "objects": [obj], **kw}
+    )
+
+
+def _obs(seq: int, x: float = 0.0) -> Observation:
+    return Observation(seq=seq, free=[PointSet(points=[(x, 0.0, 0.0)])], contacts=[])
+
+
+def test_create_get_list_delete(make) -> None:
+    svc = make()
+    s = svc.create_scene(_create())
+    assert (s.scene_id, s.model, s.num_particles, s.particles_alive, s.observations) == ("s1", "fake", 20, 20, 0)
+    assert s.objects[0].object_id == "box" and s.objects[0].shape == (R, R, R) and s.projection["lr"] == 0.1
+    with pytest.raises(SceneExists):
+        svc.create_scene(_create())
+    auto = svc.create_scene(_create(scene_id=None, seed=None))
+    assert len(auto.scene_id) == 32 and auto.scene_id != "s1"
+    assert [x.scene_id for x in svc.list_scenes().scenes] == ["s1", auto.scene_id]
+    svc.delete_scene("s1")
+    with pytest.raises(SceneNotFound):
+        svc.get_scene("s1")
+    with pytest.raises(SceneNotFound):
+        svc.delete_scene("s1")
+    assert svc.create_scene(_create()).scene_id == "s1", "a deleted id can be reused"
+
+
+@pytest.mark.parametrize(
+    ("change", "code"),
+    [
+        ({"model": "nope"}, "unknown_model"),
+        ({"num_particles": 50}, "too_large_request"),
+    ],
+)
+def test_create_rejections(make, change: dict, code: str) -> None:
+    svc = make(max_particles=40)
+    req = _create().model_copy(update=change)
+    with pytest.raises(InvalidInput) as err:
+        svc.create_scene(req)
+    assert err.value.code == code
+    assert svc.list_scenes().scenes == []
+
+
+def test_wrong_grid_resolution_is_invalid_shape(make) -> None:
+    svc = make()
+    g = VoxelGrid.from_dense(np.zeros((4, 4, 4), bool), (0, 0, 0), 0.01).model_dump()
+    req = SceneCreate.model_validate(
+        {"model": "fake", "objects": [{"object_id": "a", "known_occupied": g, "known_free": g}]}
+    )
+    with pytest.raises(InvalidInput) as err:
+        svc.create_scene(req)
+    assert err.value.code == "invalid_shape"
+
+
+def test_scene_limit(make) -> None:
+    svc = make(max_scenes=1)
+    svc.create_scene(_create("a"))
+    with pytest.raises(InvalidInput) as err:
+        svc.create_scene(_create("b"))
+    assert err.value.code == "too_large_request"
+
+
+def test_observe_idempotent_and_stale(make) -> None:
+    svc = make()
+    svc.create_scene(_create())
+    heard: list[ObservationResult] = []
+    svc.add_listener(heard.append)
+    r2 = svc.observe("s1", _obs(2))
+    assert (r2.seq, r2.belief_version, r2.particles_before) == (2, 1, 20) and r2.seconds >= 0
+    again = svc.observe("s1", _obs(2, x=5.0))  # same seq, other content: the stored answer, nothing applied
+    assert again == r2
+    with pytest.raises(SeqConflict) as err:
+        svc.observe("s1", _obs(1))
+    assert err.value.detail == {"seq": 1, "last_seq": 2}
+    r7 = svc.observe("s1", _obs(7, x=-1.0))
+    assert r7.belief_version == 2 and r7.particles_before == r2.particles_after
+    assert svc.observe("s1", _obs(2)) == r2, "an old applied seq still answers from the log"
+    assert [h.seq for h in heard] == [2, 7], "listeners hear applied updates only"
+    summary = svc.get_scene("s1")
+    assert summary.observations == 2 and summary.belief_version == 2 and summary.particles_alive == r7.particles_after
+
+
+def test_failed_update_changes_nothing(make) -> None:
+    svc = make()
+    svc.create_scene(_create())
+    svc.observe("s1", _obs(1, x=-0.5))
+    before = svc.get_scene("s1"), svc._scene("s1").belief.state_dict()
+    with pytest.raises(InvalidInput) as err:
+        svc.observe("s1", _obs(2, x=1e7))
+    assert err.value.code == "invalid_request"
+    assert svc.get_scene("s1") == before[0]
+    after = svc._scene("s1").belief.state_dict()
+    assert after["rng"] == before[1]["rng"] and np.array_equal(after["z"], before[1]["z"])
+    # the seq was not consumed: it can be applied now
+    assert svc.observe("s1", _obs(2)).seq == 2
+
+
+def test_store_failure_is_not_acknowledged(make, monkeypatch: pytest.MonkeyPatch) -> None:
+    svc = make()
+    svc.create_scene(_create())
+    heard: list[ObservationResult] = []
+    svc.add_listener(heard.append)
+
+    def broken(*a: Any, **k: Any) -> None:
+        raise OSError("disk full")
+
+    monkeypatch.setattr(svc._store, "record_observation", broken)
+    with pytest.raises(OSError):
+        svc.observe("s1", _obs(1))
+    s = svc.get_scene("s1")
+    assert (s.observations, s.belief_version, s.particles_alive) == (0, 0, 20) and heard == []
+
+
+def test_listener_failure_does_not_fail_update(make) -> None:
+    svc = make()
+    svc.create_scene(_create())
+    svc.add_listener(lambda r: 1 / 0)
+    assert svc.observe("s1", _obs(1)).seq == 1
+
+
+def test_restore_gives_back_scenes_and_log(make) -> None:
+    svc = make()
+    svc.create_scene(_create())
+    results = [svc.observe("s1", _obs(seq, x=-1.0)) for seq in (1, 2, 3)]
+    summary = svc.get_scene("s1")
+    expected = svc.samples("s1", 5, "points")
+    svc._store.close()
+    back = make()
+    assert back.get_scene("s1") == summary
+    assert back.samples("s1", 5, "points") == expected, "same RNG state after restore"
+    assert back.observe("s1", _obs(2)) == results[1]
+    with pytest.raises(SeqConflict):
+        back.observe("s1", _obs(3 - 3))
+    assert back.observe("s1", _obs(4)).belief_version == 4
+
+
+def test_scene_of_unloaded_model_is_unavailable_not_lost(make, tmp_path: Path) -> None:
+    svc = make()
+    svc.create_scene(_create())
+    svc._store.close()
+    store = SceneStore(tmp_path / "clasp.sqlite3")
+    other = BeliefService(_settings(tmp_path), {"other": FakeModel()}, store)
+    with pytest.raises(Unavailable) as err:
+        other.get_scene("s1")
+    assert err.value.code == "scene_unavailable"
+    assert store.scene_ids() == ["s1"]
+    store.close()
+
+
+def test_queries_and_bounds(make) -> None:
+    svc = make(max_samples=3)
+    svc.create_scene(_create())
+    s = svc.samples("s1", 3, "points")
+    assert s.scene_id == "s1" and len(s.samples) == 3 and not s.empty
+    with pytest.raises(InvalidInput) as err:
+        svc.samples("s1", 4, "grid")
+    assert err.value.code == "too_large_request"
+    assert svc.occupancy("s1").objects[0].to_array().shape == (R, R, R)
+    lik = svc.likelihood(
+        "s1", LikelihoodRequest.model_validate({"objects": [{"object_id": "box", "occupied": {"points": [[0, 0, 0]]}}]})
+    )
+    assert len(lik.chamfer) == 20
+    with pytest.raises(InvalidInput):
+        svc.likelihood(
+            "s1",
+            LikelihoodRequest.model_validate({"objects": [{"object_id": "mug", "occupied": {"points": [[0, 0, 0]]}}]}),
+        )
+    ig = svc.information_gain(
+        "s1",
+        InformationGainRequest.model_validate({"candidates": [{"id": "a", "waypoints": [{"points": [[0, 0, 0]]}]}]}),
+    )
+    assert ig.candidates[0].histogram == [0, 20]
+    for call in (lambda: svc.occupancy("zz"), lambda: svc.samples("zz", 1, "grid"), lambda: svc.observe("zz", _obs(1))):
+        with pytest.raises(SceneNotFound):
+            call()
+
+
+def test_updates_of_one_scene_do_not_block_others(make) -> None:
+    svc = make()
+    svc.create_scene(_create("a"))
+    svc.create_scene(_create("b"))
+    FakeBelief.gate.clear()
+    t = threading.Thread(target=svc.observe, args=("a", _obs(1)))
+    t.start()
+    time.sleep(0.1)
+    try:
+        started = time.perf_counter()
+        assert svc.get_scene("a").observations == 0, "reads of the updating scene answer from the current belief"
+        assert svc.samples("a", 2, "points").belief_version == 0
+        assert svc.list_scenes().scenes
+        assert time.perf_counter() - started < 1.0
+    finally:
+        FakeBelief.gate.set()
+        t.join(5)
+    assert svc.get_scene("a").observations == 1
+
+
+def test_depth_image_creation_builds_frames_around_each_label(make) -> None:
+    svc = make()
+    h = w = 16
+    depth = np.full((h, w), np.inf, dtype=np.float32)
+    labels = np.zeros((h, w), dtype=np.int32)
+    depth[4:8, 4:8], labels[4:8, 4:8] = 0.5, 1
+    depth[10:14, 9:13], labels[10:14, 9:13] = 0.6, 2
+    # a camera at the origin looking along +x (optical z -> world x, optical x -> world -y, optical y -> world -z)
+    cam = Camera(w, h, 20.0, 20.0, 8.0, 8.0, (0.0, 0.0, 0.0), (0.5, -0.5, 0.5, -0.5))
+    req = SceneCreate(
+        model="fake",
+        num_particles=4,
+        seed=0,
+        objects=[{"object_id": "a", "label": 1}, {"object_id": "b", "label": 2}],
+        depth_image=DepthImage.from_array(depth, cam),
+        segmentation=Segmentation.from_array(labels),
+        voxel_size=0.02,
+    )
+    s = svc.create_scene(req)
+    assert [o.object_id for o in s.objects] == ["a", "b"]
+    assert all(o.shape == (R, R, R) and o.voxel_size == 0.02 for o in s.objects)
+    assert s.objects[0].origin != s.objects[1].origin
+    belief = svc._scene(s.scene_id).belief
+    assert all(c > 0 for c in belief.occupied_counts), "each object sees its own pixels"
+    with pytest.raises(InvalidInput):
+        svc.create_scene(
+            req.model_copy(update={"scene_id": "c", "depth_image": DepthImage.from_array(np.full((h, w), np.nan), cam)})
+        )
