@@ -1,0 +1,67 @@
+"""Contact sensing: does the robot touch an object at a configuration? (It learns *that*, never *where*.)
+
+Two checks are made and both recorded: PyBullet's own distance query between the robot and each object body
+(distance ≤ 0: the surfaces meet), and the voxel overlap of the robot with the object's ground-truth voxels in the
+object's frame (the paper's simulated sensor). A waypoint is "in contact" if either says so, which keeps the
+observations consistent with the truth grid: a waypoint reported free never has a true voxel inside the robot.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+
+from shared.geometry import Frame
+from sim_driver.robot import Robot
+from sim_driver.world import SceneObject, World
+
+
+@dataclass(frozen=True)
+class ObjectTruth:
+    """An object with its frame (from vision) and the ground-truth voxels in that frame."""
+
+    obj: SceneObject
+    frame: Frame
+    occupied: np.ndarray  # (64, 64, 64) bool
+
+
+@dataclass(frozen=True)
+class Contact:
+    """The contact sensor's answer at one configuration, with the evidence behind it."""
+
+    touching: bool  # PyBullet: some object within distance 0
+    voxel_overlap: bool  # the robot's centre-inside voxels meet an object's true voxels
+    objects: tuple[str, ...]  # ids of the objects touched by either check
+    true_points: np.ndarray  # (N, 3) world centres of true object voxels overlapping the robot (baselines only)
+
+    @property
+    def in_contact(self) -> bool:
+        return self.touching or self.voxel_overlap
+
+
+def touching(world: World, body: int, margin: float = 0.0) -> bool:
+    """Whether the robot is within `margin` of `body` according to PyBullet's closest-point query."""
+    return bool(p.getClosestPoints(world.robot, body, margin, physicsClientId=world.cid))
+
+
+def sense(world: World, robot: Robot, q: np.ndarray, truths: list[ObjectTruth]) -> Contact:
+    """Check contact at configuration `q` against every object (PyBullet and voxel truth)."""
+    world.set_configuration(q)
+    touched: list[str] = []
+    overlap = False
+    true_points = []
+    is_touching = False
+    for t in truths:
+        pb = touching(world, t.obj.body)
+        centre = robot.occupied_in_frame(q, t.frame) & t.occupied
+        near = robot.occupied_in_frame(q, t.frame, robot.chs_inflation(t.frame)) & t.occupied
+        if pb or centre.any():
+            touched.append(t.obj.object_id)
+        is_touching |= pb
+        overlap |= bool(centre.any())
+        if near.any():
+            true_points.append(t.frame.to_world(np.argwhere(near)))
+    pts = np.concatenate(true_points) if true_points else np.zeros((0, 3))
+    return Contact(is_touching, overlap, tuple(touched), pts)

@@ -1,0 +1,194 @@
+"""The robot's occupancy: each link voxelized once in its own frame, then moved by forward kinematics.
+
+A link's geometry is sampled from PyBullet itself: the world's probe measures the signed distance to that link at
+the centres of a lattice fixed to the link frame (the URDF link frame PyBullet reports as `worldLinkFramePosition`,
+or the base's pose), at the scene's voxel size. So no mesh is parsed and the centre-of-mass offset of PyBullet's
+collision shapes is handled by PyBullet. The sampled field is cached per voxel size and interpolated trilinearly,
+which gives (a) the occupied voxel centres of a link (field ≤ 0) and (b) an inside test for arbitrary points, used
+to voxelize the robot directly into an object's grid (as the paper did: the robot voxels in the object's frame).
+
+Occupancy conventions (why two thresholds):
+- free space uses voxels whose centre is inside the robot, the same rule as the ground truth, so a configuration
+  that does not touch an object never marks one of its true voxels free;
+- a contact's CHS uses voxels that overlap the robot (centre within half a voxel diagonal), so it contains the
+  voxel where the touch happened even when only the surfaces meet.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+
+from shared.geometry import Frame
+from sim_driver.world import World
+
+FIELD_CLIP = 0.03  # metres: the sampled field saturates here; beyond it only "far" matters
+PAD_VOXELS = 2
+HALF_DIAGONAL = 0.5 * np.sqrt(3.0)
+
+
+@dataclass(frozen=True)
+class LinkField:
+    """A link's signed distance sampled at voxel centres of a lattice fixed to the link frame."""
+
+    link: int  # PyBullet link index (-1 = base)
+    frame: Frame  # lattice in link-local coordinates
+    sdf: np.ndarray  # (X, Y, Z) float32 metres, clipped to ±FIELD_CLIP
+
+    @property
+    def occupied_local(self) -> np.ndarray:
+        """(N, 3) link-local centres of the voxels inside the link."""
+        return self.frame.to_world(np.argwhere(self.sdf <= 0.0))
+
+    def interpolate(self, local: np.ndarray) -> np.ndarray:
+        """(N, 3) link-local points -> (N,) trilinear signed distance; FIELD_CLIP outside the lattice."""
+        f = (np.asarray(local) - np.asarray(self.frame.origin)) / self.frame.voxel_size - 0.5
+        shape = np.asarray(self.sdf.shape)
+        out = np.full(len(f), FIELD_CLIP, dtype=np.float64)
+        ok = np.all((f >= 0) & (f <= shape - 1), axis=1)
+        if not ok.any():
+            return out
+        g = f[ok]
+        i0 = np.minimum(np.floor(g).astype(np.int64), shape - 2)
+        t = g - i0
+        acc = np.zeros(len(g))
+        for dx in (0, 1):
+            wx = t[:, 0] if dx else 1 - t[:, 0]
+            for dy in (0, 1):
+                wy = t[:, 1] if dy else 1 - t[:, 1]
+                for dz in (0, 1):
+                    wz = t[:, 2] if dz else 1 - t[:, 2]
+                    acc += wx * wy * wz * self.sdf[i0[:, 0] + dx, i0[:, 1] + dy, i0[:, 2] + dz]
+        out[ok] = acc
+        return out
+
+
+_CACHE: dict[tuple[str, float], list[LinkField]] = {}
+
+
+def _rotation(quaternion: tuple[float, float, float, float]) -> np.ndarray:
+    return np.asarray(p.getMatrixFromQuaternion(quaternion), dtype=np.float64).reshape(3, 3)
+
+
+class Robot:
+    """The iiwa's occupancy at any configuration, from link fields cached per voxel size (shared by worlds)."""
+
+    def __init__(self, world: World, voxel_size: float = 0.01) -> None:
+        self.world = world
+        self.voxel_size = float(voxel_size)
+        n = p.getNumJoints(world.robot, physicsClientId=world.cid)
+        self.links = list(range(-1, n))
+        self.ee_link = n - 1
+        info = [p.getJointInfo(world.robot, j, physicsClientId=world.cid) for j in world.joints]
+        self.lower = np.array([i[8] for i in info])
+        self.upper = np.array([i[9] for i in info])
+        key = (p.getBodyInfo(world.robot, physicsClientId=world.cid)[1].decode(), self.voxel_size)
+        if key not in _CACHE:
+            _CACHE[key] = self._sample_fields()
+        self.fields = _CACHE[key]
+
+    # -- kinematics ------------------------------------------------------------------------------------------
+    def link_poses(self, q: np.ndarray | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(rotation (3, 3), translation (3,)) of every link frame in world, at `q` (default: as placed)."""
+        w = self.world
+        if q is not None:
+            w.set_configuration(q)
+        poses = []
+        for link in self.links:
+            if link < 0:
+                pos, orn = p.getBasePositionAndOrientation(w.robot, physicsClientId=w.cid)
+            else:
+                state = p.getLinkState(w.robot, link, computeForwardKinematics=True, physicsClientId=w.cid)
+                pos, orn = state[4], state[5]
+            poses.append((_rotation(orn), np.asarray(pos, dtype=np.float64)))
+        return poses
+
+    def end_effector(self, q: np.ndarray | None = None) -> np.ndarray:
+        """(3,) world position of the last link's frame (the flange)."""
+        return self.link_poses(q)[-1][1]
+
+    def _sample_fields(self) -> list[LinkField]:
+        """Probe PyBullet for each link's signed distance on a link-fixed lattice (done once per voxel size)."""
+        w, s = self.world, self.voxel_size
+        saved = w.configuration()
+        poses = self.link_poses(np.zeros(len(w.joints)))
+        fields = []
+        for link, (rot, trans) in zip(self.links, poses, strict=True):
+            lo, hi = w.aabb(w.robot, link)
+            corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+            local = (corners - trans) @ rot
+            llo = local.min(axis=0) - PAD_VOXELS * s
+            shape = tuple(int(v) for v in np.ceil((local.max(axis=0) + PAD_VOXELS * s - llo) / s))
+            frame = Frame(origin=tuple(float(v) for v in llo), voxel_size=s, shape=shape)
+            world_pts = frame.centres() @ rot.T + trans
+            sdf = w.signed_distance(world_pts, w.robot, link=link, max_distance=FIELD_CLIP)
+            sdf = np.clip(np.nan_to_num(sdf, posinf=FIELD_CLIP), -FIELD_CLIP, FIELD_CLIP)
+            fields.append(LinkField(link, frame, sdf.reshape(shape).astype(np.float32)))
+        w.set_configuration(saved)
+        return fields
+
+    # -- occupancy -------------------------------------------------------------------------------------------
+    def occupancy(self, q: np.ndarray) -> np.ndarray:
+        """(N, 3) world centres of the link-fixed voxels inside the robot at configuration `q`."""
+        poses = self.link_poses(q)
+        return np.concatenate([f.occupied_local @ r.T + t for f, (r, t) in zip(self.fields, poses, strict=True)])
+
+    def signed_distance(self, q: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """(N, 3) world points -> (N,) approximate signed distance to the robot at `q` (clipped at FIELD_CLIP)."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        out = np.full(len(pts), FIELD_CLIP)
+        for f, (r, t) in zip(self.fields, self.link_poses(q), strict=True):
+            out = np.minimum(out, f.interpolate((pts - t) @ r))
+        return out
+
+    def occupied_in_frame(self, q: np.ndarray, frame: Frame, inflate: float = 0.0) -> np.ndarray:
+        """Dense bool grid of `frame`: voxels whose centre is within `inflate` metres of (or inside) the robot.
+
+        Only the voxels under each link's bounds are tested, so this costs little even for a 64³ frame.
+        """
+        grid = np.zeros(frame.shape, dtype=bool)
+        shape = np.asarray(frame.shape)
+        for f, (r, t) in zip(self.fields, self.link_poses(q), strict=True):
+            fo, fs = np.asarray(f.frame.origin), np.asarray(f.frame.shape) * f.frame.voxel_size
+            corners = np.array([fo + fs * np.array(c) for c in np.ndindex(2, 2, 2)]) @ r.T + t
+            ilo = np.maximum(frame.to_index(corners.min(axis=0))[0], 0)
+            ihi = np.minimum(frame.to_index(corners.max(axis=0))[0], shape - 1)
+            if np.any(ihi < ilo):
+                continue
+            axes = [np.arange(a, b + 1) for a, b in zip(ilo, ihi, strict=True)]
+            idx = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+            inside = f.interpolate((frame.to_world(idx) - t) @ r) <= inflate
+            hit = idx[inside]
+            grid[hit[:, 0], hit[:, 1], hit[:, 2]] = True
+        return grid
+
+    def chs_inflation(self, frame: Frame) -> float:
+        """How far outside the robot a voxel centre may be while the voxel still overlaps it (CHS convention)."""
+        return HALF_DIAGONAL * frame.voxel_size
+
+
+def frame_points(robot: Robot, q: np.ndarray, frames: list[Frame], overlap: bool = False) -> np.ndarray:
+    """(N, 3) world centres of the object-frame voxels the robot occupies at `q`, over every object's frame.
+
+    Points are voxel centres of the objects' own grids, so the server floors them back into exactly those voxels.
+    With `overlap` (CHS, IG waypoints) a voxel counts if it overlaps the robot. Without it (free space) the voxel's
+    centre must be inside the robot, and where frames overlap a point is kept only if every frame containing it
+    also has its voxel there inside the robot (a centre of one grid may fall in a voxel of another that is not).
+    """
+    grids = [robot.occupied_in_frame(q, f, robot.chs_inflation(f) if overlap else 0.0) for f in frames]
+    points = [f.to_world(np.argwhere(g)) for f, g in zip(frames, grids, strict=True)]
+    if not overlap and len(frames) > 1:
+        kept = []
+        for i, pts in enumerate(points):
+            keep = np.ones(len(pts), dtype=bool)
+            for j, (f, g) in enumerate(zip(frames, grids, strict=True)):
+                if i == j:
+                    continue
+                idx = f.to_index(pts)
+                inside = f.inside(idx)
+                keep[inside] &= g[idx[inside, 0], idx[inside, 1], idx[inside, 2]]
+            kept.append(pts[keep])
+        points = kept
+    return np.concatenate(points) if points else np.zeros((0, 3))

@@ -1,0 +1,62 @@
+"""The scenes exist as specified and the camera's conversion carves the expected voxels of a known box."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from shared.geometry import RESOLUTION
+from sim_driver.camera import object_views, render, see
+from sim_driver.world import CRACKER_HALF, SCENES, World
+
+
+def test_every_scene_is_seen_and_has_truth() -> None:
+    for scene in SCENES:
+        with World(scene, seed=3) as w:
+            _, views = see(w, np.random.default_rng(0))
+            assert [v.object_id for v in views] == [o.object_id for o in w.objects]
+            for obj, view in zip(w.objects, views, strict=True):
+                truth = w.truth_grid(obj, view.frame)
+                assert view.known_occupied.shape == (RESOLUTION,) * 3
+                assert truth.sum() > 100, (scene, obj.object_id)
+                assert view.known_occupied.any()
+
+
+def test_box_face_is_known_occupied_and_space_in_front_free(world: World) -> None:
+    image = render(world)
+    (view,) = object_views(world, image)
+    truth = world.truth_grid(world.objects[0], view.frame)
+    hx, hy, hz = CRACKER_HALF
+    extent = np.ptp(np.argwhere(truth), axis=0) + 1
+    # 6 x 16 x 21 cm; a face through voxel centres adds one voxel on that axis (the closed box's boundary)
+    for n, half in zip(extent, (hx, hy, hz), strict=True):
+        assert round(2 * half / 0.01) <= n <= round(2 * half / 0.01) + 1
+    face_x = np.argwhere(truth)[:, 0].min()
+    face = truth[face_x]  # (Y, Z) columns the box covers
+    occ = view.known_occupied
+    # the occupied voxels lie on the front face, 16 voxels behind the grid's front (frame_around's margin)
+    assert face_x == RESOLUTION // 4
+    assert set(np.argwhere(occ)[:, 0].tolist()) == {face_x}
+    assert occ[face_x][face].all()
+    assert (occ[face_x] & ~face).sum() <= 0.1 * face.sum()  # a rim of edge pixels at most
+    # everything in front of the face is free; nothing true is free; behind the face is unknown
+    # (the voxel touching the face is within view_from_depth's one-voxel margin, so it may stay unknown; the rim
+    # columns graze the table top and the box's edges)
+    inner = face & np.roll(face, 1, 0) & np.roll(face, -1, 0) & np.roll(face, 1, 1) & np.roll(face, -1, 1)
+    assert view.known_free[: face_x - 1][:, inner].all()
+    assert not (view.known_free & truth).any()
+    assert not view.known_free[face_x + 1 :][:, face].any()
+
+
+def test_noise_moves_the_surface_but_keeps_it_seeded(world: World) -> None:
+    _, (a,) = see(world, np.random.default_rng(7))
+    _, (b,) = see(world, np.random.default_rng(7))
+    _, (clean,) = see(world, None)
+    assert np.array_equal(a.known_occupied, b.known_occupied)
+    assert not np.array_equal(a.known_occupied, clean.known_occupied)
+    assert len(set(np.argwhere(a.known_occupied)[:, 0].tolist())) > 1
+
+
+def test_unknown_scene_is_refused() -> None:
+    with pytest.raises(ValueError, match="unknown scene"):
+        World("nope")
