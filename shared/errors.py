@@ -30,6 +30,7 @@ from typing import Any, ClassVar
 from pydantic import BaseModel, ConfigDict
 
 __all__ = [
+    "CODE_TO_CLASS",
     "ClaspError",
     "ErrorBody",
     "InvalidInput",

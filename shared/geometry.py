@@ -124,15 +124,19 @@ def frame_around(
     resolution: int = RESOLUTION,
     front_margin: int = RESOLUTION // 4,
 ) -> Frame:
-    """A grid for an object seen along +x: its visible points centred in y and z, their nearest x `front_margin`
-    voxels from the grid's front so the occluded depth behind the surface fits inside."""
+    """A grid for an object seen along +x: its visible points centred in y and z, their nearest x in the middle of
+    voxel `front_margin`, so the occluded depth behind the surface fits inside.
+
+    The nearest surface sits mid-voxel rather than on a voxel boundary, where floor() would put coplanar points
+    (a face seen head-on) on either side of it depending on rounding.
+    """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(p) == 0:
         raise ValueError("cannot place a frame around no points")
     lo, hi = p.min(axis=0), p.max(axis=0)
     centre = (lo + hi) / 2
     half = resolution * voxel_size / 2
-    origin = (lo[0] - front_margin * voxel_size, centre[1] - half, centre[2] - half)
+    origin = (lo[0] - (front_margin + 0.5) * voxel_size, centre[1] - half, centre[2] - half)
     return Frame(origin=tuple(float(v) for v in origin), voxel_size=float(voxel_size), shape=(resolution,) * 3)
 
 
@@ -193,16 +197,22 @@ def view_from_depth(
     """(known_occupied, known_free) of one object from a real depth image, in the object's frame.
 
     known_occupied: the voxels of the object's visible points. known_free: voxels whose centre the camera saw
-    through (optical depth at least `free_margin`, default one voxel, in front of the measured depth), which
-    handles occluders and perspective exactly; voxels the camera cannot see are unknown.
+    through (optical depth at least `free_margin` in front of the measured depth), which handles occluders and
+    perspective exactly; voxels the camera cannot see are unknown. Depth follows REP 117: +inf means no return
+    (seen through), NaN / -inf / <= 0 mean an invalid pixel (unknown).
+
+    The default margin is half a voxel: then, as in `view_along_x` (the training data), the voxel just in front of
+    the seen surface's voxel is free; a whole voxel would leave a gap of unknown voxels the networks never saw.
     """
-    margin = frame.voxel_size if free_margin is None else free_margin
+    margin = 0.5 * frame.voxel_size if free_margin is None else free_margin
     d = np.asarray(depth, dtype=np.float64)
     known_occupied = frame.voxelize(camera.backproject(d, mask))
     u, v, z = camera.project(frame.centres())
     on_image = (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height) & (z > 0)
     measured = np.full(z.shape, -np.inf)
     measured[on_image] = d[v[on_image], u[on_image]]
-    measured[~np.isfinite(measured)] = np.inf  # a pixel that saw nothing (no return) saw through everything
+    # REP 117: +inf is "no return within range", so the ray saw through everything; NaN, -inf and values <= 0 are
+    # invalid pixels, which say nothing
+    measured[np.isnan(measured) | (measured <= 0)] = -np.inf
     known_free = (on_image & (z < measured - margin)).reshape(frame.shape) & ~known_occupied
     return known_occupied, known_free

@@ -207,7 +207,8 @@ class PointSet(BaseModel):
         """(N, 3) world points -> PointSet; b64 rounds them to float32, which is what travels either way."""
         arr = codec.check_points(points)
         if encoding == "b64":
-            arr32 = arr.astype(np.float32)
+            with np.errstate(over="ignore"):
+                arr32 = arr.astype(np.float32)
             if not np.isfinite(arr32).all():
                 raise InvalidInput("points overflow float32", code="non_finite")
             return cls.model_construct(points=None, b64=codec.points_to_b64(arr32))
@@ -376,7 +377,8 @@ ImageSide = Annotated[int, Field(ge=1)]
 class DepthImage(BaseModel):
     """A pinhole depth image: ``b64`` is float32 metres along the optical axis, row-major (height × width).
 
-    NaN, infinity and values ≤ 0 are allowed and mean "no return" (the ray saw nothing up to its range).
+    Non-finite values are allowed, as in ROS REP 117: +inf means no return (the ray saw through everything up to
+    its range, so it carves free space); NaN, -inf and values ≤ 0 mean an invalid pixel (nothing known).
     """
 
     model_config = _REQUEST
