@@ -10,11 +10,11 @@ import sys
 
 import httpx
 import pytest
-from client_fakes import FakeService, view_create
 
 import client
 from client import AsyncBeliefClient, BeliefClient, ResponseError, TransportError, ZenohBeliefClient
 from shared.errors import ClaspError, InvalidInput, SceneNotFound, SeqConflict, Unauthorized
+from shared.schemas import SceneCreate
 
 
 class Recorder:
@@ -32,17 +32,15 @@ class Recorder:
         return httpx.Response(status, json=body)
 
 
-def _summary() -> dict:
-    fake = FakeService()
-    from shared.schemas import SceneCreate
-
-    return fake.create_scene(SceneCreate.model_validate(view_create("s1"))).model_dump(mode="json")
+@pytest.fixture
+def summary(fake_service, make_create) -> dict:
+    return fake_service.create_scene(SceneCreate.model_validate(make_create("s1"))).model_dump(mode="json")
 
 
-def test_requests_are_built_as_the_contract_says():
+def test_requests_are_built_as_the_contract_says(summary, make_create):
     rec = Recorder(
         {
-            ("POST", "/v1/scenes"): (201, _summary()),
+            ("POST", "/v1/scenes"): (201, summary),
             ("GET", "/v1/scenes/s1/samples"): (
                 200,
                 {"scene_id": "s1", "belief_version": 0, "empty": True, "samples": []},
@@ -52,7 +50,7 @@ def test_requests_are_built_as_the_contract_says():
         }
     )
     with BeliefClient("http://test", token="sekret", transport=httpx.MockTransport(rec)) as bc:
-        assert bc.create_scene(view_create("s1")).scene_id == "s1"
+        assert bc.create_scene(make_create("s1")).scene_id == "s1"
         assert bc.samples("s1", n=3, format="points").empty
         assert bc.delete_scene("s1") is None
         assert bc.healthz() == {"status": "ok"}
@@ -111,10 +109,10 @@ def test_bad_requests_fail_before_any_io():
     assert rec.requests == [] and "seq" in str(err.value)
 
 
-def test_async_client_matches_the_sync_one():
+def test_async_client_matches_the_sync_one(summary):
     rec = Recorder(
         {
-            ("GET", "/v1/scenes/s1"): (200, _summary()),
+            ("GET", "/v1/scenes/s1"): (200, summary),
             ("GET", "/v1/scenes/nope"): (404, {"code": "scene_not_found", "message": "x"}),
         }
     )

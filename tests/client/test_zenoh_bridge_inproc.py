@@ -7,7 +7,6 @@ import time
 
 import pytest
 import zenoh
-from client_fakes import view_create
 
 from client import NotSupported, TransportError, ZenohBeliefClient
 from client.zenoh_client import client_config
@@ -32,8 +31,8 @@ def _obs(seq: int, contacts: int = 1) -> dict:
     }
 
 
-def test_queries_answer_with_the_service_models(zc, fake_service):
-    summary = zc.create_scene(view_create("s1"))
+def test_queries_answer_with_the_service_models(zc, fake_service, make_create):
+    summary = zc.create_scene(make_create("s1"))
     assert summary.scene_id == "s1" and summary.belief_version == 0
     assert zc.get_scene("s1") == fake_service.get_scene("s1")
     samples = zc.samples("s1", n=3, format="points")
@@ -46,15 +45,15 @@ def test_queries_answer_with_the_service_models(zc, fake_service):
     assert ig.candidates[0].histogram == [0, 1]
 
 
-def test_create_without_id_uses_the_any_key(zc, fake_service):
-    summary = zc.create_scene(view_create(None))
+def test_create_without_id_uses_the_any_key(zc, fake_service, make_create):
+    summary = zc.create_scene(make_create(None))
     assert summary.scene_id in fake_service.scenes
 
 
-def test_errors_carry_the_service_code(zc):
-    zc.create_scene(view_create("s1"))
+def test_errors_carry_the_service_code(zc, make_create):
+    zc.create_scene(make_create("s1"))
     with pytest.raises(SceneExists) as exists:
-        zc.create_scene(view_create("s1"))
+        zc.create_scene(make_create("s1"))
     assert exists.value.code == "scene_exists"
     with pytest.raises(SceneNotFound) as missing:
         zc.get_scene("nope")
@@ -67,8 +66,8 @@ def test_errors_carry_the_service_code(zc):
     assert big.value.code == "too_large_request"
 
 
-def test_raw_bad_payloads_get_reply_err_bodies(bridge, zenoh_endpoint, fake_service):
-    fake_service.create_scene(SceneCreate.model_validate(view_create("s1")))
+def test_raw_bad_payloads_get_reply_err_bodies(bridge, zenoh_endpoint, fake_service, make_create):
+    fake_service.create_scene(SceneCreate.model_validate(make_create("s1")))
     with zenoh.open(client_config(connect=[zenoh_endpoint])) as session:
         key = keys.query_key("s1", "likelihood")
         for payload, code in ((b"{not json", "invalid_request"), (b'{"objects": []}', "invalid_request")):
@@ -85,8 +84,8 @@ def test_raw_bad_payloads_get_reply_err_bodies(bridge, zenoh_endpoint, fake_serv
         assert wild and json.loads(wild[0].err.payload.to_bytes())["code"] == "invalid_request"
 
 
-def test_observations_apply_in_order_and_publish_beliefs(zc, fake_service, bridge):
-    zc.create_scene(view_create("s1"))
+def test_observations_apply_in_order_and_publish_beliefs(zc, fake_service, bridge, make_create):
+    zc.create_scene(make_create("s1"))
     with zc.beliefs("s1") as seen:
         for seq in range(1, 21):
             zc.publish_observation("s1", _obs(seq))
@@ -100,8 +99,8 @@ def test_observations_apply_in_order_and_publish_beliefs(zc, fake_service, bridg
     assert bridge.stats["observations_applied"] == 20 and bridge.stats["observations_rejected"] == 0
 
 
-def test_observe_returns_the_result_and_repeats_are_republished(zc, fake_service):
-    zc.create_scene(view_create("s1"))
+def test_observe_returns_the_result_and_repeats_are_republished(zc, fake_service, make_create):
+    zc.create_scene(make_create("s1"))
     first = zc.observe("s1", _obs(5))
     assert first.seq == 5 and first.belief_version == 1
     with zc.beliefs("s1") as seen:
@@ -113,8 +112,8 @@ def test_observe_returns_the_result_and_repeats_are_republished(zc, fake_service
     assert fake_service.get_scene("s1").belief_version == 1
 
 
-def test_bad_observations_are_counted_and_never_stop_the_subscriber(zc, bridge, fake_service):
-    zc.create_scene(view_create("s1"))
+def test_bad_observations_are_counted_and_never_stop_the_subscriber(zc, bridge, fake_service, make_create):
+    zc.create_scene(make_create("s1"))
     zc.observe("s1", _obs(3))
     zc.session.put(keys.observations_key("s1"), b"\xff not json")
     zc.session.put(keys.observations_key("s1"), json.dumps({"seq": -1}))
@@ -128,8 +127,8 @@ def test_bad_observations_are_counted_and_never_stop_the_subscriber(zc, bridge, 
     assert bridge.stats["observations_rejected"] == 2
 
 
-def test_updates_from_elsewhere_are_published(zc, fake_service):
-    zc.create_scene(view_create("s1"))
+def test_updates_from_elsewhere_are_published(zc, fake_service, make_create):
+    zc.create_scene(make_create("s1"))
     zc.watch("s1")
     time.sleep(0.2)  # the watcher's subscriber must reach the bridge before the update is published
     fake_service.observe("s1", Observation.model_validate(_obs(1)))  # as the HTTP route would
