@@ -1,0 +1,286 @@
+"""The measurement update of every method: CLASP, its ablations, and the paper appendix's baselines.
+
+- `clasp`: assign new contacts (§4.3), project every particle onto all constraints so far, drop failures;
+- `clasp_ignore_prior`: the same with L_prior removed;
+- `clasp_accept_failed`: the same, failed projections kept;
+- `clasp_no_disambiguation`: an ambiguous contact goes to every object some particle can explain it with;
+- `clasp_replenish`: `clasp`, then dead particles are replaced by fresh prior draws projected onto all
+  constraints so far (bounded rounds), so the belief keeps its size;
+- `rejection`: never projects; particles violating any constraint are dropped;
+- `soft_rejection`: violators are kept, marked invalid; when all are invalid, those with the fewest violations
+  are direct-edited (and stay edited onto later constraints);
+- `direct_edit`: never drops; robot-known-free voxels are removed from the grids, true contact voxels added;
+- `ood`: re-encode with vision ∪ robot free and vision ∪ true-contact occupied; resample from the new prior.
+
+`direct_edit` and `ood` use the true contacted voxels (evaluation-only input, as in the paper). Without them,
+`direct_edit` (and soft rejection's fallback) adds, per unexplained CHS, the voxel of highest W: the least change
+that explains the contact; `ood` then sees only the extra free space.
+
+A violation count (soft rejection) is: each CHS no object of the particle occupies, plus each robot-known-free
+voxel the particle occupies, "occupies" meaning W > δ, so a count of 0 is exactly the satisfaction test.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+
+from server.belief.assignment import candidates, disambiguate
+from server.belief.projection import ProjectionSettings, project
+from server.belief.state import BeliefState, Context
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """How a method updates; `kind` picks the update function, the rest are the ablation switches."""
+
+    name: str
+    kind: str  # clasp | rejection | soft_rejection | direct_edit | ood
+    ignore_prior: bool = False
+    accept_failed: bool = False
+    disambiguate: bool = True
+    replenish: bool = False
+    replenish_tries: int = 3  # rounds of fresh draws for the dead slots
+
+    def settings(self, base: ProjectionSettings) -> ProjectionSettings:
+        return replace(base, prior_mode="none") if self.ignore_prior else base
+
+
+METHODS: dict[str, MethodSpec] = {
+    m.name: m
+    for m in [
+        MethodSpec("clasp", "clasp"),
+        MethodSpec("clasp_ignore_prior", "clasp", ignore_prior=True),
+        MethodSpec("clasp_accept_failed", "clasp", accept_failed=True),
+        MethodSpec("clasp_no_disambiguation", "clasp", disambiguate=False),
+        MethodSpec("clasp_replenish", "clasp", replenish=True),
+        MethodSpec("rejection", "rejection"),
+        MethodSpec("soft_rejection", "soft_rejection"),
+        MethodSpec("direct_edit", "direct_edit"),
+        MethodSpec("ood", "ood"),
+    ]
+}
+
+
+def get_method(name: str) -> MethodSpec:
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}; one of {sorted(METHODS)}")
+    return METHODS[name]
+
+
+def update(spec: MethodSpec, ctx: Context, st: BeliefState, new_contacts: list[int]) -> tuple[BeliefState, int]:
+    """Apply one observation (already in `ctx.objects`; contacts `new_contacts` are new) to `st`, in place: the
+    caller passes a copy and commits it only when this returns.
+
+    Returns the state and the number of particles whose projection (or constraint check) failed.
+    """
+    if spec.kind == "clasp":
+        failed = _clasp(spec, ctx, st, new_contacts)
+    elif spec.kind in ("rejection", "soft_rejection"):
+        failed = _rejection(ctx, st, soft=spec.kind == "soft_rejection")
+    elif spec.kind == "direct_edit":
+        direct_edit(ctx, st, np.flatnonzero(st.alive))
+        failed = 0
+    elif spec.kind == "ood":
+        _ood(ctx, st)
+        failed = 0
+    else:  # pragma: no cover - METHODS is closed
+        raise ValueError(spec.kind)
+    return st, failed
+
+
+# --- CLASP -------------------------------------------------------------------------------------------------------
+
+
+def _clasp(spec: MethodSpec, ctx: Context, st: BeliefState, new_contacts: list[int]) -> int:
+    failed = np.zeros(st.num_particles, dtype=bool)
+    for k in new_contacts:
+        cands = candidates(ctx, k)
+        st.feasible[k] = list(cands)
+        if len(cands) == 1:
+            st.assign[k, st.alive, cands[0]] = True
+        elif len(cands) > 1:
+            rows = np.flatnonzero(st.alive)
+            explained = disambiguate(
+                ctx, st, k, rows, cands, all_feasible=not spec.disambiguate, accept_failed=spec.accept_failed
+            )
+            failed[rows[~explained]] = True
+            if not spec.accept_failed:
+                st.alive[rows[~explained]] = False
+    failed |= _project_all(ctx, st, np.flatnonzero(st.alive), accept_failed=spec.accept_failed)
+    if spec.replenish:
+        _replenish(spec, ctx, st)
+    st.valid = st.alive.copy()
+    return int(failed.sum())
+
+
+def _project_all(ctx: Context, st: BeliefState, rows: np.ndarray, accept_failed: bool) -> np.ndarray:
+    """Project particles `rows` of every object onto all their constraints; (N,) bool of those that failed."""
+    failed = np.zeros(st.num_particles, dtype=bool)
+    for j in range(st.num_objects):
+        rows = rows[st.alive[rows]] if not accept_failed else rows
+        if rows.size == 0:
+            break
+        if ctx.free(j).size == 0 and not st.assign[:, rows, j].any():
+            continue  # nothing constrains this object: every particle is satisfied as it is
+        res = project(ctx.model, ctx.latents(st, j, rows), ctx.problem(st, j, rows), ctx.settings)
+        st.latents[j, rows] = res.z.detach().cpu().numpy()
+        bad = rows[~res.success]
+        failed[bad] = True
+        if not accept_failed:
+            st.alive[bad] = False
+    return failed
+
+
+def _replenish(spec: MethodSpec, ctx: Context, st: BeliefState) -> None:
+    """Refill dead slots with fresh prior draws projected onto every constraint so far (bounded rounds).
+
+    Each fresh particle's contacts are assigned uniformly among the objects found able to explain them.
+    """
+    for _ in range(spec.replenish_tries):
+        slots = np.flatnonzero(~st.alive)
+        if slots.size == 0:
+            return
+        for j in range(st.num_objects):
+            st.latents[j, slots] = ctx.draw_prior(st, j, slots.size)
+        st.assign[:, slots, :] = False
+        for k in range(st.assign.shape[0]):
+            pool = st.feasible[k]
+            if pool:
+                st.assign[k, slots, np.asarray(pool)[ctx.rng.integers(len(pool), size=slots.size)]] = True
+        st.alive[slots] = True
+        _project_all(ctx, st, slots, accept_failed=False)
+
+
+# --- rejection, soft rejection, direct edit ---------------------------------------------------------------------
+
+
+def particle_grids(ctx: Context, st: BeliefState, j: int, rows: np.ndarray, chunk: int = 32):
+    """Yield (row slice, (b, V) float32 W) for object j: the decoder's W, or 0/1 for direct-edited particles.
+
+    An edited particle's grid = (decode > 0.5) minus robot-known-free plus its added voxels.
+    """
+    free = ctx.objects[j].robot_free.ravel()
+    for s in range(0, rows.size, chunk):
+        r = rows[s : s + chunk]
+        with torch.no_grad():
+            w = torch.sigmoid(ctx.model.decode(ctx.latents(st, j, r)).reshape(r.size, -1)).cpu().numpy()
+        for b, i in enumerate(r):
+            if st.edited[j, i]:
+                g = (w[b] > 0.5) & ~free
+                g[st.added[j][i]] = True
+                w[b] = g
+        yield r, w
+
+
+def violations(ctx: Context, st: BeliefState, rows: np.ndarray, record: bool = True) -> np.ndarray:
+    """(len(rows),) int: unexplained CHSs + robot-known-free voxels with W > δ, over all objects.
+
+    With `record`, each explained contact is assigned (uniformly) to one of the objects that explain it.
+    """
+    delta = ctx.settings.delta
+    n_contacts = st.assign.shape[0]
+    count = np.zeros(rows.size, dtype=np.int64)
+    explains = np.zeros((n_contacts, rows.size, st.num_objects), dtype=bool)
+    for j in range(st.num_objects):
+        free, chs = ctx.free(j), ctx.chs(j)
+        for r, w in particle_grids(ctx, st, j, rows):
+            pos = np.searchsorted(rows, r)
+            count[pos] += (w[:, free] > delta).sum(1)
+            for k in range(n_contacts):
+                if chs[k].size:
+                    explains[k, pos, j] = w[:, chs[k]].max(1) >= ctx.settings.occ_threshold
+    for k in range(n_contacts):
+        if not any(ctx.chs(j)[k].size for j in range(st.num_objects)):
+            continue  # no object's grid holds this contact: nothing can explain it, nothing is counted
+        ok = explains[k].any(1)
+        count += ~ok
+        if record:
+            st.assign[k, rows] = False
+            for p in np.flatnonzero(ok):
+                options = np.flatnonzero(explains[k, p])
+                st.assign[k, rows[p], options[int(ctx.rng.integers(options.size))]] = True
+    return count
+
+
+def _rejection(ctx: Context, st: BeliefState, soft: bool) -> int:
+    """Check valid particles against every constraint so far; see the module table for what happens to violators."""
+    edited = np.flatnonzero(st.valid & st.edited.any(0))
+    if edited.size:
+        direct_edit(ctx, st, edited)  # soft rejection's edited particles stay edited onto the new constraints
+    rows = np.flatnonzero(st.valid & ~st.edited.any(0))
+    bad = rows[violations(ctx, st, rows) > 0] if rows.size else rows
+    st.valid[bad] = False
+    if not soft:
+        st.alive[bad] = False
+    elif not st.valid.any() and st.alive.any():
+        held = np.flatnonzero(st.alive)
+        count = violations(ctx, st, held, record=False)
+        chosen = held[count == count.min()]
+        direct_edit(ctx, st, chosen)
+        st.valid[chosen] = True
+    return int(bad.size)
+
+
+def direct_edit(ctx: Context, st: BeliefState, rows: np.ndarray) -> None:
+    """Make particles `rows` satisfy every constraint by editing their grids (not their latents).
+
+    Removal of robot-known-free voxels is implicit in an edited particle's grid; here each contact gets its true
+    voxels added (or, without them, the highest-W voxel of the CHS in one candidate object, unless the particle
+    already occupies part of the CHS).
+    """
+    if rows.size == 0:
+        return
+    st.edited[:, rows] = True
+    n_contacts = st.assign.shape[0]
+    for k in range(n_contacts):
+        truth = [j for j in range(st.num_objects) if ctx.objects[j].true_contacts[k].any()]
+        if truth:
+            for j in truth:
+                voxels = np.flatnonzero(ctx.objects[j].true_contacts[k].ravel())
+                for i in rows:
+                    st.added[j][i] = np.union1d(st.added[j][i], voxels)
+                st.assign[k, rows, j] = True
+            continue
+        cands = candidates(ctx, k)
+        if not cands:
+            continue
+        best: dict[int, np.ndarray] = {}
+        for j in cands:
+            chs = ctx.chs(j)[k]
+            for r, w in particle_grids(ctx, st, j, rows):
+                for b, i in enumerate(r):
+                    best.setdefault(i, np.zeros((st.num_objects, 2)))[j] = (w[b, chs].max(), chs[w[b, chs].argmax()])
+        for i in rows:
+            occupied = [j for j in cands if best[i][j, 0] > 0.5]
+            if occupied:
+                j = occupied[int(ctx.rng.integers(len(occupied)))]
+            else:
+                j = cands[int(ctx.rng.integers(len(cands)))]
+                st.added[j][i] = np.union1d(st.added[j][i], [int(best[i][j, 1])])
+            st.assign[k, i, :] = False
+            st.assign[k, i, j] = True
+
+
+# --- OOD -----------------------------------------------------------------------------------------------------------
+
+
+def _ood(ctx: Context, st: BeliefState) -> None:
+    """Re-encode each object with the robot's information as if it were vision, then resample every particle."""
+    for j, obj in enumerate(ctx.objects):
+        occ = obj.vision_occupied.copy()
+        for t in obj.true_contacts:
+            occ |= t
+        free = obj.known_free & ~occ
+        with torch.no_grad():
+            mean, logvar = ctx.model.encode(
+                torch.as_tensor(occ[None], dtype=torch.float32, device=ctx.device),
+                torch.as_tensor(free[None], dtype=torch.float32, device=ctx.device),
+            )
+        st.prior_mean[j] = mean.reshape(-1).cpu().numpy()
+        st.prior_logvar[j] = logvar.reshape(-1).cpu().numpy()
+        st.latents[j] = ctx.draw_prior(st, j, st.num_particles)
+    st.alive[:] = True
+    st.valid[:] = True

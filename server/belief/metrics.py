@@ -1,0 +1,144 @@
+"""Shape metrics: Chamfer distance (full resolution, and the authors' pooled variant), IoU.
+
+chamfer(A, B) = mean_{a∈A} min_{b∈B} |a − b| + mean_{b∈B} min_{a∈A} |a − b|   (Euclidean, world metres)
+over the occupied voxel centres: symmetric by construction, 0 iff the sets are equal. An empty set against a
+non-empty one is +inf (no nearest neighbour exists); two empty sets are 0.
+
+`chamfer_paper` is what the authors' evaluation computed, kept for comparing with their figures: both grids
+max-pooled 3× (kernel 3, stride 3), the same formula on pooled voxel indices, scaled by the *fine* voxel size, so
+it reads about a third of the physical distance.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from shared.geometry import Frame
+
+_CHUNK_ELEMENTS = 1 << 24  # distances held at once by nn_distances (128 MiB in float64)
+
+
+def nn_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, 3), (M, 3) -> (N,) float64 distance from each point of a to its nearest point of b (M ≥ 1).
+
+    Brute force in chunks, in float64 so hand-computed cases are exact: Chamfer is evaluation, not the hot path.
+    """
+    ta = torch.as_tensor(np.asarray(a, dtype=np.float64).reshape(-1, 3))
+    tb = torch.as_tensor(np.asarray(b, dtype=np.float64).reshape(-1, 3))
+    step = max(1, _CHUNK_ELEMENTS // max(1, tb.shape[0]))
+    mode = "donot_use_mm_for_euclid_dist"  # the |a|²+|b|²−2ab shortcut loses digits near zero
+    out = [torch.cdist(ta[s : s + step], tb, compute_mode=mode).min(1).values for s in range(0, ta.shape[0], step)]
+    return torch.cat(out).numpy() if out else np.zeros(0)
+
+
+def chamfer(a: np.ndarray, b: np.ndarray) -> float:
+    """Symmetric mean nearest-neighbour distance between two point sets (N, 3), (M, 3), in their units."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 3)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 3)
+    if len(a) == 0 and len(b) == 0:
+        return 0.0
+    if len(a) == 0 or len(b) == 0:
+        return float("inf")
+    return float(nn_distances(a, b).mean() + nn_distances(b, a).mean())
+
+
+def occupied_points(grid: np.ndarray, frame: Frame) -> np.ndarray:
+    """(X, Y, Z) bool -> (N, 3) world centres of its occupied voxels."""
+    return frame.to_world(np.argwhere(np.asarray(grid, dtype=bool)))
+
+
+def boundary(grid: np.ndarray) -> np.ndarray:
+    """(X, Y, Z) bool -> the occupied voxels with a 6-neighbour that is empty or outside the grid."""
+    g = np.asarray(grid, dtype=bool)
+    interior = g.copy()
+    for axis in range(3):
+        for shift in (1, -1):
+            n = np.roll(g, shift, axis=axis)
+            edge = [slice(None)] * 3
+            edge[axis] = 0 if shift == 1 else -1
+            n[tuple(edge)] = False  # np.roll wraps around; outside the grid counts as empty
+            interior &= n
+    return g & ~interior
+
+
+def nn_to_grid(points: np.ndarray, grid: np.ndarray, frame: Frame) -> np.ndarray:
+    """(N, 3) world points -> (N,) exact distance to the nearest occupied voxel centre of `grid` (inf if empty).
+
+    Why this is exact and cheap: a point inside an occupied voxel's cell has that voxel's centre as its nearest
+    lattice point (rounding is coordinate-wise). Any other point's nearest occupied centre b* is a boundary voxel:
+    if all six neighbours of b* were occupied, stepping from b* along the axis k of the largest |t − b*|_k (which
+    exceeds half a voxel, t being outside b*'s cell) would give an occupied centre closer by 2|d_k| − 1 > 0 voxels.
+    So only points outside the set are compared, and only against the set's boundary.
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    g = np.asarray(grid, dtype=bool)
+    out = np.full(len(p), np.inf)
+    if len(p) == 0 or not g.any():
+        return out
+    idx = frame.to_index(p)
+    inside = frame.inside(idx)
+    cell = np.zeros(len(p), dtype=bool)
+    cell[inside] = g[idx[inside, 0], idx[inside, 1], idx[inside, 2]]
+    out[cell] = np.linalg.norm(p[cell] - frame.to_world(idx[cell]), axis=1)
+    rest = ~cell
+    if rest.any():
+        out[rest] = nn_distances(p[rest], occupied_points(boundary(g), frame))
+    return out
+
+
+def chamfer_scene(a: list[tuple[np.ndarray, Frame]], b: list[tuple[np.ndarray, Frame]]) -> float:
+    """Full-resolution Chamfer distance (metres) between two scenes, each a union of (bool grid, frame) objects.
+
+    The nearest neighbour in a union is the nearest over its parts, so each direction is a min over `nn_to_grid`.
+    """
+    pa = [occupied_points(g, f) for g, f in a]
+    pb = [occupied_points(g, f) for g, f in b]
+    na, nb = sum(len(x) for x in pa), sum(len(x) for x in pb)
+    if na == 0 and nb == 0:
+        return 0.0
+    if na == 0 or nb == 0:
+        return float("inf")
+
+    def directed(points: list[np.ndarray], targets: list[tuple[np.ndarray, Frame]]) -> float:
+        q = np.concatenate(points)
+        d = np.min(np.stack([nn_to_grid(q, g, f) for g, f in targets]), axis=0)
+        return float(d.mean())
+
+    return directed(pa, b) + directed(pb, a)
+
+
+def chamfer_grids(a: np.ndarray, b: np.ndarray, frame: Frame) -> float:
+    """Full-resolution Chamfer distance in metres between two bool grids of one frame."""
+    return chamfer_scene([(a, frame)], [(b, frame)])
+
+
+def points_on_lattice(points: np.ndarray, frame: Frame, tol: float = 1e-6) -> np.ndarray | None:
+    """World points that are exactly voxel centres inside `frame` -> their bool grid; None when any is not."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    idx = frame.to_index(p)
+    if not frame.inside(idx).all() or np.abs(frame.to_world(idx) - p).max(initial=0.0) > tol * frame.voxel_size:
+        return None
+    grid = np.zeros(frame.shape, dtype=bool)
+    grid[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    return grid
+
+
+def max_pool3(grid: np.ndarray) -> np.ndarray:
+    """(X, Y, Z) bool -> (⌈X/3⌉, ⌈Y/3⌉, ⌈Z/3⌉) bool: 3× max-pool, a partial last window counts (TF 'SAME')."""
+    t = torch.as_tensor(np.asarray(grid, dtype=np.float32))[None, None]
+    return torch.nn.functional.max_pool3d(t, kernel_size=3, stride=3, ceil_mode=True)[0, 0].numpy() > 0
+
+
+def chamfer_paper(a: np.ndarray, b: np.ndarray, voxel_size: float) -> float:
+    """The authors' Chamfer: 3× max-pool both grids, Chamfer on pooled indices, times the fine voxel size."""
+    pa = np.argwhere(max_pool3(a)).astype(np.float64)
+    pb = np.argwhere(max_pool3(b)).astype(np.float64)
+    return chamfer(pa, pb) * voxel_size
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    """|A ∩ B| / |A ∪ B| of two bool grids; 1.0 for two empty grids."""
+    a, b = np.asarray(a, dtype=bool), np.asarray(b, dtype=bool)
+    union = np.logical_or(a, b).sum()
+    return 1.0 if union == 0 else float(np.logical_and(a, b).sum() / union)

@@ -1,0 +1,367 @@
+"""CLASP projection: move each particle's latent until its decoded shape satisfies the robot's observations.
+
+For particle i of one object, with W = sigmoid(decoder(ψ)) over the grid (DESIGN §3, paper §4.2):
+
+    L_free  = Σ_{v ∈ F}   max(W_v − δ, 0)                      F = robot-known-free voxels, δ = 0.4
+    L_occ   = Σ_{q ∈ A_i} 1 − max_{v ∈ CHS(q)} W_v             A_i = CHSs assigned to this object for particle i
+    L_prior = −α log N(ψ; μ, σ²)                               (prior_mode="paper", α = 0.01)
+            | w · max(τ − log N(ψ; μ, σ²), 0)                  (prior_mode="hinge": τ = the prior's 25th percentile
+                                                                of log-density, w = 0.1, the authors' code)
+    satisfied ⇔ max_{v ∈ F} W_v ≤ δ  and  ∀q ∈ A_i: max_{v ∈ CHS(q)} W_v ≥ 0.5
+
+Adam on ψ, at most `max_steps` steps; satisfaction is tested before every step (so an already satisfied particle
+is returned unchanged); a projection fails on the step limit, a NaN loss, or a loss exactly equal to the previous
+one. The max in L_occ picks the argmax voxel again at every step (autograd through `max`).
+
+The paper's preset hinges on probabilities, which saturate for a narrow CPU-trained net (a voxel at W≈1 has
+almost no gradient); `free_on_logits`/`occ_on_logits` put the same hinges on logits, where they do not saturate:
+    L_free' = Σ_F max(ℓ_v − logit δ, 0),   L_occ' = Σ_A softplus(−max_CHS ℓ)  (= −log max_CHS W).
+Both keep the satisfaction test above unchanged.
+
+Two backends that must agree: `reference` (one particle at a time, torch.optim.Adam, dense decode: the authors'
+design) and `batched` (all particles of an object in one batch; rows leave the batch as soon as they are satisfied
+or failed; a per-row Adam so a row leaving never disturbs the others).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Protocol
+
+import numpy as np
+import torch
+
+PRIOR_MODES = ("paper", "hinge", "none")
+BACKENDS = ("reference", "batched")
+
+
+@dataclass(frozen=True)
+class ProjectionSettings:
+    """Every knob of one projection. Defaults are the paper's preset; models ship tuned values (`for_model`)."""
+
+    lr: float = 0.01  # Adam learning rate (paper)
+    max_steps: int = 100  # iteration limit (paper)
+    delta: float = 0.4  # known-free threshold δ (paper)
+    occ_threshold: float = 0.5  # a CHS is explained when some voxel has W ≥ this (DESIGN §3)
+    prior_mode: str = "paper"  # paper: −α log N; hinge: authors' code; none: the ignore-prior ablation
+    alpha: float = 0.01  # prior weight in "paper" mode
+    hinge_weight: float = 0.1  # prior weight in "hinge" mode (authors' code)
+    hinge_quantile: float = 0.25  # log-density percentile of the prior the hinge sits at (authors' code)
+    free_on_logits: bool = False  # hinge L_free on logits instead of probabilities (no sigmoid saturation)
+    occ_on_logits: bool = False  # L_occ as −log max W instead of 1 − max W (no saturation)
+    beta1: float = 0.9  # Adam defaults, written out so the batched Adam matches torch.optim.Adam exactly
+    beta2: float = 0.999
+    eps: float = 1e-8
+    stop_on_unchanged: bool = True  # fail when the loss is exactly the previous one (paper/authors)
+    backend: str = "batched"  # reference | batched
+    chunk: int = 64  # batched backend: rows decoded per forward/backward (bounds memory)
+
+    def __post_init__(self) -> None:
+        if self.prior_mode not in PRIOR_MODES:
+            raise ValueError(f"prior_mode must be one of {PRIOR_MODES}, got {self.prior_mode!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        if not 0.0 < self.delta < 1.0 or not 0.0 < self.occ_threshold < 1.0:
+            raise ValueError("delta and occ_threshold are probabilities in (0, 1)")
+
+    def asdict(self) -> dict:
+        return asdict(self)
+
+
+PRESETS: dict[str, ProjectionSettings] = {
+    # The paper: lr 0.01, α 0.01, hinges on probabilities.
+    "paper": ProjectionSettings(),
+    # The authors' public code: the prior as a hinge at its 25th log-density percentile, weight 0.1.
+    "authors": ProjectionSettings(prior_mode="hinge"),
+    # What worked for a narrow CPU-trained VAE (engine issue): larger steps, free hinge on logits.
+    "cpu": ProjectionSettings(lr=0.1, free_on_logits=True),
+}
+
+
+def make_settings(base: str | ProjectionSettings | None = None, **overrides: object) -> ProjectionSettings:
+    """A preset name (or settings) plus field overrides; unknown fields are an error, not silently ignored."""
+    settings = PRESETS["paper"] if base is None else (PRESETS[base] if isinstance(base, str) else base)
+    names = {f.name for f in fields(ProjectionSettings)}
+    unknown = set(overrides) - names
+    if unknown:
+        raise ValueError(f"unknown projection settings: {sorted(unknown)}")
+    return replace(settings, **overrides)
+
+
+def settings_for_model(model: object, **overrides: object) -> ProjectionSettings:
+    """The model's tuned settings (`ShapeModel.projection`: an optional "preset" plus fields) over the paper's."""
+    shipped = dict(getattr(model, "projection", None) or {})
+    preset = shipped.pop("preset", "paper")
+    shipped.pop("sweep", None)  # documentation of how the values were chosen, not a setting
+    shipped = {k: v for k, v in shipped.items() if k in {f.name for f in fields(ProjectionSettings)}}
+    return make_settings(make_settings(preset, **shipped), **overrides)
+
+
+class Decoder(Protocol):
+    def decode(self, z: torch.Tensor) -> torch.Tensor: ...
+
+
+@dataclass
+class Problem:
+    """The constraints one object's particles are projected onto (flat voxel indices into the object's grid).
+
+    free_idx: (F,) robot-known-free voxels. chs_idx: (C, K) CHS voxels padded with 0, chs_valid (C, K) marking the
+    real entries. assigned: (B, C) which CHS each particle must explain. prior_mean, prior_logvar: (L,).
+    """
+
+    free_idx: torch.Tensor
+    chs_idx: torch.Tensor
+    chs_valid: torch.Tensor
+    assigned: torch.Tensor
+    prior_mean: torch.Tensor
+    prior_logvar: torch.Tensor
+
+    @staticmethod
+    def build(
+        free_idx: np.ndarray,
+        chs: list[np.ndarray],
+        assigned: np.ndarray,
+        prior_mean: torch.Tensor,
+        prior_logvar: torch.Tensor,
+        device: torch.device | str = "cpu",
+    ) -> Problem:
+        """From numpy flat indices: pad the CHSs to one (C, K) block so all of them max-reduce in one gather."""
+        c = len(chs)
+        k = max([len(x) for x in chs] + [1])
+        idx = np.zeros((c, k), dtype=np.int64)
+        valid = np.zeros((c, k), dtype=bool)
+        for q, x in enumerate(chs):
+            idx[q, : len(x)] = x
+            valid[q, : len(x)] = True
+        assigned = np.asarray(assigned, dtype=bool)
+        assigned = assigned.reshape(assigned.shape[0] if assigned.ndim else 0, c)
+        return Problem(
+            free_idx=torch.as_tensor(np.asarray(free_idx, dtype=np.int64), device=device),
+            chs_idx=torch.as_tensor(idx, device=device),
+            chs_valid=torch.as_tensor(valid, device=device),
+            assigned=torch.as_tensor(assigned, device=device),
+            prior_mean=prior_mean.reshape(-1).to(device),
+            prior_logvar=prior_logvar.reshape(-1).to(device),
+        )
+
+    def rows(self, rows: torch.Tensor) -> Problem:
+        """The same constraints for a subset of particles (the batch after some rows left)."""
+        return replace(self, assigned=self.assigned[rows])
+
+
+def prior_log_density(z: torch.Tensor, mean: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
+    """(B, L) -> (B,): log N(z; μ, diag σ²) = −½ Σ_l [(z−μ)²/σ² + log σ² + log 2π]."""
+    return -0.5 * (((z - mean) ** 2) * torch.exp(-logvar) + logvar + math.log(2 * math.pi)).sum(dim=1)
+
+
+def prior_log_density_quantile(logvar: torch.Tensor, q: float) -> float:
+    """The q-quantile of log N(ψ; μ, σ²) for ψ drawn from that prior.
+
+    log N(ψ) = −½ (Σ ε² + Σ log σ² + L log 2π) with Σ ε² ~ χ²_L, so its q-quantile uses χ²_L's (1−q)-quantile,
+    here by the Wilson–Hilferty approximation (exact to <0.1% for L ≥ 20): χ²_p ≈ L (1 − 2/(9L) + z_p √(2/(9L)))³.
+    """
+    n = logvar.numel()
+    z_p = _normal_quantile(1.0 - q)
+    chi2 = n * (1 - 2 / (9 * n) + z_p * math.sqrt(2 / (9 * n))) ** 3
+    return -0.5 * (chi2 + float(logvar.sum()) + n * math.log(2 * math.pi))
+
+
+def _normal_quantile(p: float) -> float:
+    """Standard normal quantile by bisection on erf (no scipy here); 60 halvings is machine precision."""
+    lo, hi = -10.0, 10.0
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        if 0.5 * (1 + math.erf(mid / math.sqrt(2))) < p:
+            lo = mid
+        else:
+            hi = mid
+    return (lo + hi) / 2
+
+
+def losses(
+    logits: torch.Tensor, z: torch.Tensor, problem: Problem, settings: ProjectionSettings, prior_tau: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-row projection loss and satisfaction.
+
+    logits: (B, V) flat decoder logits; z: (B, L). Returns loss (B,) and satisfied (B,) bool.
+    """
+    delta_logit = math.log(settings.delta / (1 - settings.delta))
+    # L_free over the robot-known-free voxels
+    lf = logits[:, problem.free_idx]  # (B, F)
+    if lf.shape[1] > 0:
+        l_free = (
+            (lf - delta_logit).clamp_min(0).sum(1)
+            if settings.free_on_logits
+            else ((torch.sigmoid(lf) - settings.delta).clamp_min(0).sum(1))
+        )
+        free_ok = lf.max(1).values <= delta_logit  # max W ≤ δ ⇔ max ℓ ≤ logit δ (sigmoid is monotone)
+    else:
+        l_free = logits.new_zeros(logits.shape[0])
+        free_ok = torch.ones(logits.shape[0], dtype=torch.bool, device=logits.device)
+    # L_occ: the argmax voxel of each CHS, recomputed from the current logits
+    assigned = problem.assigned
+    if assigned.shape[1] > 0:
+        lc = logits[:, problem.chs_idx]  # (B, C, K)
+        lc = lc.masked_fill(~problem.chs_valid, -torch.inf)
+        top = lc.max(2).values  # (B, C) max logit per CHS
+        w_top = torch.sigmoid(top)
+        per_chs = torch.nn.functional.softplus(-top) if settings.occ_on_logits else 1 - w_top
+        l_occ = torch.where(assigned, per_chs, torch.zeros_like(per_chs)).sum(1)
+        occ_ok = ((w_top >= settings.occ_threshold) | ~assigned).all(1)
+    else:
+        l_occ = logits.new_zeros(logits.shape[0])
+        occ_ok = torch.ones(logits.shape[0], dtype=torch.bool, device=logits.device)
+    # L_prior
+    if settings.prior_mode == "none":
+        l_prior = logits.new_zeros(logits.shape[0])
+    else:
+        logp = prior_log_density(z, problem.prior_mean, problem.prior_logvar)
+        if settings.prior_mode == "paper":
+            l_prior = -settings.alpha * logp
+        else:
+            l_prior = settings.hinge_weight * (prior_tau - logp).clamp_min(0)
+    return l_free + l_occ + l_prior, free_ok & occ_ok
+
+
+@dataclass
+class ProjectionResult:
+    """z: (B, L) projected latents; success: (B,) satisfied; steps: (B,) Adam steps taken; loss: (B,) last loss."""
+
+    z: torch.Tensor
+    success: np.ndarray
+    steps: np.ndarray
+    loss: np.ndarray
+
+
+def project(model: Decoder, z0: torch.Tensor, problem: Problem, settings: ProjectionSettings) -> ProjectionResult:
+    """Project (B, L) latents with the settings' backend."""
+    if z0.shape[0] == 0:
+        return ProjectionResult(z0.detach().clone(), np.zeros(0, bool), np.zeros(0, np.int64), np.zeros(0))
+    tau = (
+        prior_log_density_quantile(problem.prior_logvar, settings.hinge_quantile)
+        if settings.prior_mode == "hinge"
+        else 0.0
+    )
+    if settings.backend == "reference":
+        return _project_reference(model, z0, problem, settings, tau)
+    return _project_batched(model, z0, problem, settings, tau)
+
+
+def _decode_flat(model: Decoder, z: torch.Tensor) -> torch.Tensor:
+    """(B, L) -> (B, V) logits."""
+    return model.decode(z).reshape(z.shape[0], -1)
+
+
+def _project_reference(
+    model: Decoder, z0: torch.Tensor, problem: Problem, settings: ProjectionSettings, tau: float
+) -> ProjectionResult:
+    """The authors' design: one particle at a time, torch.optim.Adam, a dense decode every step."""
+    b = z0.shape[0]
+    out = z0.detach().clone()
+    success = np.zeros(b, dtype=bool)
+    steps = np.zeros(b, dtype=np.int64)
+    last = np.zeros(b)
+    for i in range(b):
+        sub = problem.rows(torch.tensor([i], device=z0.device))
+        z = z0[i : i + 1].detach().clone().requires_grad_(True)
+        opt = torch.optim.Adam([z], lr=settings.lr, betas=(settings.beta1, settings.beta2), eps=settings.eps)
+        prev = None
+        for t in range(settings.max_steps + 1):
+            loss, sat = losses(_decode_flat(model, z), z, sub, settings, tau)
+            value = float(loss.item())
+            last[i], steps[i] = value, t
+            if bool(sat.item()):
+                success[i] = True
+                break
+            if t == settings.max_steps or not math.isfinite(value):
+                break
+            if settings.stop_on_unchanged and prev is not None and value == prev:
+                break
+            prev = value
+            opt.zero_grad()
+            loss.sum().backward()
+            opt.step()
+        out[i] = z.detach()[0]
+    return ProjectionResult(out, success, steps, last)
+
+
+class BatchedAdam:
+    """Adam over rows of one (B, L) parameter, each row with its own moments and step count.
+
+    Same arithmetic as torch.optim.Adam (so the backends agree):
+        m ← β1 m + (1−β1) g;  v ← β2 v + (1−β2) g²;  t ← t + 1
+        ψ ← ψ − (lr / (1−β1^t)) · m / (√v / √(1−β2^t) + ε)
+    `step(rows, grad)` touches only `rows`; a row that left the batch keeps its state and its value.
+    """
+
+    def __init__(self, shape: tuple[int, int], settings: ProjectionSettings, device: torch.device | str) -> None:
+        self.m = torch.zeros(shape, device=device)
+        self.v = torch.zeros(shape, device=device)
+        self.t = torch.zeros(shape[0], dtype=torch.int64, device=device)
+        self.s = settings
+
+    def step(self, param: torch.Tensor, rows: torch.Tensor, grad: torch.Tensor) -> None:
+        """param: (B, L), updated in place at `rows`; grad: (len(rows), L)."""
+        s = self.s
+        m = self.m[rows].lerp_(grad, 1 - s.beta1)
+        v = self.v[rows].mul_(s.beta2).addcmul_(grad, grad, value=1 - s.beta2)
+        t = self.t[rows] + 1
+        # bias corrections in float64, as torch computes them in Python floats: 1 − 0.999^t loses 4 digits in fp32
+        bc1 = 1 - s.beta1 ** t.to(torch.float64)
+        bc2 = 1 - s.beta2 ** t.to(torch.float64)
+        denom = (v.sqrt() / bc2.sqrt().to(param.dtype)[:, None]).add_(s.eps)
+        param[rows] = param[rows] - (s.lr / bc1).to(param.dtype)[:, None] * m / denom
+        self.m[rows], self.v[rows], self.t[rows] = m, v, t
+
+
+def _project_batched(
+    model: Decoder, z0: torch.Tensor, problem: Problem, settings: ProjectionSettings, tau: float
+) -> ProjectionResult:
+    """All particles in one batch; a row leaves as soon as it is satisfied or has failed."""
+    b = z0.shape[0]
+    device = z0.device
+    z = z0.detach().clone()
+    adam = BatchedAdam(tuple(z.shape), settings, device)
+    success = np.zeros(b, dtype=bool)
+    steps = np.zeros(b, dtype=np.int64)
+    last = np.zeros(b)
+    prev = torch.full((b,), math.nan, dtype=torch.float64)
+    active = torch.arange(b, device=device)
+    for t in range(settings.max_steps + 1):
+        keep_rows, grads = [], []
+        for start in range(0, len(active), settings.chunk):
+            rows = active[start : start + settings.chunk]
+            za = z[rows].clone().requires_grad_(True)
+            loss, sat = losses(_decode_flat(model, za), za, problem.rows(rows), settings, tau)
+            value = loss.detach().double().cpu()
+            sat_np = sat.cpu().numpy()
+            r_np = rows.cpu().numpy()
+            last[r_np], steps[r_np] = value.numpy(), t
+            success[r_np[sat_np]] = True
+            failed = ~torch.isfinite(value) | torch.tensor(t == settings.max_steps)
+            if settings.stop_on_unchanged:
+                failed |= value == prev[r_np]
+            prev[r_np] = value
+            keep = ~torch.as_tensor(sat_np) & ~failed
+            if not bool(keep.any()):
+                continue
+            (g,) = torch.autograd.grad(loss[keep.to(device)].sum(), za)
+            keep_rows.append(rows[keep.to(device)])
+            grads.append(g[keep.to(device)])
+        if not keep_rows:
+            break
+        active = torch.cat(keep_rows)
+        adam.step(z, active, torch.cat(grads))
+    return ProjectionResult(z, success, steps, last)
+
+
+def satisfied(model: Decoder, z: torch.Tensor, problem: Problem, settings: ProjectionSettings) -> np.ndarray:
+    """(B, L) -> (B,) bool: the satisfaction test alone, without projecting (the rejection baselines)."""
+    with torch.no_grad():
+        out = []
+        for start in range(0, z.shape[0], settings.chunk):
+            rows = torch.arange(start, min(start + settings.chunk, z.shape[0]), device=z.device)
+            _, sat = losses(_decode_flat(model, z[rows]), z[rows], problem.rows(rows), settings, 0.0)
+            out.append(sat.cpu().numpy())
+    return np.concatenate(out) if out else np.zeros(0, dtype=bool)

@@ -1,0 +1,120 @@
+"""The particle filter's state, and the per-update context the methods work in.
+
+A belief over J objects with N particles is a (J, N, L) block of latents plus masks; everything else (decoded grids,
+CHS masks) is derived. Methods return a new `BeliefState` rather than mutating the scene's, so an update either
+completes and is committed, or leaves the belief exactly as it was.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from server.belief.constraints import ObjectConstraints
+from server.belief.projection import Problem, ProjectionSettings
+
+
+@dataclass
+class BeliefState:
+    """latents (J, N, L) float32; alive (N,): the particle is held; valid (N,): it counts as a sample (differs from
+    alive only for soft_rejection, which keeps rejected particles marked invalid); assign (K, N, J): contact k is
+    explained by object j in particle i; edited (J, N) and added[j][i] (flat voxel indices): direct edits, whose
+    grid is (decode > 0.5) minus robot-known-free plus `added`; prior_mean/prior_logvar (J, L): the visual prior
+    (replaced by `ood`); feasible[k]: the objects found able to explain contact k (used by replenishment)."""
+
+    latents: np.ndarray
+    alive: np.ndarray
+    valid: np.ndarray
+    assign: np.ndarray
+    edited: np.ndarray
+    added: list[list[np.ndarray]]
+    prior_mean: np.ndarray
+    prior_logvar: np.ndarray
+    feasible: list[list[int]] = field(default_factory=list)
+
+    def copy(self) -> BeliefState:
+        return copy.deepcopy(self)
+
+    @property
+    def num_objects(self) -> int:
+        return self.latents.shape[0]
+
+    @property
+    def num_particles(self) -> int:
+        return self.latents.shape[1]
+
+    def add_contacts(self, k: int) -> None:
+        """Grow `assign` by k unassigned contacts."""
+        j, n = self.num_objects, self.num_particles
+        self.assign = np.concatenate([self.assign, np.zeros((k, n, j), dtype=bool)], axis=0)
+        self.feasible.extend([] for _ in range(k))
+
+
+@dataclass
+class Context:
+    """What one update works with: the model, settings, RNG, and the constraints *after* this observation."""
+
+    model: object
+    settings: ProjectionSettings
+    rng: np.random.Generator
+    device: torch.device
+    objects: list[ObjectConstraints]
+    true_given: bool = False  # whether the observation carried true contact voxels
+    _free: dict[int, np.ndarray] = field(default_factory=dict)
+    _chs: dict[int, list[np.ndarray]] = field(default_factory=dict)
+
+    def free(self, j: int) -> np.ndarray:
+        if j not in self._free:
+            self._free[j] = self.objects[j].free_flat()
+        return self._free[j]
+
+    def chs(self, j: int) -> list[np.ndarray]:
+        if j not in self._chs:
+            self._chs[j] = self.objects[j].chs_flat()
+        return self._chs[j]
+
+    def problem(self, st: BeliefState, j: int, rows: np.ndarray, extra: int | None = None) -> Problem:
+        """Constraints for object j's particles `rows`: its free space and the CHSs assigned to it (plus `extra`)."""
+        assigned = st.assign[:, rows, j].T.copy()  # (B, K)
+        if extra is not None:
+            assigned[:, extra] = True
+        return Problem.build(
+            self.free(j),
+            self.chs(j),
+            assigned,
+            torch.as_tensor(st.prior_mean[j]),
+            torch.as_tensor(st.prior_logvar[j]),
+            self.device,
+        )
+
+    def latents(self, st: BeliefState, j: int, rows: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(st.latents[j, rows], device=self.device)
+
+    def draw_prior(self, st: BeliefState, j: int, n: int) -> np.ndarray:
+        """(n, L) float32 draws ψ = μ + σ ε from object j's prior, from the scene's RNG."""
+        eps = self.rng.standard_normal((n, st.prior_mean.shape[1]))
+        return (st.prior_mean[j] + np.exp(0.5 * st.prior_logvar[j]) * eps).astype(np.float32)
+
+
+def decode_occupied(model: object, z: torch.Tensor, chunk: int = 32) -> np.ndarray:
+    """(B, L) -> (B, V) bool: thresholded decode W > 0.5 ⇔ logit > 0, chunked to bound memory."""
+    out = []
+    with torch.no_grad():
+        for s in range(0, z.shape[0], chunk):
+            out.append((model.decode(z[s : s + chunk]).reshape(min(chunk, z.shape[0] - s), -1) > 0).cpu().numpy())
+    if not out:
+        return np.zeros((0, 0), dtype=bool)
+    return np.concatenate(out)
+
+
+def decode_probabilities(model: object, z: torch.Tensor, chunk: int = 32) -> np.ndarray:
+    """(B, L) -> (B, V) float32 W, chunked."""
+    out = []
+    with torch.no_grad():
+        for s in range(0, z.shape[0], chunk):
+            logits = model.decode(z[s : s + chunk]).reshape(min(chunk, z.shape[0] - s), -1)
+            out.append(torch.sigmoid(logits).cpu().numpy())
+    return np.concatenate(out) if out else np.zeros((0, 0), dtype=np.float32)
