@@ -17,6 +17,8 @@ from shared.geometry import Frame
 from sim_driver.robot import Robot
 from sim_driver.world import SceneObject, World
 
+VOXEL_CHECK_RANGE = 0.02  # metres: beyond this PyBullet distance no voxel can be inside both robot and object
+
 
 @dataclass(frozen=True)
 class ObjectTruth:
@@ -47,21 +49,27 @@ def touching(world: World, body: int, margin: float = 0.0) -> bool:
 
 
 def sense(world: World, robot: Robot, q: np.ndarray, truths: list[ObjectTruth]) -> Contact:
-    """Check contact at configuration `q` against every object (PyBullet and voxel truth)."""
+    """Check contact at configuration `q` against every object (PyBullet and voxel truth).
+
+    The voxel check runs only for objects within `VOXEL_CHECK_RANGE` of the robot (a centre inside both the
+    interpolated robot field and the object needs the surfaces that close), which keeps a waypoint to a
+    millisecond when nothing is near.
+    """
     world.set_configuration(q)
     touched: list[str] = []
     overlap = False
     true_points = []
     is_touching = False
     for t in truths:
+        if not touching(world, t.obj.body, VOXEL_CHECK_RANGE):
+            continue
         pb = touching(world, t.obj.body)
-        centre = robot.occupied_in_frame(q, t.frame) & t.occupied
-        near = robot.occupied_in_frame(q, t.frame, robot.chs_inflation(t.frame)) & t.occupied
-        if pb or centre.any():
+        centre = (robot.occupied_in_frame(q, t.frame) & t.occupied).any()
+        if pb or centre:
             touched.append(t.obj.object_id)
-        is_touching |= pb
-        overlap |= bool(centre.any())
-        if near.any():
+            near = robot.occupied_in_frame(q, t.frame, robot.chs_inflation(t.frame)) & t.occupied
             true_points.append(t.frame.to_world(np.argwhere(near)))
+        is_touching |= pb
+        overlap |= bool(centre)
     pts = np.concatenate(true_points) if true_points else np.zeros((0, 3))
     return Contact(is_touching, overlap, tuple(touched), pts)

@@ -109,6 +109,14 @@ class Robot:
         """(3,) world position of the last link's frame (the flange)."""
         return self.link_poses(q)[-1][1]
 
+    def flange_orientation(self, q: np.ndarray | None = None) -> tuple[float, float, float, float]:
+        """xyzw world orientation of the last link's frame."""
+        w = self.world
+        if q is not None:
+            w.set_configuration(q)
+        state = p.getLinkState(w.robot, self.ee_link, computeForwardKinematics=True, physicsClientId=w.cid)
+        return tuple(state[5])
+
     def _sample_fields(self) -> list[LinkField]:
         """Probe PyBullet for each link's signed distance on a link-fixed lattice (done once per voxel size)."""
         w, s = self.world, self.voxel_size

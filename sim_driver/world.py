@@ -8,7 +8,7 @@ Ground truth is asked of PyBullet itself: a millimetre probe sphere is moved to 
 the robot's links (`sim_driver.robot`), so truth, contact and robot occupancy all agree with PyBullet's geometry,
 including its convex-hull treatment of meshes, without reading mesh files or minding centre-of-mass frames.
 
-Layout (metres, world z up): robot base at the origin; table top at `TABLE_TOP`, spanning x 0.10…0.70 and
+Layout (metres, world z up): robot base at `ROBOT_BASE`; table top at `TABLE_TOP`, spanning x 0.10…0.70 and
 y −0.85…−0.15; objects on it near (0.40, −0.45), ~0.6 m from the base; the head camera (`sim_driver.camera`) at
 about object height looking along +x, so the objects' +x sides are the occluded ones.
 """
@@ -31,6 +31,9 @@ TABLE_HALF = (0.30, 0.35)
 OBJECT_SITE = (0.40, -0.45)  # nominal (x, y) of a scene's main object; placement jitters around it
 PLACEMENT_JITTER = 0.03  # ± metres in x and y, drawn from the scene seed
 ROBOT_URDF = "kuka_iiwa/model.urdf"
+# past the table's far end, on the objects' hidden side, so the arm reaches behind them without passing
+# through them (IK from beside the table had the forearm cross the objects)
+ROBOT_BASE = (0.95, -0.20, 0.0)
 MUG_URDF = "objects/mug.urdf"
 PROBE_RADIUS = 1e-3  # the probe is a sphere; distances are corrected by its radius
 # a voxel is true when its centre is inside the object or on its surface (within the probe's ~1 mm accuracy):
@@ -90,7 +93,7 @@ class World:
             (TABLE_CENTRE[0], TABLE_CENTRE[1], TABLE_TOP / 2),
             rgba=(0.55, 0.40, 0.25, 1.0),
         )
-        self.robot = p.loadURDF(ROBOT_URDF, useFixedBase=True, physicsClientId=self.cid)
+        self.robot = p.loadURDF(ROBOT_URDF, ROBOT_BASE, useFixedBase=True, physicsClientId=self.cid)
         self.probe = p.createMultiBody(
             0,
             p.createCollisionShape(p.GEOM_SPHERE, radius=PROBE_RADIUS, physicsClientId=self.cid),

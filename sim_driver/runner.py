@@ -1,0 +1,304 @@
+"""The loop of the simulated robot: see, create the scene, then move, publish what was felt, wait for the belief,
+and plan again; every step is evaluated against the ground truth and can be recorded for replay.
+
+The belief is reached through any client with the `BeliefAPI` methods (`client.BeliefClient` over HTTP and
+`client.ZenohBeliefClient` over Zenoh both qualify; over Zenoh `observe` publishes on
+``clasp/scenes/{id}/observations`` and waits for the scene's ``belief`` publication of that seq).
+
+One motion is one observation: `free` = the object-grid voxels inside the robot at every waypoint executed before
+a contact (one deduplicated PointSet), `contacts` = the voxels overlapping the robot at the contact waypoint (its
+CHS, one PointSet), `true_contacts` = the true object voxels there (only the direct_edit / ood baselines read it).
+After a contact the arm backs off along the waypoints it came by (known free, so nothing new is observed).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from shared.schemas import (
+    Candidate,
+    InformationGainRequest,
+    InformationGainResult,
+    LikelihoodRequest,
+    LikelihoodResult,
+    ObjectView,
+    Observation,
+    ObservationResult,
+    PointSet,
+    Samples,
+    SceneCreate,
+    SceneSummary,
+    VoxelGrid,
+)
+from sim_driver.camera import ObjectView as SimView
+from sim_driver.camera import see
+from sim_driver.contact import Contact, ObjectTruth, sense
+from sim_driver.planner import HOME, Context, IGStrategy, Motion, ScriptedStrategy
+from sim_driver.record import Recorder
+from sim_driver.robot import Robot, frame_points
+from sim_driver.world import World
+
+DEFAULT_MODELS = {"shallow_box": "aab", "deep_box": "aab", "mug": "mug", "pybullet_mug": "mug", "multi": "aab"}
+STRATEGIES = ("ig", "scripted")
+
+
+class BeliefAPI(Protocol):
+    """What the robot needs of a belief service (both shipped clients have these methods)."""
+
+    def create_scene(self, req: SceneCreate) -> SceneSummary: ...
+
+    def observe(self, scene_id: str, obs: Observation) -> ObservationResult: ...
+
+    def samples(self, scene_id: str, n: int = 10, format: str = "grid") -> Samples: ...
+
+    def likelihood(self, scene_id: str, req: LikelihoodRequest) -> LikelihoodResult: ...
+
+    def information_gain(self, scene_id: str, req: InformationGainRequest) -> InformationGainResult: ...
+
+
+@dataclass
+class SimConfig:
+    """One run. `model` defaults per scene (aab for boxes and multi, mug for mugs)."""
+
+    scene: str = "shallow_box"
+    seed: int = 0
+    model: str | None = None
+    method: str = "clasp"
+    num_particles: int = 100
+    max_observations: int = 5
+    strategy: str = "ig"
+    noise: bool = True  # the paper's depth noise on the camera image
+    n_samples: int = 10  # sampled worlds for the goal TSRs (paper: 10)
+    scene_id: str | None = None
+    gui: bool = False
+
+    def model_name(self) -> str:
+        return self.model or DEFAULT_MODELS[self.scene]
+
+
+@dataclass
+class Step:
+    """One row of the demo's table: index 0 is vision only."""
+
+    index: int
+    contact: bool
+    particles: int
+    mean_cd: float | None
+    seconds: float
+    motion: str = "vision"
+    touched: list[str] = field(default_factory=list)
+    waypoints: int = 0
+
+
+def creation_request(config: SimConfig, views: list[SimView]) -> SceneCreate:
+    """The SceneCreate of DESIGN §4 from the simulator's views (grids in each object's frame)."""
+    objects = [
+        ObjectView(
+            object_id=v.object_id,
+            known_occupied=VoxelGrid.from_frame(v.frame, v.known_occupied),
+            known_free=VoxelGrid.from_frame(v.frame, v.known_free),
+        )
+        for v in views
+    ]
+    return SceneCreate(
+        scene_id=config.scene_id,
+        model=config.model_name(),
+        method=config.method,
+        num_particles=config.num_particles,
+        seed=config.seed,
+        objects=objects,
+    )
+
+
+def observation_of(
+    robot: Robot, frames: list, waypoints: np.ndarray, contact: Contact | None, seq: int
+) -> tuple[Observation, int]:
+    """The Observation of an executed motion (`waypoints` up to and including the contact one, if any)."""
+    n_free = len(waypoints) - (1 if contact is not None else 0)
+    free = [frame_points(robot, q, frames) for q in waypoints[:n_free]]
+    free_pts = np.unique(np.concatenate(free), axis=0) if free else np.zeros((0, 3))
+    body: dict = {"seq": seq, "free": [PointSet.from_array(free_pts)] if len(free_pts) else []}
+    if contact is not None:
+        chs = frame_points(robot, waypoints[-1], frames, overlap=True)
+        body["contacts"] = [PointSet.from_array(chs)]
+        body["true_contacts"] = [PointSet.from_array(contact.true_points)]
+    return Observation(**body), n_free
+
+
+class Simulation:
+    """A run in progress: owns its World; call `start()` once, then `step()` until it returns None."""
+
+    def __init__(self, config: SimConfig, client: BeliefAPI, recorder: Recorder | None = None) -> None:
+        if config.strategy not in STRATEGIES:
+            raise ValueError(f"unknown strategy {config.strategy!r}; one of {', '.join(STRATEGIES)}")
+        self.config = config
+        self.client = client
+        self.recorder = recorder
+        self.world = World(config.scene, config.seed, gui=config.gui)
+        self.robot = Robot(self.world)
+        self.rng = np.random.default_rng(config.seed)
+        self.strategy = (
+            ScriptedStrategy()
+            if config.strategy == "scripted"
+            else IGStrategy(np.random.default_rng(config.seed + 1), n_samples=config.n_samples)
+        )
+        self.q = HOME.copy()
+        self.seq = 0
+        self.scene_id = ""
+        self.views: list[SimView] = []
+        self.truths: list[ObjectTruth] = []
+        self.steps: list[Step] = []
+
+    def close(self) -> None:
+        self.world.close()
+
+    def __enter__(self) -> Simulation:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- evaluation ----------------------------------------------------------------------------------------------
+    def truth_request(self) -> LikelihoodRequest:
+        return LikelihoodRequest(
+            objects=[
+                {"object_id": t.obj.object_id, "occupied": VoxelGrid.from_frame(t.frame, t.occupied)}
+                for t in self.truths
+            ]
+        )
+
+    def mean_cd(self) -> float | None:
+        return self.client.likelihood(self.scene_id, self.truth_request()).mean_chamfer
+
+    # -- the loop ------------------------------------------------------------------------------------------------
+    def start(self) -> Step:
+        """See the scene, create it on the server, record the request and truth; step 0 (vision only)."""
+        t0 = time.perf_counter()
+        _, self.views = see(self.world, self.rng if self.config.noise else None, voxel_size=self.robot.voxel_size)
+        self.truths = [
+            ObjectTruth(obj, v.frame, self.world.truth_grid(obj, v.frame))
+            for obj, v in zip(self.world.objects, self.views, strict=True)
+        ]
+        request = creation_request(self.config, self.views)
+        summary = self.client.create_scene(request)
+        self.scene_id = summary.scene_id
+        if self.recorder is not None:
+            self.recorder.write(
+                "meta",
+                **{k: v for k, v in asdict(self.config).items() if k not in ("gui", "scene_id")},
+                scene_id=self.scene_id,
+                voxel_size=self.robot.voxel_size,
+            )
+            self.recorder.write("create", request=request.model_dump(mode="json", exclude_none=True))
+            truth = self.truth_request().model_dump(mode="json", exclude_none=True)
+            self.recorder.write("truth", objects=truth["objects"])
+        step = Step(0, False, summary.particles_alive, self.mean_cd(), time.perf_counter() - t0)
+        self._record_result(step, None)
+        self.steps.append(step)
+        return step
+
+    def _context(self) -> Context:
+        known = np.concatenate([v.frame.to_world(np.argwhere(v.known_occupied)) for v in self.views])
+        return Context(
+            self.world,
+            self.robot,
+            [v.frame for v in self.views],
+            known,
+            self.q.copy(),
+            samples=self._samples,
+            information_gain=self._information_gain,
+        )
+
+    def _samples(self, n: int) -> list[list[np.ndarray]]:
+        answer = self.client.samples(self.scene_id, n, "points")
+        order = [v.object_id for v in self.views]
+        out = []
+        for sample in answer.samples:
+            by_id = {o.object_id: o.occupied for o in sample.objects}
+            out.append([_points(by_id[i]) if i in by_id else np.zeros((0, 3)) for i in order])
+        return out
+
+    def _information_gain(self, candidates: list[list[np.ndarray]]) -> list[float]:
+        req = InformationGainRequest(
+            candidates=[
+                Candidate(id=str(i), waypoints=[PointSet.from_array(w) for w in wps])
+                for i, wps in enumerate(candidates)
+            ]
+        )
+        gains = {c.id: c.information_gain for c in self.client.information_gain(self.scene_id, req).candidates}
+        return [gains.get(str(i), 0.0) for i in range(len(candidates))]
+
+    def execute(self, motion: Motion) -> tuple[np.ndarray, Contact | None]:
+        """Run the waypoints until the first contact; (executed waypoints, the contact or None)."""
+        for i, q in enumerate(motion.waypoints):
+            contact = sense(self.world, self.robot, q, self.truths)
+            if contact.in_contact:
+                return motion.waypoints[: i + 1], contact
+        return motion.waypoints, None
+
+    def step(self) -> Step | None:
+        """Plan, move, publish, wait for the belief and evaluate; None when the strategy has nothing left."""
+        if len(self.steps) > self.config.max_observations:
+            return None
+        t0 = time.perf_counter()
+        motion = self.strategy.next_motion(self._context())
+        if motion is None:
+            return None
+        executed, contact = self.execute(motion)
+        self.seq += 1
+        obs, _ = observation_of(self.robot, [v.frame for v in self.views], executed, contact, self.seq)
+        result = self.client.observe(self.scene_id, obs)
+        self.q = self.strategy.finished(motion, len(executed) - 1, contact is not None)
+        touched = list(contact.objects) if contact is not None else []
+        if self.recorder is not None:
+            self.recorder.write(
+                "observation",
+                observation=obs.model_dump(mode="json", exclude_none=True),
+                contact=contact is not None,
+                touched=touched,
+                motion=motion.kind,
+                waypoints=len(executed),
+                pybullet_touching=bool(contact and contact.touching),
+                voxel_overlap=bool(contact and contact.voxel_overlap),
+            )
+        cd = self.mean_cd() if result.particles_after > 0 else None
+        step = Step(
+            len(self.steps),
+            contact is not None,
+            result.particles_after,
+            cd,
+            time.perf_counter() - t0,
+            motion.kind,
+            touched,
+            len(executed),
+        )
+        self._record_result(step, result)
+        self.steps.append(step)
+        return step
+
+    def _record_result(self, step: Step, result: ObservationResult | None) -> None:
+        if self.recorder is not None:
+            self.recorder.write(
+                "result",
+                result=result.model_dump(mode="json") if result is not None else None,
+                step=asdict(step),
+            )
+
+    def run(self, on_step: Callable[[Step], None] | None = None) -> list[Step]:
+        """start() then step() until done; `on_step` sees each step as it happens."""
+        first = self.start()
+        if on_step:
+            on_step(first)
+        while (s := self.step()) is not None:
+            if on_step:
+                on_step(s)
+        return self.steps
+
+
+def _points(occupied: PointSet | VoxelGrid) -> np.ndarray:
+    return occupied.centres() if isinstance(occupied, VoxelGrid) else occupied.to_array()

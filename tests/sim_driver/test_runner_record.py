@@ -1,0 +1,103 @@
+"""A recorded run replays to the same observations, and the roadmap's edges avoid what the planner knows."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pybullet as p
+import pytest
+
+from sim_driver.camera import see
+from sim_driver.planner import STEP, Obstacles, build_roadmap, workspace_box
+from sim_driver.record import Recorder, read_record, replay
+from sim_driver.robot import Robot
+from sim_driver.runner import SimConfig, Simulation
+from sim_driver.world import World
+
+from .fake_belief import FakeBelief
+
+
+def _run(tmp_path: Path, name: str) -> tuple[FakeBelief, Path]:
+    fake = FakeBelief()
+    path = tmp_path / f"{name}.jsonl"
+    config = SimConfig(scene="shallow_box", seed=5, strategy="scripted", max_observations=2, scene_id="replay")
+    with Recorder(path) as rec, Simulation(config, fake, rec) as sim:
+        steps = sim.run()
+    assert [s.index for s in steps] == [0, 1, 2]
+    return fake, path
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[FakeBelief, Path]:
+    return _run(tmp_path_factory.mktemp("rec"), "a")
+
+
+def _dump(obs: list) -> list[str]:
+    return [o.model_dump_json(exclude_none=True) for o in obs]
+
+
+@pytest.mark.timeout(120)
+def test_recorded_run_replays_to_the_same_observations(tmp_path: Path, recorded: tuple[FakeBelief, Path]) -> None:
+    fake, path = recorded
+    record = read_record(path)
+    assert record.meta["scene"] == "shallow_box" and record.meta["seed"] == 5
+    assert _dump(record.observations) == _dump(fake.observed)
+    assert record.create == fake.created[0]
+    assert set(record.truth) == {"box"} and record.truth["box"].to_dense().sum() > 1000
+    # the sweeps behind the 6 cm box: the first carves free space, a nearer one touches
+    assert [i["contact"] for i in record.observation_info] == [False, True]
+    assert len(record.observations[1].contacts) == 1 and len(record.observations[1].true_contacts) == 1
+    # replay sends exactly the recorded inputs; the simulator itself is deterministic in (scene, seed, strategy)
+    again = FakeBelief()
+    summary, results = replay(record, again, scene_id="again")
+    assert summary.scene_id == "again" and [r.seq for r in results] == [1, 2]
+    assert _dump(again.observed) == _dump(record.observations)
+    assert again.created[0].objects == record.create.objects
+    fake_b, _ = _run(tmp_path, "b")
+    assert _dump(fake_b.observed) == _dump(fake.observed)
+
+
+def test_free_space_never_holds_a_true_voxel_and_contacts_touch(recorded: tuple[FakeBelief, Path]) -> None:
+    _, path = recorded
+    record = read_record(path)
+    truth = record.truth["box"]
+    grid, frame = truth.to_dense(), truth.frame()
+    for obs in record.observations:
+        for free in obs.free:
+            idx = frame.to_index(free.to_array())
+            idx = idx[frame.inside(idx)]
+            assert not grid[idx[:, 0], idx[:, 1], idx[:, 2]].any()
+        for chs in obs.contacts:
+            idx = frame.to_index(chs.to_array())
+            assert grid[idx[:, 0], idx[:, 1], idx[:, 2]].any()
+
+
+def test_roadmap_edges_avoid_the_table_floor_and_seen_surfaces() -> None:
+    """Documented in sim_driver.planner: every node and edge waypoint keeps CLEARANCE from the table, the floor
+    and the known-occupied voxels of vision (the occluded parts are unknown to the planner)."""
+    with World("shallow_box", seed=0) as world:
+        robot = Robot(world)
+        _, views = see(world, None)
+        known = np.concatenate([v.frame.to_world(np.argwhere(v.known_occupied)) for v in views])
+        obstacles = Obstacles(world, robot, known)
+        roadmap = build_roadmap(obstacles, np.random.default_rng(0), workspace_box([views[0].frame], known), 8)
+        assert len(roadmap.nodes) >= 5 and len(roadmap.edges) >= 4
+        for (a, b), wp in list(roadmap.edges.items())[::2]:
+            assert np.allclose(wp[0], roadmap.nodes[a]) and np.allclose(wp[-1], roadmap.nodes[b])
+            assert np.abs(np.diff(wp, axis=0)).max() <= STEP + 1e-9
+            for q in wp[::3]:
+                world.set_configuration(q)
+                assert not p.getClosestPoints(world.robot, world.table, 0.0, physicsClientId=world.cid)
+                assert robot.signed_distance(q, known).min() > 0.0
+
+
+@pytest.mark.timeout(120)
+def test_ig_strategy_moves_and_publishes() -> None:
+    fake = FakeBelief()
+    config = SimConfig(scene="shallow_box", seed=1, strategy="ig", max_observations=1, n_samples=6)
+    with Simulation(config, fake) as sim:
+        sim.strategy.n_nodes = 12
+        steps = sim.run()
+    assert len(steps) == 2 and steps[1].motion in {"goal", "information", "sweep"}
+    assert fake.observed[0].seq == 1 and (fake.observed[0].free or fake.observed[0].contacts)
