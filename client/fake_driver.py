@@ -94,8 +94,9 @@ class BoxWorld:
         method: str = "clasp",
         particles: int = 10,
         seed: int = 0,
+        projection: dict[str, Any] | None = None,
     ) -> dict[str, Any]:
-        """A SceneCreate body (as a dict) for this world."""
+        """A SceneCreate body (as a dict) for this world; `projection` overrides the model's projection settings."""
         body: dict[str, Any] = {
             "model": model,
             "method": method,
@@ -103,6 +104,8 @@ class BoxWorld:
             "seed": seed,
             "objects": [o.view() for o in self.objects],
         }
+        if projection is not None:
+            body["projection"] = dict(projection)
         if scene_id is not None:
             body["scene_id"] = scene_id
         return body

@@ -24,7 +24,7 @@ import threading
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import zenoh
 from pydantic import BaseModel, ValidationError
@@ -47,6 +47,7 @@ if TYPE_CHECKING:
 __all__ = ["ZenohBridge", "zenoh_config"]
 
 log = logging.getLogger(__name__)
+M = TypeVar("M", bound=BaseModel)
 
 _MAX_PENDING_OBSERVATIONS = 10_000  # across all scenes; beyond it a robot is flooding us and we drop (and count)
 
@@ -77,6 +78,40 @@ def zenoh_config(settings: Settings) -> zenoh.Config:
 def _dump(model: BaseModel) -> bytes:
     """The same JSON FastAPI writes for a response_model (aliases, every field)."""
     return model.model_dump_json(by_alias=True).encode()
+
+
+def _parse(model: type[M], payload: bytes) -> M:
+    """A JSON payload -> `model`, exactly as the HTTP app parses a body, so both answer with the same code.
+
+    FastAPI decodes with the json module and then validates the Python objects (not pydantic's JSON mode, whose
+    coercions differ slightly); its malformed-JSON answer is code "invalid_json" with the decoder's position.
+    """
+    if not payload:
+        raise InvalidInput("body: Field required (send the request JSON as the query payload)", code="invalid_request")
+    try:
+        data = json.loads(payload)
+    except json.JSONDecodeError as err:
+        raise InvalidInput(f"malformed JSON at byte {err.pos}: {err.msg}", code="invalid_json") from None
+    except ValueError as err:  # bytes that are not UTF-8
+        raise InvalidInput(f"unreadable body: {err}", code="invalid_json") from None
+    return _validate(model, data, "body")
+
+
+class _Located:
+    """A ValidationError seen from the wire: locations prefixed with "body" or "query", as FastAPI reports them."""
+
+    def __init__(self, exc: ValidationError, where: str) -> None:
+        self._exc, self._where = exc, where
+
+    def errors(self, **options: Any) -> list[dict[str, Any]]:
+        return [{**e, "loc": (self._where, *e.get("loc", ()))} for e in self._exc.errors(**options)]
+
+
+def _validate(model: type[M], data: Any, where: str) -> M:
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise from_validation_error(_Located(exc, where)) from None
 
 
 def _error_body(exc: BaseException) -> dict[str, Any]:
@@ -235,10 +270,10 @@ class ZenohBridge:
             log.warning("observation for %s: %d bytes is above the limit", scene_id, len(payload))
             return
         try:
-            obs = Observation.model_validate_json(payload)
-        except ValidationError as exc:
+            obs = _parse(Observation, payload)
+        except (ClaspError, ValidationError) as exc:
             self._count("decode_errors")
-            log.warning("observation for %s does not decode: %s", scene_id, from_validation_error(exc))
+            log.warning("observation for %s does not decode: %s", scene_id, error_from_body(_error_body(exc)))
             return
         self._local.published = None
         try:
@@ -308,7 +343,7 @@ class ZenohBridge:
         if len(payload) > self._max_payload:
             raise PayloadTooLarge(f"query payload of {len(payload)} bytes is above the {self._max_payload} limit")
         if key == keys.create_any_key(p):
-            req = SceneCreate.model_validate_json(payload or b"{}")
+            req = _parse(SceneCreate, payload)
             summary = self._service.create_scene(req)
             return key, _dump(summary)
         if "*" in key or "$" in key:
@@ -317,7 +352,7 @@ class ZenohBridge:
         reply_key = key
         service = self._service
         if name == "create":
-            req = SceneCreate.model_validate_json(payload or b"{}")
+            req = _parse(SceneCreate, payload)
             if req.scene_id is None:
                 req = req.model_copy(update={"scene_id": scene_id})
             elif req.scene_id != scene_id:
@@ -333,9 +368,9 @@ class ZenohBridge:
             sq = _samples_query(query.parameters, payload)
             return reply_key, _dump(service.samples(scene_id, sq.n, sq.format))
         if name == "likelihood":
-            return reply_key, _dump(service.likelihood(scene_id, LikelihoodRequest.model_validate_json(payload)))
+            return reply_key, _dump(service.likelihood(scene_id, _parse(LikelihoodRequest, payload)))
         if name == "information_gain":
-            req = InformationGainRequest.model_validate_json(payload)
+            req = _parse(InformationGainRequest, payload)
             return reply_key, _dump(service.information_gain(scene_id, req))
         raise InvalidInput(f"unknown query {name!r}", code="invalid_request")
 
@@ -347,6 +382,6 @@ def _samples_query(parameters: zenoh.Parameters, payload: bytes) -> SamplesQuery
     Other selector parameters (Zenoh's own ``_anyke`` etc.) are not ours to reject.
     """
     if payload:
-        return SamplesQuery.model_validate_json(payload)
+        return _parse(SamplesQuery, payload)
     given = {name: parameters.get(name) for name in ("n", "format") if parameters.get(name) not in (None, "")}
-    return SamplesQuery.model_validate(given)
+    return _validate(SamplesQuery, given, "query")

@@ -70,7 +70,7 @@ def test_raw_bad_payloads_get_reply_err_bodies(bridge, zenoh_endpoint, fake_serv
     fake_service.create_scene(SceneCreate.model_validate(make_create("s1")))
     with zenoh.open(client_config(connect=[zenoh_endpoint])) as session:
         key = keys.query_key("s1", "likelihood")
-        for payload, code in ((b"{not json", "invalid_request"), (b'{"objects": []}', "invalid_request")):
+        for payload, code in ((b"{not json", "invalid_json"), (b'{"objects": []}', "invalid_request")):
             replies = []
             for _ in range(50):  # declarations propagate asynchronously
                 replies = list(session.get(key, payload=payload, timeout=5.0))
@@ -87,6 +87,7 @@ def test_raw_bad_payloads_get_reply_err_bodies(bridge, zenoh_endpoint, fake_serv
 def test_observations_apply_in_order_and_publish_beliefs(zc, fake_service, bridge, make_create):
     zc.create_scene(make_create("s1"))
     with zc.beliefs("s1") as seen:
+        time.sleep(0.3)  # a new subscriber reaches the bridge asynchronously
         for seq in range(1, 21):
             zc.publish_observation("s1", _obs(seq))
         last = zc.wait_for_belief("s1", 20, timeout=10.0)
@@ -104,6 +105,7 @@ def test_observe_returns_the_result_and_repeats_are_republished(zc, fake_service
     first = zc.observe("s1", _obs(5))
     assert first.seq == 5 and first.belief_version == 1
     with zc.beliefs("s1") as seen:
+        time.sleep(0.3)  # a new subscriber reaches the bridge asynchronously
         zc.publish_observation("s1", _obs(5))  # a repeated delivery
         deadline = time.monotonic() + 5
         while not seen and time.monotonic() < deadline:
