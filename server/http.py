@@ -12,6 +12,7 @@ enforced while the body streams in (a missing or lying Content-Length must not g
 from __future__ import annotations
 
 import hmac
+import json
 import logging
 import time
 from typing import Annotated, Any
@@ -22,7 +23,7 @@ from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.routing import Match
+from starlette.routing import BaseRoute, Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server.metrics import CONTENT_TYPE_LATEST, ServiceMetrics
@@ -113,7 +114,12 @@ async def readyz(service: ServiceDep) -> dict[str, str]:
     return {"status": "ready"}
 
 
-@probes.get("/metrics", summary="Prometheus metrics", response_class=Response)
+@probes.get(
+    "/metrics",
+    summary="Prometheus metrics",
+    response_class=Response,
+    responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {"schema": {"type": "string"}}}}},
+)
 async def metrics(m: MetricsDep) -> Response:
     """Request counts and latencies, update durations, particles alive and projection failures per scene."""
     return Response(m.render(), media_type=CONTENT_TYPE_LATEST)
@@ -128,7 +134,13 @@ def list_models(service: ServiceDep) -> ModelList:
     return ModelList(models=service.models())
 
 
-@v1.post("/scenes", response_model=SceneSummary, status_code=status.HTTP_201_CREATED, tags=["scenes"])
+@v1.post(
+    "/scenes",
+    response_model=SceneSummary,
+    status_code=status.HTTP_201_CREATED,
+    tags=["scenes"],
+    responses={409: {"model": ErrorBody, "description": "the scene id is taken (scene_exists)"}},
+)
 def create_scene(req: SceneCreate, service: ServiceDep) -> SceneSummary:
     """Create a scene's belief from vision (grids per object, or a depth image with a segmentation)."""
     return service.create_scene(req)
@@ -205,6 +217,13 @@ async def _on_clasp_error(request: Request, exc: Exception) -> JSONResponse:
 
 async def _on_request_validation(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, RequestValidationError)
+    if isinstance(exc.body, bytes | str) and exc.errors() and exc.errors()[0].get("loc") == ("body",):
+        # FastAPI hands over the raw bytes when the Content-Type is not JSON: say which of the two is wrong
+        try:
+            json.loads(exc.body)
+        except ValueError as err:
+            return _error_response(InvalidInput(f"malformed JSON: {err}", code="invalid_json"))
+        return _error_response(InvalidInput("send the body as Content-Type: application/json", code="invalid_request"))
     if any(e.get("type") == "json_invalid" for e in exc.errors()):
         first = exc.errors()[0]
         where = first.get("loc", ("body", "?"))[-1]
@@ -222,6 +241,8 @@ _HTTP_CODES = {404: "not_found", 405: "method_not_allowed", 406: "not_acceptable
 
 async def _on_http_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
+    if exc.status_code == 400:  # FastAPI's "error parsing the body" (e.g. bytes that are not UTF-8)
+        return _error_response(InvalidInput(f"unreadable body: {exc.detail}", code="invalid_json"))
     body = {"code": _HTTP_CODES.get(exc.status_code, "http_error"), "message": str(exc.detail), "detail": None}
     return JSONResponse(body, status_code=exc.status_code, headers=exc.headers)
 
@@ -237,7 +258,7 @@ async def _on_unexpected(request: Request, exc: Exception) -> JSONResponse:
 class _Gate:
     """Pure ASGI middleware: bearer auth on /v1, a byte limit enforced while reading, and request metrics."""
 
-    def __init__(self, app: ASGIApp, *, settings: Settings, metrics: ServiceMetrics, routes: FastAPI) -> None:
+    def __init__(self, app: ASGIApp, *, settings: Settings, metrics: ServiceMetrics, routes: list[BaseRoute]) -> None:
         self.app = app
         self.token = settings.token()
         self.limit = settings.max_body_bytes
@@ -302,10 +323,7 @@ class _Gate:
 
     def _template(self, scope: Scope) -> str:
         """The route's path template (never the raw path, whose scene ids would explode the label space)."""
-        route = scope.get("route")
-        if route is not None and hasattr(route, "path"):
-            return route.path
-        for candidate in self.routes.router.routes:
+        for candidate in self.routes:
             match, _ = candidate.matches(scope)
             if match == Match.FULL:
                 return getattr(candidate, "path", "unmatched")
@@ -332,4 +350,4 @@ def install(app: FastAPI, settings: Settings, metrics: ServiceMetrics) -> None:
     app.add_exception_handler(ValidationError, _on_validation)
     app.add_exception_handler(StarletteHTTPException, _on_http_error)
     app.add_exception_handler(Exception, _on_unexpected)
-    app.add_middleware(_Gate, settings=settings, metrics=metrics, routes=app)
+    app.add_middleware(_Gate, settings=settings, metrics=metrics, routes=[*probes.routes, *v1.routes])

@@ -25,7 +25,6 @@ from datetime import UTC, datetime
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import ValidationError
 
 from server.metrics import ServiceMetrics
 from server.settings import Settings
@@ -37,12 +36,12 @@ from shared.errors import (
     SceneNotFound,
     SeqConflict,
     Unavailable,
-    from_validation_error,
 )
 from shared.geometry import Frame, frame_around, view_from_depth
 from shared.keys import new_scene_id
 from shared.limits import MAX_SEED
 from shared.schemas import (
+    CandidateGain,
     InformationGainRequest,
     InformationGainResult,
     LikelihoodRequest,
@@ -51,10 +50,15 @@ from shared.schemas import (
     Observation,
     ObservationResult,
     Occupancy,
+    OccupancyObject,
+    PointSet,
+    Sample,
+    SampleObject,
     SceneCreate,
     SceneList,
     SceneObject,
     SceneSummary,
+    VoxelGrid,
 )
 from shared.schemas import Samples as SamplesOut
 
@@ -175,9 +179,16 @@ class BeliefService:
                 )
         objects = self._object_inputs(request, model)
         engine = _engine()
+        projection = self._projection(model, request.projection)
         try:
             belief = engine.SceneBelief(
-                model, request.method, objects, request.num_particles, seed, settings=request.projection
+                model,
+                request.method,
+                objects,
+                request.num_particles,
+                seed,
+                settings=projection,
+                device=self._settings.device,
             )
         except ClaspError:
             raise
@@ -300,14 +311,29 @@ class BeliefService:
         if format not in ("grid", "points"):
             raise InvalidInput(f"format must be 'grid' or 'points', got {format!r}", code="invalid_request")
         scene = self._scene(scene_id)
+        frames = dict(scene.frames)
         with scene.lock:
-            return _as_schema(SamplesOut, scene.belief.samples(n, format=format), scene_id)
+            version, alive, drawn = scene.belief.version, scene.belief.particles_alive, scene.belief.samples(n)
+        out = [
+            Sample(
+                particle=int(particle),
+                objects=[
+                    SampleObject(object_id=oid, occupied=_occupied(frames[oid], grid, format))
+                    for oid, grid in grids.items()
+                ],
+            )
+            for particle, grids in drawn
+        ]
+        return SamplesOut(scene_id=scene_id, belief_version=int(version), empty=alive == 0, samples=out)
 
     def occupancy(self, scene_id: str) -> Occupancy:
         """Per object, the mean over particles of thresholded occupancy."""
         scene = self._scene(scene_id)
+        frames = dict(scene.frames)
         with scene.lock:
-            return _as_schema(Occupancy, scene.belief.occupancy(), scene_id)
+            version, mean = scene.belief.version, scene.belief.occupancy()
+        objects = [OccupancyObject.from_array(oid, frames[oid], grid) for oid, grid in mean.items()]
+        return Occupancy(scene_id=scene_id, belief_version=int(version), objects=objects)
 
     def likelihood(self, scene_id: str, req: LikelihoodRequest) -> LikelihoodResult:
         """How well the belief explains a candidate scene (mean over particles of 1 / Chamfer distance)."""
@@ -316,14 +342,29 @@ class BeliefService:
         unknown = [o.object_id for o in req.objects if o.object_id not in known]
         if unknown:
             raise InvalidInput(f"unknown object ids {unknown}; the scene has {sorted(known)}", code="invalid_request")
+        truth = {o.object_id: _points(o.occupied) for o in req.objects}
         with scene.lock:
-            return _as_schema(LikelihoodResult, scene.belief.likelihood(req), scene_id)
+            version = scene.belief.version
+            value, chamfer, mean = scene.belief.likelihood(truth)
+        return LikelihoodResult(
+            scene_id=scene_id,
+            belief_version=int(version),
+            likelihood=_finite(value),
+            mean_chamfer=float(mean) if chamfer and np.isfinite(mean) else None,
+            chamfer=[_finite(c) for c in chamfer],
+        )
 
     def information_gain(self, scene_id: str, req: InformationGainRequest) -> InformationGainResult:
         """Entropy of each candidate motion's first-contact outcome over the particles."""
         scene = self._scene(scene_id)
+        motions = [[w.to_array() for w in c.waypoints] for c in req.candidates]
         with scene.lock:
-            return _as_schema(InformationGainResult, scene.belief.information_gain(req), scene_id)
+            version, gains = scene.belief.version, scene.belief.information_gain(motions)
+        out = [
+            CandidateGain(id=c.id, information_gain=float(ig), p_contact=float(p), histogram=[int(h) for h in hist])
+            for c, (ig, p, hist) in zip(req.candidates, gains, strict=True)
+        ]
+        return InformationGainResult(scene_id=scene_id, belief_version=int(version), candidates=out)
 
     # helpers -----------------------------------------------------------------------------------------------------
 
@@ -335,6 +376,25 @@ class BeliefService:
                 code="unknown_model",
             )
         return model
+
+    def _projection(self, model: Any, overrides: dict[str, Any] | None) -> Any:
+        """The model's projection settings with the scene's overrides (an optional "preset" plus fields), bounded."""
+        if not overrides:
+            return None
+        fields = dict(overrides)
+        preset = fields.pop("preset", None)
+        engine = _engine()
+        try:
+            base = engine.settings_for_model(model) if preset is None else engine.make_settings(str(preset))
+            settings = engine.make_settings(base, **fields)
+        except (ValueError, TypeError, KeyError) as exc:
+            raise InvalidInput(f"invalid projection settings: {exc}", code="invalid_request") from exc
+        if not 1 <= settings.max_steps <= self._settings.max_projection_steps:
+            raise InvalidInput(
+                f"projection max_steps {settings.max_steps}, at most {self._settings.max_projection_steps} here",
+                code="too_large_request",
+            )
+        return settings
 
     def _scene(self, scene_id: str) -> _Scene:
         with self._lock:
@@ -472,13 +532,24 @@ def _observation_result(scene_id: str, seq: int, belief: Any, update: Any, secon
     )
 
 
-def _as_schema(schema: Any, value: Any, scene_id: str) -> Any:
-    """The engine's answer as the wire schema (it may already be one, or a dict of its fields)."""
-    if isinstance(value, schema):
-        return value
-    try:
-        if isinstance(value, dict):
-            return schema.model_validate({"scene_id": scene_id, **value})
-        return schema.model_validate(value, from_attributes=True)
-    except ValidationError as exc:  # an engine answer that is not wire-valid is our bug, not the client's
-        raise ClaspError(f"engine answer is not a valid {schema.__name__}: {from_validation_error(exc)}") from exc
+def _occupied(frame: Frame, grid: np.ndarray, format: str) -> VoxelGrid | PointSet:
+    """A thresholded grid on the wire: packed VoxelGrid, or the world centres of its occupied voxels."""
+    if format == "grid":
+        return VoxelGrid.from_frame(frame, grid)
+    return PointSet.from_array(frame.to_world(np.argwhere(grid)))
+
+
+def _points(occupied: VoxelGrid | PointSet) -> np.ndarray:
+    """World points of an occupancy given either way (a grid's occupied voxel centres)."""
+    return occupied.centres() if isinstance(occupied, VoxelGrid) else occupied.to_array()
+
+
+_FLOAT_MAX = float(np.finfo(np.float64).max)
+
+
+def _finite(value: float) -> float:
+    """JSON has no infinity: an infinite distance (a particle with no occupied voxel) becomes the largest double."""
+    v = float(value)
+    if np.isnan(v):
+        raise ClaspError("the engine produced NaN")
+    return v if np.isfinite(v) else _FLOAT_MAX

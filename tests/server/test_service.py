@@ -59,13 +59,13 @@ class FakeBelief:
     gate = threading.Event()  # tests that need an update in flight clear it
     gate.set()
 
-    def __init__(self, model: Any, method: str, objects: list, num_particles: int, seed: int, settings: Any = None):
+    def __init__(self, model: Any, method: str, objects: list, num_particles: int, seed: int, settings=None, device=""):
         self.objects = [o.object_id for o in objects]
         self.frames = [o.frame for o in objects]
         self.rng = np.random.default_rng(seed)
         self.z = self.rng.normal(size=(num_particles, 3))
         self.version = 0
-        self.settings = {"lr": 0.1, **(settings or {})}
+        self.settings = {"lr": 0.1} if settings is None else settings.asdict()
         self.occupied_counts = [int(o.known_occupied.sum()) for o in objects]
 
     @property
@@ -84,46 +84,23 @@ class FakeBelief:
         self.version += 1
         return {"particles_before": before, "particles_after": len(self.z), "projections_failed": int((~keep).sum())}
 
-    def samples(self, n: int, format: str = "grid") -> dict:
-        idx = self.rng.choice(len(self.z), size=min(n, len(self.z)), replace=False) if len(self.z) else []
-        return {
-            "belief_version": self.version,
-            "empty": len(self.z) == 0,
-            "samples": [
-                {
-                    "particle": int(i),
-                    "objects": [
-                        {"object_id": o, "occupied": PointSet.from_array(self.z[i : i + 1])} for o in self.objects
-                    ],
-                }
-                for i in idx
-            ],
-        }
+    def samples(self, n: int) -> list[tuple[int, dict[str, np.ndarray]]]:
+        grids = {o: np.zeros(f.shape, dtype=bool) for o, f in zip(self.objects, self.frames, strict=True)}
+        for g in grids.values():
+            g[0, 0, 0] = True
+        return [(i, grids) for i in range(min(n, len(self.z)))]
 
-    def occupancy(self) -> dict:
-        from shared.schemas import OccupancyObject
+    def occupancy(self) -> dict[str, np.ndarray]:
+        return {o: np.full(f.shape, 0.5, dtype=np.float32) for o, f in zip(self.objects, self.frames, strict=True)}
 
-        objs = [
-            OccupancyObject.from_array(o, f, np.full(f.shape, 0.5))
-            for o, f in zip(self.objects, self.frames, strict=True)
-        ]
-        return {"belief_version": self.version, "objects": objs}
-
-    def likelihood(self, req: LikelihoodRequest) -> dict:
+    def likelihood(self, truth: dict[str, np.ndarray]) -> tuple[float, list[float], float]:
         cd = [float(abs(z[0]) + 0.01) for z in self.z]
-        return {
-            "belief_version": self.version,
-            "likelihood": float(np.mean([1 / c for c in cd])) if cd else 0.0,
-            "mean_chamfer": float(np.mean(cd)) if cd else None,
-            "chamfer": cd,
-        }
+        if len(cd) > 1:
+            cd[-1] = float("inf")  # a particle with no occupied voxel
+        return (float(np.mean([1 / c for c in cd])) if cd else 0.0, cd, float(np.mean(cd)) if cd else float("inf"))
 
-    def information_gain(self, req: InformationGainRequest) -> dict:
-        cands = [
-            {"id": c.id, "information_gain": 0.0, "p_contact": 0.0, "histogram": [0] * len(c.waypoints) + [len(self.z)]}
-            for c in req.candidates
-        ]
-        return {"belief_version": self.version, "candidates": cands}
+    def information_gain(self, candidates: list[list[np.ndarray]]) -> list[tuple[float, float, list[int]]]:
+        return [(0.0, 0.0, [0] * len(c) + [len(self.z)]) for c in candidates]
 
     def state_dict(self) -> dict:
         return {
@@ -154,8 +131,12 @@ class FakeBelief:
 
 @pytest.fixture(autouse=True)
 def fake_engine(monkeypatch: pytest.MonkeyPatch) -> None:
+    from server.belief.projection import make_settings, settings_for_model
+
     engine = SimpleNamespace(
         SceneBelief=FakeBelief,
+        make_settings=make_settings,
+        settings_for_model=settings_for_model,
         ObjectInput=lambda object_id, frame, known_occupied, known_free: SimpleNamespace(
             object_id=object_id, frame=frame, known_occupied=known_occupied, known_free=known_free
         ),
@@ -209,6 +190,9 @@ def test_create_get_list_delete(make) -> None:
     s = svc.create_scene(_create())
     assert (s.scene_id, s.model, s.num_particles, s.particles_alive, s.observations) == ("s1", "fake", 20, 20, 0)
     assert s.objects[0].object_id == "box" and s.objects[0].shape == (R, R, R) and s.projection["lr"] == 0.1
+    tuned = svc.create_scene(_create("t", projection={"preset": "cpu", "max_steps": 30}))
+    assert tuned.projection["max_steps"] == 30 and tuned.projection["free_on_logits"] is True
+    svc.delete_scene("t")
     with pytest.raises(SceneExists):
         svc.create_scene(_create())
     auto = svc.create_scene(_create(scene_id=None, seed=None))
@@ -227,6 +211,9 @@ def test_create_get_list_delete(make) -> None:
     [
         ({"model": "nope"}, "unknown_model"),
         ({"num_particles": 50}, "too_large_request"),
+        ({"projection": {"nope": 1}}, "invalid_request"),
+        ({"projection": {"max_steps": 10**6}}, "too_large_request"),
+        ({"projection": {"preset": "nope"}}, "invalid_request"),
     ],
 )
 def test_create_rejections(make, change: dict, code: str) -> None:
@@ -356,7 +343,12 @@ def test_queries_and_bounds(make) -> None:
     lik = svc.likelihood(
         "s1", LikelihoodRequest.model_validate({"objects": [{"object_id": "box", "occupied": {"points": [[0, 0, 0]]}}]})
     )
-    assert len(lik.chamfer) == 20
+    assert len(lik.chamfer) == 20 and lik.chamfer[-1] == np.finfo(np.float64).max, "JSON-safe infinity"
+    assert lik.mean_chamfer is None, "an infinite mean is reported as unknown"
+    p = svc.samples("s1", 2, "points").samples[0].objects[0].occupied
+    assert isinstance(p, PointSet) and np.allclose(p.to_array(), [[0.005, 0.005, 0.005]])
+    g = svc.samples("s1", 2, "grid").samples[1].objects[0].occupied
+    assert isinstance(g, VoxelGrid) and g.to_dense().sum() == 1 and g.shape == (R, R, R)
     with pytest.raises(InvalidInput):
         svc.likelihood(
             "s1",

@@ -1,0 +1,508 @@
+"""The HTTP contract of DESIGN §4 against a real `clasp serve` subprocess (uvicorn on a free loopback port).
+
+Every route answers; every bad input of the issue is one row with its documented status and error code, and the
+scene it aimed at is unchanged afterwards; updates run off the event loop; schemathesis finds no 5xx and no
+response outside the OpenAPI schema.
+"""
+
+from __future__ import annotations
+
+import base64
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+
+from shared.geometry import Camera
+from shared.schemas import DepthImage, InformationGainResult, LikelihoodResult, Samples, Segmentation, VoxelGrid
+
+SCENE = "rows"  # the scene every bad-input row aims at
+
+
+@pytest.fixture(scope="module")
+def api(http_server: Any) -> httpx.Client:
+    with http_server.client() as client:
+        yield client
+
+
+@pytest.fixture(scope="module")
+def rows_scene(api: httpx.Client, bodies: Any) -> str:
+    """A scene with applied seqs 1 and 5, so 3 is stale and 5 is a repeat."""
+    assert api.post("/v1/scenes", json=bodies.box_scene(SCENE)).status_code == 201
+    assert api.post(f"/v1/scenes/{SCENE}/observations", json=bodies.noop(1)).status_code == 200
+    assert api.post(f"/v1/scenes/{SCENE}/observations", json=bodies.noop(5)).status_code == 200
+    return SCENE
+
+
+def snapshot(api: httpx.Client, scene_id: str) -> tuple[dict, dict]:
+    """What "unchanged" means: the summary (version, observations, particles) and the decoded samples."""
+    summary = api.get(f"/v1/scenes/{scene_id}")
+    samples = api.get(f"/v1/scenes/{scene_id}/samples", params={"n": 2, "format": "grid"})
+    assert summary.status_code == 200 and samples.status_code == 200
+    return summary.json(), samples.json()
+
+
+def _grid(**kw: Any) -> dict:
+    return {"shape": [64, 64, 64], "origin": [0.0, 0.0, 0.0], "voxel_size": 0.01, **kw}
+
+
+def _b64(arr: np.ndarray) -> str:
+    return base64.b64encode(np.asarray(arr, dtype="<f4").tobytes()).decode()
+
+
+JSON = {"content-type": "application/json"}
+OBS = f"/v1/scenes/{SCENE}/observations"
+
+
+def _scene_with(bodies: Any, **change: Any) -> dict:
+    body = bodies.box_scene("other")
+    body.update(change)
+    return body
+
+
+def _scene_grid_shape(bodies: Any, shape: list[int]) -> dict:
+    body = bodies.box_scene("other")
+    body["objects"][0]["known_occupied"]["shape"] = shape
+    return body
+
+
+def _scene_small_grid(bodies: Any) -> dict:
+    body = bodies.box_scene("other")
+    small = VoxelGrid.from_dense(np.zeros((32, 32, 32), bool), (0, 0, 0), 0.01).model_dump(exclude_none=True)
+    body["objects"][0]["known_occupied"] = body["objects"][0]["known_free"] = small
+    return body
+
+
+def _oversized(bodies: Any) -> bytes:
+    return b'{"seq": 9, "free": [{"points": [' + b"[0.0, 0.0, 0.0], " * (bodies.body_limit // 17 + 10) + b"[0,0,0]]}]}"
+
+
+def _streamed(bodies: Any) -> Any:
+    data = _oversized(bodies)
+
+    def chunks() -> Any:  # a generator body goes out chunked, without Content-Length
+        for i in range(0, len(data), 256 * 1024):
+            yield data[i : i + 256 * 1024]
+
+    return chunks()
+
+
+# (id, method, path, request kwargs or a builder of them, status, code)
+ROWS: list[tuple[str, str, str, Any, int, str]] = [
+    ("malformed_json", "POST", OBS, {"content": b'{"seq": 9, "free": [', "headers": JSON}, 422, "invalid_json"),
+    (
+        "malformed_json_text_type",
+        "POST",
+        OBS,
+        {"content": b'{"seq": 9,', "headers": {"content-type": "text/plain"}},
+        422,
+        "invalid_json",
+    ),
+    ("body_not_an_object", "POST", OBS, {"json": [1, 2, 3]}, 422, "invalid_request"),
+    ("empty_body", "POST", OBS, {}, 422, "invalid_request"),
+    ("unknown_field", "POST", OBS, {"json": {"seq": 9, "junk": 1}}, 422, "invalid_request"),
+    (
+        "point_with_two_coordinates",
+        "POST",
+        OBS,
+        {"json": {"seq": 9, "free": [{"points": [[0, 0]]}]}},
+        422,
+        "invalid_request",
+    ),
+    (
+        "both_points_and_b64",
+        "POST",
+        OBS,
+        {"json": {"seq": 9, "free": [{"points": [], "b64": ""}]}},
+        422,
+        "invalid_points",
+    ),
+    (
+        "nan_point",
+        "POST",
+        OBS,
+        {"content": b'{"seq":9,"free":[{"points":[[NaN,0,0]]}]}', "headers": JSON},
+        422,
+        "non_finite",
+    ),
+    (
+        "inf_point",
+        "POST",
+        OBS,
+        {"content": b'{"seq":9,"contacts":[{"points":[[1e999,0,0]]}]}', "headers": JSON},
+        422,
+        "non_finite",
+    ),
+    ("inf_point_b64", "POST", OBS, {"json": {"seq": 9, "free": [{"b64": _b64([[np.inf, 0, 0]])}]}}, 422, "non_finite"),
+    (
+        "b64_not_whole_points",
+        "POST",
+        OBS,
+        {"json": {"seq": 9, "free": [{"b64": _b64([1.0, 2.0])}]}},
+        422,
+        "invalid_points",
+    ),
+    ("b64_not_base64", "POST", OBS, {"json": {"seq": 9, "free": [{"b64": "**"}]}}, 422, "invalid_points"),
+    ("negative_seq", "POST", OBS, {"json": {"seq": -1}}, 422, "invalid_request"),
+    ("stale_seq", "POST", OBS, {"json": {"seq": 3, "free": [{"points": [[5.0, 5.0, 5.0]]}]}}, 409, "stale_seq"),
+    (
+        "too_many_point_sets",
+        "POST",
+        OBS,
+        {"json": {"seq": 9, "free": [{"points": []}] * 1025}},
+        422,
+        "too_large_request",
+    ),
+    ("oversized_body", "POST", OBS, lambda b: {"content": _oversized(b), "headers": JSON}, 413, "payload_too_large"),
+    (
+        "oversized_body_chunked",
+        "POST",
+        OBS,
+        lambda b: {"content": _streamed(b), "headers": JSON},
+        413,
+        "payload_too_large",
+    ),
+    (
+        "likelihood_index_outside_grid",
+        "POST",
+        f"/v1/scenes/{SCENE}/likelihood",
+        {"json": {"objects": [{"object_id": "box", "occupied": _grid(indices=[[64, 0, 0]])}]}},
+        422,
+        "invalid_grid",
+    ),
+    (
+        "likelihood_negative_index",
+        "POST",
+        f"/v1/scenes/{SCENE}/likelihood",
+        {"json": {"objects": [{"object_id": "box", "occupied": _grid(indices=[[0, -1, 0]])}]}},
+        422,
+        "invalid_grid",
+    ),
+    (
+        "likelihood_packed_length_mismatch",
+        "POST",
+        f"/v1/scenes/{SCENE}/likelihood",
+        {"json": {"objects": [{"object_id": "box", "occupied": _grid(packed=base64.b64encode(b"\0" * 10).decode())}]}},
+        422,
+        "invalid_grid",
+    ),
+    (
+        "likelihood_unknown_object",
+        "POST",
+        f"/v1/scenes/{SCENE}/likelihood",
+        {"json": {"objects": [{"object_id": "mug", "occupied": {"points": [[0, 0, 0]]}}]}},
+        422,
+        "invalid_request",
+    ),
+    (
+        "information_gain_too_many_candidates",
+        "POST",
+        f"/v1/scenes/{SCENE}/information_gain",
+        {"json": {"candidates": [{"id": str(i), "waypoints": [{"points": [[0, 0, 0]]}]} for i in range(257)]}},
+        422,
+        "too_large_request",
+    ),
+    (
+        "information_gain_nan_waypoint",
+        "POST",
+        f"/v1/scenes/{SCENE}/information_gain",
+        {"content": b'{"candidates":[{"id":"a","waypoints":[{"points":[[0,NaN,0]]}]}]}', "headers": JSON},
+        422,
+        "non_finite",
+    ),
+    ("samples_n_zero", "GET", f"/v1/scenes/{SCENE}/samples?n=0", {}, 422, "invalid_request"),
+    ("samples_n_too_many", "GET", f"/v1/scenes/{SCENE}/samples?n=5000", {}, 422, "too_large_request"),
+    ("samples_unknown_format", "GET", f"/v1/scenes/{SCENE}/samples?format=mesh", {}, 422, "invalid_request"),
+    (
+        "create_grid_wrong_rank",
+        "POST",
+        "/v1/scenes",
+        lambda b: {"json": _scene_grid_shape(b, [64, 64])},
+        422,
+        "invalid_shape",
+    ),
+    (
+        "create_grid_axis_zero",
+        "POST",
+        "/v1/scenes",
+        lambda b: {"json": _scene_grid_shape(b, [64, 0, 64])},
+        422,
+        "invalid_shape",
+    ),
+    (
+        "create_grid_not_model_size",
+        "POST",
+        "/v1/scenes",
+        lambda b: {"json": _scene_small_grid(b)},
+        422,
+        "invalid_shape",
+    ),
+    (
+        "create_unknown_model",
+        "POST",
+        "/v1/scenes",
+        lambda b: {"json": _scene_with(b, model="nope")},
+        422,
+        "unknown_model",
+    ),
+    (
+        "create_unknown_method",
+        "POST",
+        "/v1/scenes",
+        lambda b: {"json": _scene_with(b, method="nope")},
+        422,
+        "unknown_method",
+    ),
+    (
+        "create_too_many_particles",
+        "POST",
+        "/v1/scenes",
+        lambda b: {"json": _scene_with(b, num_particles=1001)},
+        422,
+        "too_large_request",
+    ),
+    ("create_existing_id", "POST", "/v1/scenes", lambda b: {"json": b.box_scene(SCENE)}, 409, "scene_exists"),
+    ("create_bad_id", "POST", "/v1/scenes", lambda b: {"json": _scene_with(b, scene_id="a/b")}, 422, "invalid_request"),
+    ("unknown_scene_get", "GET", "/v1/scenes/nope", {}, 404, "scene_not_found"),
+    ("unknown_scene_observe", "POST", "/v1/scenes/nope/observations", {"json": {"seq": 1}}, 404, "scene_not_found"),
+    ("unknown_scene_samples", "GET", "/v1/scenes/nope/samples", {}, 404, "scene_not_found"),
+    ("unknown_scene_occupancy", "GET", "/v1/scenes/nope/occupancy", {}, 404, "scene_not_found"),
+    ("unknown_scene_delete", "DELETE", "/v1/scenes/nope", {}, 404, "scene_not_found"),
+    ("bad_scene_id_in_path", "GET", "/v1/scenes/bad$id", {}, 422, "invalid_request"),
+    ("unknown_route", "GET", "/v1/nothing", {}, 404, "not_found"),
+    ("wrong_method", "PUT", "/v1/scenes", {}, 405, "method_not_allowed"),
+    ("missing_token", "POST", OBS, {"json": {"seq": 9}, "headers": {"Authorization": ""}}, 401, "unauthorized"),
+    (
+        "wrong_token",
+        "POST",
+        OBS,
+        {"json": {"seq": 9}, "headers": {"Authorization": "Bearer nope"}},
+        401,
+        "unauthorized",
+    ),
+    ("wrong_scheme", "GET", "/v1/scenes", {"headers": {"Authorization": "Basic dTpw"}}, 401, "unauthorized"),
+    (
+        "no_token_malformed_body",  # auth is checked before the body is even read
+        "POST",
+        OBS,
+        {"content": b"{", "headers": {"Authorization": "", **JSON}},
+        401,
+        "unauthorized",
+    ),
+    ("no_token_delete", "DELETE", f"/v1/scenes/{SCENE}", {"headers": {"Authorization": ""}}, 401, "unauthorized"),
+]
+
+
+@pytest.mark.parametrize(
+    ("method", "path", "kwargs", "status", "code"), [r[1:] for r in ROWS], ids=[r[0] for r in ROWS]
+)
+def test_bad_input(
+    api: httpx.Client, rows_scene: str, bodies: Any, method: str, path: str, kwargs: Any, status: int, code: str
+) -> None:
+    before = snapshot(api, rows_scene)
+    kw = kwargs(bodies) if callable(kwargs) else kwargs
+    headers = {k.lower(): v for k, v in api.headers.items()}
+    headers.update({k.lower(): v for k, v in kw.pop("headers", {}).items()})
+    headers = {k: v for k, v in headers.items() if v}  # "" removes a header (the token, for the auth rows)
+    r = httpx.request(method, str(api.base_url.join(path)), headers=headers, timeout=60, **kw)
+    assert r.status_code == status, r.text[:500]
+    body = r.json()
+    assert body["code"] == code, body
+    assert isinstance(body["message"], str) and body["message"]
+    if status == 401:
+        assert r.headers["www-authenticate"] == "Bearer"
+    assert snapshot(api, rows_scene) == before, "a rejected request must leave the scene exactly as it was"
+
+
+def test_repeated_seq_returns_the_stored_result(api: httpx.Client, rows_scene: str, bodies: Any) -> None:
+    before = snapshot(api, rows_scene)
+    first = api.post(OBS, json=bodies.noop(5))
+    again = api.post(OBS, json={"seq": 5, "free": [{"points": [[9.0, 9.0, 9.0]]}]})  # other content, same seq
+    assert first.status_code == again.status_code == 200
+    assert first.json() == again.json() and first.json()["seq"] == 5
+    assert snapshot(api, rows_scene) == before
+
+
+def test_probes_docs_and_openapi(http_server: Any) -> None:
+    with http_server.client(token=None) as anon:
+        assert anon.get("/healthz").json() == {"status": "ok"}
+        assert anon.get("/readyz").json() == {"status": "ready"}
+        assert anon.get("/docs").status_code == 200
+        spec = anon.get("/openapi.json").json()
+    paths = set(spec["paths"])
+    assert {"/v1/scenes", "/v1/scenes/{scene_id}/observations", "/v1/scenes/{scene_id}/information_gain"} <= paths
+    assert spec["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
+
+
+def test_every_route(api: httpx.Client, bodies: Any) -> None:
+    models = api.get("/v1/models").json()["models"]
+    assert [m["name"] for m in models] == ["tiny"] and models[0]["resolution"] == 64 and models[0]["parameters"] > 0
+
+    created = api.post("/v1/scenes", json=bodies.box_scene("walk", particles=3))
+    assert created.status_code == 201
+    s = created.json()
+    assert (s["scene_id"], s["model"], s["method"], s["num_particles"]) == ("walk", "tiny", "clasp_accept_failed", 3)
+    assert (s["particles_alive"], s["observations"], s["belief_version"]) == (3, 0, 0)
+    assert s["objects"] == [{"object_id": "box", "origin": [0.0, 0.0, 0.0], "voxel_size": 0.01, "shape": [64, 64, 64]}]
+    assert s["projection"]["max_steps"] == 1
+
+    auto = api.post("/v1/scenes", json=bodies.box_scene(None)).json()["scene_id"]
+    assert auto in {x["scene_id"] for x in api.get("/v1/scenes").json()["scenes"]}
+    assert api.get(f"/v1/scenes/{auto}").json()["scene_id"] == auto
+
+    r = api.post("/v1/scenes/walk/observations", json=bodies.sweep(1))
+    assert r.status_code == 200, r.text
+    res = r.json()
+    assert (res["scene_id"], res["seq"], res["belief_version"], res["particles_before"]) == ("walk", 1, 1, 3)
+    assert len(res["assignments"]) == 1 and len(res["assignments"][0]) == res["particles_after"]
+    assert res["seconds"] > 0 and res["empty"] is (res["particles_after"] == 0)
+    assert api.get("/v1/scenes/walk").json()["observations"] == 1
+
+    grid = Samples.model_validate(api.get("/v1/scenes/walk/samples", params={"n": 2}).json())
+    assert grid.belief_version == 1 and len(grid.samples) == min(2, res["particles_after"])
+    for sample in grid.samples:
+        occ = sample.objects[0].occupied
+        assert isinstance(occ, VoxelGrid) and occ.packed is not None and occ.to_dense().shape == (64, 64, 64)
+    points = Samples.model_validate(api.get("/v1/scenes/walk/samples", params={"n": 2, "format": "points"}).json())
+    for g, p in zip(grid.samples, points.samples, strict=True):
+        assert len(p.objects[0].occupied) == int(g.objects[0].occupied.to_dense().sum())
+
+    occ = api.get("/v1/scenes/walk/occupancy").json()
+    assert occ["belief_version"] == 1 and occ["objects"][0]["object_id"] == "box"
+    mean = np.frombuffer(base64.b64decode(occ["objects"][0]["b64"]), "<f4")
+    assert mean.size == 64**3 and mean.min() >= 0.0 and mean.max() <= 1.0
+
+    truth = VoxelGrid.from_dense(bodies.BOX, (0, 0, 0), 0.01).model_dump(exclude_none=True)
+    lik = LikelihoodResult.model_validate(
+        api.post("/v1/scenes/walk/likelihood", json={"objects": [{"object_id": "box", "occupied": truth}]}).json()
+    )
+    assert len(lik.chamfer) == res["particles_after"] and lik.likelihood >= 0
+
+    waypoints = [{"points": bodies.centres([[x, 32, 32]])} for x in (2, 10, 25)]
+    ig = InformationGainResult.model_validate(
+        api.post(
+            "/v1/scenes/walk/information_gain",
+            json={"candidates": [{"id": "in", "waypoints": waypoints}, {"id": "away", "waypoints": waypoints[:1]}]},
+        ).json()
+    )
+    assert [c.id for c in ig.candidates] == ["in", "away"]
+    assert all(sum(c.histogram) == res["particles_after"] for c in ig.candidates)
+    assert len(ig.candidates[0].histogram) == 4 and 0 <= ig.candidates[0].p_contact <= 1
+
+    assert api.delete(f"/v1/scenes/{auto}").status_code == 204
+    assert api.get(f"/v1/scenes/{auto}").status_code == 404
+
+    metrics = api.get("/metrics").text
+    assert 'clasp_http_requests_total{code="201",method="POST",route="/v1/scenes"}' in metrics
+    assert 'clasp_particles_alive{scene="walk"}' in metrics and f'scene="{auto}"' not in metrics
+    assert "clasp_update_seconds_count" in metrics and "clasp_scenes " in metrics
+    assert 'clasp_projection_failures_total{scene="walk"}' in metrics
+
+
+def test_depth_image_creation(api: httpx.Client) -> None:
+    h = w = 24
+    depth = np.full((h, w), np.inf, dtype=np.float32)
+    labels = np.zeros((h, w), dtype=np.int32)
+    depth[6:14, 6:14], labels[6:14, 6:14] = 0.6, 3
+    depth[15:20, 14:20], labels[15:20, 14:20] = 0.7, 4
+    cam = Camera(w, h, 30.0, 30.0, 12.0, 12.0, (0.0, 0.0, 0.0), (0.5, -0.5, 0.5, -0.5))  # looking along +x
+    body = {
+        "scene_id": "depth",
+        "model": "tiny",
+        "num_particles": 1,
+        "seed": 1,
+        "objects": [{"object_id": "a", "label": 3}, {"object_id": "b", "label": 4}],
+        "depth_image": DepthImage.from_array(depth, cam).model_dump(),
+        "segmentation": Segmentation.from_array(labels).model_dump(),
+    }
+    r = api.post("/v1/scenes", json=body)
+    assert r.status_code == 201, r.text
+    objs = r.json()["objects"]
+    assert [o["object_id"] for o in objs] == ["a", "b"] and objs[0]["origin"] != objs[1]["origin"]
+    assert all(o["shape"] == [64, 64, 64] and o["voxel_size"] == 0.01 for o in objs)
+    # the object's visible surface sits front_margin (16) voxels behind its grid's front face
+    assert objs[0]["origin"][0] == pytest.approx(0.6 - 16 * 0.01, abs=0.011)
+    body["scene_id"], body["objects"] = "depth2", [{"object_id": "a", "label": 9}]
+    bad = api.post("/v1/scenes", json=body)
+    assert bad.status_code == 422 and bad.json()["code"] == "invalid_request"
+    assert api.delete("/v1/scenes/depth").status_code == 204
+
+
+def test_update_runs_off_the_event_loop(api: httpx.Client, bodies: Any) -> None:
+    """While one scene projects for seconds, health, metrics and reads (of it and of others) answer at once."""
+    assert api.post("/v1/scenes", json=bodies.box_scene("slow", particles=3, steps=60, persist=True)).status_code == 201
+    assert api.post("/v1/scenes", json=bodies.box_scene("other_scene")).status_code == 201
+    result: dict[str, Any] = {}
+
+    def update() -> None:
+        result["r"] = api.post("/v1/scenes/slow/observations", json=bodies.sweep(1))
+
+    t = threading.Thread(target=update)
+    t.start()
+    time.sleep(0.05)
+    worst = 0.0
+    checks = 0
+    while t.is_alive() and checks < 20:
+        for path in ("/healthz", "/metrics", "/v1/scenes/slow", "/v1/scenes/other_scene"):
+            started = time.perf_counter()
+            assert api.get(path).status_code == 200
+            worst = max(worst, time.perf_counter() - started)
+        checks += 1
+        time.sleep(0.1)
+    t.join(300)
+    assert result["r"].status_code == 200
+    assert checks >= 1, "the update finished before it could be observed; make it slower"
+    assert worst < 2.0, f"a read took {worst:.2f}s during an update"
+
+
+def test_schemathesis_finds_no_5xx_and_no_schema_violation(http_server: Any, bodies: Any, tmp_path: Path) -> None:
+    """Property-based requests from /openapi.json: bounded in examples and time (about a minute at most).
+
+    The scene routes get a real scene ("fuzz") as their path parameter, so generated bodies reach the service and
+    the engine instead of stopping at 404. DELETE is left out (schemathesis would delete "fuzz" early on and
+    starve the rest of the run); its contract is covered by test_every_route and the bad-input rows.
+    """
+    with http_server.client() as api:
+        assert api.post("/v1/scenes", json=bodies.box_scene("fuzz")).status_code == 201
+    (tmp_path / "schemathesis.toml").write_text(
+        '[[operations]]\ninclude-path-regex = "^/v1/scenes/[{]scene_id[}]"\nparameters = { "path.scene_id" = "fuzz" }\n'
+    )
+    cmd = [
+        str(Path(sys.executable).parent / "schemathesis"),
+        "run",
+        f"{http_server.url}/openapi.json",
+        "--checks",
+        "not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance",
+        "--phases",
+        "examples,coverage,fuzzing",
+        "--max-examples",
+        "15",
+        "--max-time",
+        "50",
+        "--exclude-method",
+        "DELETE",
+        "--workers",
+        "1",
+        "--seed",
+        "1",
+        "--request-timeout",
+        "30",
+        "--no-color",
+        "--suppress-health-check",
+        "all",
+        "-H",
+        f"Authorization: Bearer {bodies.token}",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=150, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stdout[-6000:] + proc.stderr[-2000:]
+    with http_server.client() as api:
+        assert api.get("/v1/scenes/fuzz").status_code == 200, "the run reached a live scene throughout"
+        metrics = api.get("/metrics").text
+    reached = 'code="200",method="POST",route="/v1/scenes/{scene_id}/observations"'
+    assert reached in metrics, "generated observations were applied, not all rejected"
