@@ -303,8 +303,9 @@ class ScriptedStrategy:
         return None
 
     def finished(self, motion: Motion, reached: int, contact: bool) -> np.ndarray:
-        """Where the arm is after `motion`: its end, or (after a contact) back where it started."""
-        return motion.waypoints[0] if contact else motion.waypoints[reached]
+        """Where the arm is after `motion`: back where it started (it retraces the waypoints, known free), so
+        every sweep begins from home and enters from above rather than swinging across from the last one."""
+        return motion.waypoints[0]
 
     def _through(self, ctx: Context, targets: list[np.ndarray]) -> np.ndarray | None:
         """Joint waypoints from the current configuration through the flange targets (IK chained for continuity)."""
