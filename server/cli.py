@@ -81,16 +81,100 @@ def models() -> None:
     _not_yet("models")
 
 
-@app.command()
-def sim() -> None:
-    """Run the simulated KUKA iiwa against a belief server."""
-    _not_yet("sim")
+def _sim_config(**kw: object) -> object:
+    from sim_driver.runner import STRATEGIES, SimConfig
+    from sim_driver.world import SCENES
+
+    if kw["scene"] not in SCENES:
+        raise typer.BadParameter(f"unknown scene {kw['scene']!r}; one of {', '.join(SCENES)}", param_hint="--scene")
+    if kw["strategy"] not in STRATEGIES:
+        raise typer.BadParameter(f"one of {', '.join(STRATEGIES)}", param_hint="--strategy")
+    return SimConfig(**kw)
 
 
 @app.command()
-def demo() -> None:
-    """Start a server and the simulated robot, and show the belief improving."""
-    _not_yet("demo")
+def sim(
+    scene: str = typer.Option("shallow_box", help="shallow_box | deep_box | mug | pybullet_mug | multi"),
+    seed: int = typer.Option(0, help="scene placement, camera noise and planner seed"),
+    zenoh_connect: list[str] | None = typer.Option(
+        None, "--zenoh-connect", help="Zenoh endpoint of the server, repeatable [default tcp/127.0.0.1:7447]"
+    ),
+    server: str | None = typer.Option(None, "--server", help="use HTTP at this URL instead of Zenoh"),
+    max_observations: int = typer.Option(5, help="motions (observations) after the vision-only step"),
+    record: str | None = typer.Option(None, help="write the run as JSONL here (for exact replay)"),
+    output: str | None = typer.Option(None, help="directory for summary.json and the PNGs"),
+    strategy: str = typer.Option("ig", help="ig (roadmap + information gain) | scripted (sweeps)"),
+    model: str | None = typer.Option(None, help="network [default: aab for boxes and multi, mug for mugs]"),
+    method: str = typer.Option("clasp", help="belief update method of the scene"),
+    particles: int = typer.Option(100, help="particles of the scene"),
+    noise: bool = typer.Option(True, "--noise/--no-noise", help="the paper's depth noise on the camera image"),
+    gui: bool = typer.Option(False, "--gui", help="open PyBullet's GUI instead of DIRECT"),
+) -> None:
+    """Run the simulated KUKA iiwa against a running belief server, printing a row per observation."""
+    from pathlib import Path
+
+    from sim_driver.demo import run_sim
+
+    config = _sim_config(
+        scene=scene,
+        seed=seed,
+        model=model,
+        method=method,
+        num_particles=particles,
+        max_observations=max_observations,
+        strategy=strategy,
+        noise=noise,
+        gui=gui,
+    )
+    out = Path(output) if output else None
+    rec = Path(record) if record else None
+    if server:
+        from client import BeliefClient
+
+        with BeliefClient(server, timeout=300.0) as client:
+            run_sim(config, client, out, rec, typer.echo)
+    else:
+        from client import ZenohBeliefClient
+
+        connect = zenoh_connect or ["tcp/127.0.0.1:7447"]
+        with ZenohBeliefClient(connect=connect, timeout=300.0) as client:
+            if not client.servers(wait=True):
+                typer.echo(f"no CLASP server visible over Zenoh at {', '.join(connect)}", err=True)
+                raise typer.Exit(1)
+            run_sim(config, client, out, rec, typer.echo)
+
+
+@app.command()
+def demo(
+    scene: str = typer.Option("shallow_box", help="shallow_box | deep_box | mug | pybullet_mug | multi"),
+    output: str = typer.Option("demo-output", help="directory for summary.json, the PNGs, the record and logs"),
+    seed: int = typer.Option(0, help="scene placement, camera noise and planner seed"),
+    max_observations: int = typer.Option(4, help="motions after the vision-only step"),
+    strategy: str = typer.Option("scripted", help="scripted (sweeps, default: quick and sure to touch) | ig"),
+    model: str | None = typer.Option(None, help="network [default: aab for boxes and multi, mug for mugs]"),
+    particles: int = typer.Option(30, help="particles of the scene (few, so it runs in minutes on a CPU)"),
+) -> None:
+    """Start a server and the simulated robot, and show the belief improving (table, summary.json, PNGs)."""
+    from pathlib import Path
+
+    from sim_driver.demo import demo as run_demo
+
+    config = _sim_config(
+        scene=scene,
+        seed=seed,
+        model=model,
+        method="clasp",
+        num_particles=particles,
+        max_observations=max_observations,
+        strategy=strategy,
+        noise=True,
+        gui=False,
+    )
+    try:
+        run_demo(config, Path(output), typer.echo)
+    except RuntimeError as exc:
+        typer.echo(f"demo failed: {exc}", err=True)
+        raise typer.Exit(1) from None
 
 
 @app.command(name="eval")
