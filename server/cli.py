@@ -21,21 +21,21 @@ def _not_yet(what: str) -> None:
 
 @app.command()
 def serve(
-    host: str | None = typer.Option(None, help="HTTP bind address [env CLASP_HOST, default 127.0.0.1]"),
-    port: int | None = typer.Option(None, help="HTTP port [env CLASP_PORT, default 8000]"),
-    state_dir: str | None = typer.Option(None, help="where scenes are stored [env CLASP_STATE_DIR]"),
+    host: str | None = typer.Option(None, help="HTTP bind address (env CLASP_HOST, default 127.0.0.1)"),
+    port: int | None = typer.Option(None, help="HTTP port (env CLASP_PORT, default 8000)"),
+    state_dir: str | None = typer.Option(None, help="where scenes are stored (env CLASP_STATE_DIR)"),
     models: list[str] | None = typer.Option(
         None, "--models", help="networks to load, repeatable or comma-separated (default: every shipped one)"
     ),
     zenoh_listen: list[str] | None = typer.Option(
-        None, "--zenoh-listen", help="Zenoh listen endpoint, repeatable [default tcp/127.0.0.1:7447]"
+        None, "--zenoh-listen", help="Zenoh listen endpoint, repeatable (default tcp/127.0.0.1:7447)"
     ),
     zenoh_connect: list[str] | None = typer.Option(None, "--zenoh-connect", help="Zenoh endpoint to connect to"),
     zenoh_config: str | None = typer.Option(None, "--zenoh-config", help="Zenoh JSON5 config file (flags override)"),
-    zenoh: bool | None = typer.Option(None, "--zenoh/--no-zenoh", help="start the Zenoh bridge [default on]"),
-    scouting: bool | None = typer.Option(None, "--scouting/--no-scouting", help="Zenoh multicast scouting [off]"),
-    device: str | None = typer.Option(None, help="torch device [env CLASP_DEVICE, default cpu]"),
-    log_level: str | None = typer.Option(None, help="log level [env CLASP_LOG_LEVEL, default info]"),
+    zenoh: bool | None = typer.Option(None, "--zenoh/--no-zenoh", help="start the Zenoh bridge (default on)"),
+    scouting: bool | None = typer.Option(None, "--scouting/--no-scouting", help="Zenoh multicast scouting (off)"),
+    device: str | None = typer.Option(None, help="torch device (env CLASP_DEVICE, default cpu)"),
+    log_level: str | None = typer.Option(None, help="log level (env CLASP_LOG_LEVEL, default info)"),
 ) -> None:
     """Run the belief server (HTTP + Zenoh) in the foreground; settings come from CLASP_* env, then these flags."""
     import logging

@@ -33,8 +33,8 @@ class ServiceMetrics:
         )
         self.latency = Histogram(
             "clasp_http_request_seconds",
-            "HTTP request latency by route template and method",
-            ["route", "method"],
+            "HTTP request latency by route template, method and status",
+            ["route", "method", "code"],
             buckets=_LATENCY_BUCKETS,
             registry=r,
         )
@@ -53,7 +53,7 @@ class ServiceMetrics:
     def observe_request(self, route: str, method: str, code: int, seconds: float) -> None:
         """One finished HTTP request."""
         self.requests.labels(route=route, method=method, code=str(code)).inc()
-        self.latency.labels(route=route, method=method).observe(seconds)
+        self.latency.labels(route=route, method=method, code=str(code)).observe(seconds)
 
     def on_scene(self, scene_id: str, particles_alive: int) -> None:
         """A scene was created or restored."""
