@@ -301,7 +301,11 @@ class BeliefService:
     # queries -----------------------------------------------------------------------------------------------------
 
     def samples(self, scene_id: str, n: int, format: Literal["grid", "points"] = "grid") -> SamplesOut:
-        """n particles decoded and thresholded at 0.5, per object, in the world frame."""
+        """n particles decoded and thresholded at 0.5, per object, in the world frame.
+
+        `Sample.particle` numbers the particles alive at this version (0…alive-1), the numbering of
+        `ObservationResult.assignments`; the engine's raw row indices would not line up with it.
+        """
         if n > self._settings.max_samples:
             raise InvalidInput(
                 f"n {n}, this server allows at most {self._settings.max_samples}", code="too_large_request"
@@ -316,13 +320,13 @@ class BeliefService:
             version, alive, drawn = scene.belief.version, scene.belief.particles_alive, scene.belief.samples(n)
         out = [
             Sample(
-                particle=int(particle),
+                particle=position,
                 objects=[
                     SampleObject(object_id=oid, occupied=_occupied(frames[oid], grid, format))
                     for oid, grid in grids.items()
                 ],
             )
-            for particle, grids in drawn
+            for position, (_row, grids) in enumerate(drawn)
         ]
         return SamplesOut(scene_id=scene_id, belief_version=int(version), empty=alive == 0, samples=out)
 

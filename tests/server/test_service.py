@@ -88,7 +88,7 @@ class FakeBelief:
         grids = {o: np.zeros(f.shape, dtype=bool) for o, f in zip(self.objects, self.frames, strict=True)}
         for g in grids.values():
             g[0, 0, 0] = True
-        return [(i, grids) for i in range(min(n, len(self.z)))]
+        return [(2 * i + 1, grids) for i in range(min(n, len(self.z)))]  # raw rows, as after deaths
 
     def occupancy(self) -> dict[str, np.ndarray]:
         return {o: np.full(f.shape, 0.5, dtype=np.float32) for o, f in zip(self.objects, self.frames, strict=True)}
@@ -336,6 +336,7 @@ def test_queries_and_bounds(make) -> None:
     svc.create_scene(_create())
     s = svc.samples("s1", 3, "points")
     assert s.scene_id == "s1" and len(s.samples) == 3 and not s.empty
+    assert [x.particle for x in s.samples] == [0, 1, 2], "numbered like ObservationResult.assignments"
     with pytest.raises(InvalidInput) as err:
         svc.samples("s1", 4, "grid")
     assert err.value.code == "too_large_request"
