@@ -1,0 +1,54 @@
+"""Settings come from CLASP_* env with safe loopback defaults; lists accept what people type in shells."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from server.settings import Settings, get_settings
+
+
+def test_defaults_are_local_and_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
+    for key in list(os.environ):
+        if key.startswith("CLASP_"):
+            monkeypatch.delenv(key)
+    s = Settings()
+    assert (s.host, s.zenoh_listen, s.zenoh_connect, s.zenoh_scouting) == (
+        "127.0.0.1",
+        ["tcp/127.0.0.1:7447"],
+        [],
+        False,
+    )
+    assert s.max_body_bytes == 64 * 1024 * 1024 and s.zenoh_prefix == "clasp" and s.token() is None
+    assert s.store_path == s.state_dir / "clasp.sqlite3"
+
+
+def test_env_overrides(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
+    monkeypatch.setenv("CLASP_API_TOKEN", "s3cret")
+    monkeypatch.setenv("CLASP_STATE_DIR", str(tmp_path))
+    monkeypatch.setenv("CLASP_MODELS", "aab, mug")
+    monkeypatch.setenv("CLASP_ZENOH_CONNECT", '["tcp/10.0.0.1:7447"]')
+    monkeypatch.setenv("CLASP_MAX_BODY_BYTES", "1024")
+    s = Settings()
+    assert s.token() == "s3cret" and "s3cret" not in repr(s), "the token never shows in logs"
+    assert (s.state_dir, s.models, s.zenoh_connect, s.max_body_bytes) == (
+        tmp_path,
+        ["aab", "mug"],
+        ["tcp/10.0.0.1:7447"],
+        1024,
+    )
+    assert Settings(models="tiny", api_token="").models == ["tiny"] and Settings(api_token="").token() is None
+
+
+def test_invalid_values_fail_fast() -> None:
+    with pytest.raises(ValueError):
+        Settings(port=70000)
+    with pytest.raises(ValueError):
+        Settings(max_particles=10**6)
+
+
+def test_get_settings_is_cached() -> None:
+    get_settings.cache_clear()
+    assert get_settings() is get_settings()
+    get_settings.cache_clear()
