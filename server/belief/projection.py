@@ -55,6 +55,7 @@ class ProjectionSettings:
     eps: float = 1e-8
     stop_on_unchanged: bool = True  # fail when the loss is exactly the previous one (paper/authors)
     backend: str = "batched"  # reference | batched
+    sparse: bool = True  # batched backend: decode only the constrained voxels (exact; see sparse.py)
     chunk: int = 64  # batched backend: rows decoded per forward/backward (bounds memory)
 
     def __post_init__(self) -> None:
@@ -245,7 +246,25 @@ def project(model: Decoder, z0: torch.Tensor, problem: Problem, settings: Projec
     )
     if settings.backend == "reference":
         return _project_reference(model, z0, problem, settings, tau)
-    return _project_batched(model, z0, problem, settings, tau)
+    decode, problem = _sparse(model, problem) if settings.sparse else (None, problem)
+    return _project_batched(model, z0, problem, settings, tau, decode)
+
+
+def _sparse(model: Decoder, problem: Problem) -> tuple[object | None, Problem]:
+    """A decoder of just the constrained voxels S = free ∪ CHS, and the problem re-indexed into S; or (None, same
+    problem) when the model has no exact sparse decode."""
+    from server.belief.sparse import SparseDecode
+
+    chs = problem.chs_idx[problem.chs_valid]
+    voxels = torch.unique(torch.cat([problem.free_idx, chs]))  # (S,) sorted
+    if voxels.numel() == 0:
+        return None, problem
+    decode = SparseDecode.for_model(model, voxels)
+    if decode is None:
+        return None, problem
+    free = torch.searchsorted(voxels, problem.free_idx)
+    chs_idx = torch.where(problem.chs_valid, torch.searchsorted(voxels, problem.chs_idx), 0)
+    return decode, replace(problem, free_idx=free, chs_idx=chs_idx)
 
 
 def _decode_flat(model: Decoder, z: torch.Tensor) -> torch.Tensor:
@@ -316,9 +335,22 @@ class BatchedAdam:
 
 
 def _project_batched(
-    model: Decoder, z0: torch.Tensor, problem: Problem, settings: ProjectionSettings, tau: float
+    model: Decoder,
+    z0: torch.Tensor,
+    problem: Problem,
+    settings: ProjectionSettings,
+    tau: float,
+    decode: object | None = None,
 ) -> ProjectionResult:
-    """All particles in one batch; a row leaves as soon as it is satisfied or has failed."""
+    """All particles in one batch; a row leaves as soon as it is satisfied or has failed.
+
+    `decode` (z (B, L) -> (B, V') logits) is the sparse decoder that `problem`'s indices refer to; None: dense.
+    """
+    if decode is None:
+
+        def decode(z: torch.Tensor) -> torch.Tensor:
+            return _decode_flat(model, z)
+
     b = z0.shape[0]
     device = z0.device
     z = z0.detach().clone()
@@ -333,7 +365,7 @@ def _project_batched(
         for start in range(0, len(active), settings.chunk):
             rows = active[start : start + settings.chunk]
             za = z[rows].clone().requires_grad_(True)
-            loss, sat = losses(_decode_flat(model, za), za, problem.rows(rows), settings, tau)
+            loss, sat = losses(decode(za), za, problem.rows(rows), settings, tau)
             value = loss.detach().double().cpu()
             sat_np = sat.cpu().numpy()
             r_np = rows.cpu().numpy()

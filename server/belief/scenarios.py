@@ -1,0 +1,71 @@
+"""The standard deep-box observation: one definition for the acceptance test, the bench and the settings sweep.
+
+A box deeper than the camera can tell (`depth` voxels along +x, seen face-on) sits in a 64³ grid whose frame is
+the world (origin 0, 1 cm voxels). Vision sees only its front face. The robot then sweeps the space right behind
+the true back face (free), and touches the back face with a small pad (contact): the pad's occupancy minus all
+known free space is a CHS of the box's last two layers. With `depth` well beyond the prior's typical box, the
+vision-only belief is too shallow and the contact is far from its predicted mass; the sweep stops it overshooting.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.geometry import Frame, view_along_x
+
+FRONT = 16  # first occupied x (the sim's frame_around puts the visible surface 16 voxels from the grid's front)
+
+
+@dataclass
+class DeepBox:
+    """A scene and its observations, all world-frame (N, 3) point sets; `truth` is the true occupied grid."""
+
+    frame: Frame
+    truth: np.ndarray  # (R, R, R) bool
+    known_occupied: np.ndarray
+    known_free: np.ndarray
+    sweep: np.ndarray  # free points behind the box
+    contacts: list[np.ndarray]  # robot occupancy at each contact (pads on the back face)
+    true_contacts: list[np.ndarray]  # the true box voxels each pad touched
+
+    def truth_points(self) -> np.ndarray:
+        return self.frame.to_world(np.argwhere(self.truth))
+
+
+def _block(lo: tuple[int, int, int], hi: tuple[int, int, int]) -> np.ndarray:
+    axes = [np.arange(a, b) for a, b in zip(lo, hi, strict=True)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+
+def deep_box(
+    depth: int = 32,
+    width: int = 20,
+    height: int = 20,
+    offset: tuple[int, int] = (0, 0),
+    resolution: int = 64,
+    voxel_size: float = 0.01,
+    noise_seed: int | None = None,
+) -> DeepBox:
+    """Build the scene: box x ∈ [FRONT, FRONT + depth), centred in y and z (shifted by `offset`)."""
+    r = resolution
+    frame = Frame((0.0, 0.0, 0.0), voxel_size, (r, r, r))
+    y0 = (r - width) // 2 + offset[0]
+    z0 = (r - height) // 2 + offset[1]
+    back = FRONT + depth
+    if back + 3 > r:
+        raise ValueError(f"a box {depth} deep leaves no room behind it in a {r}³ grid")
+    truth = np.zeros((r, r, r), dtype=bool)
+    truth[FRONT:back, y0 : y0 + width, z0 : z0 + height] = True
+    rng = np.random.default_rng(noise_seed) if noise_seed is not None else None
+    known_occupied, known_free = view_along_x(truth, rng)
+    # the sweep: everything behind the true back face within 4 voxels of the box's outline
+    sweep = _block((back, max(0, y0 - 4), max(0, z0 - 4)), (r, min(r, y0 + width + 4), min(r, z0 + height + 4)))
+    contacts, true_contacts = [], []
+    for dy, dz in [(width // 2 - 3, height // 2 - 3), (2, 2)]:  # a pad at the centre, then one near a corner
+        pad = _block((back - 2, y0 + dy, z0 + dz), (back + 2, y0 + dy + 6, z0 + dz + 6))
+        contacts.append(frame.to_world(pad))
+        touched = pad[truth[pad[:, 0], pad[:, 1], pad[:, 2]]]
+        true_contacts.append(frame.to_world(touched))
+    return DeepBox(frame, truth, known_occupied, known_free, frame.to_world(sweep), contacts, true_contacts)
