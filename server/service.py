@@ -142,7 +142,9 @@ class BeliefService:
         record = json.loads(stored.request)
         request = SceneCreate.model_validate(record["request"])
         model = self._model(request.model)
-        belief = _engine().SceneBelief.from_state(model, decode_state(stored.state))
+        state = decode_state(stored.state)
+        state["device"] = self._settings.device  # a scene created on a GPU server restores on a CPU one, and back
+        belief = _engine().SceneBelief.from_state(model, state)
         frames = [(f["object_id"], SceneObject.model_validate(f).frame()) for f in record["frames"]]
         return _Scene(
             scene_id=stored.scene_id,
