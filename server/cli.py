@@ -184,9 +184,21 @@ def evaluate() -> None:
 
 
 @bench_app.command()
-def projection() -> None:
+def projection(
+    json_out: bool = typer.Option(False, "--json", help="Print the figures as one JSON object."),
+    model: str = typer.Option("aab", help="Shipped model to project with."),
+    particles: int = typer.Option(100, help="Particles in the standard update."),
+    seed: int = typer.Option(0, help="Seed of the initial belief (the same for both backends)."),
+    device: str = typer.Option("cpu", help="torch device."),
+    threads: int = typer.Option(0, help="torch intra-op threads for both backends (0: torch's default)."),
+) -> None:
     """Time one standard CLASP update on the reference and batched backends."""
-    _not_yet("bench projection")
+    import json
+
+    from server.bench import format_projection, projection_bench
+
+    result = projection_bench(model, particles=particles, seed=seed, device=device, threads=threads)
+    typer.echo(json.dumps(result) if json_out else format_projection(result))
 
 
 @bench_app.command()
