@@ -201,6 +201,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--particles", type=int, default=10)
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--method", default="clasp")
+    parser.add_argument("--max-steps", type=int, default=None, help="projection step limit (the model's if unset)")
     args = parser.parse_args(argv)
 
     from client import BeliefClient, ZenohBeliefClient
@@ -211,7 +213,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         http = BeliefClient(args.http, token=args.token) if args.http else None
         try:
             driver = FakeDriver(zc, http)
-            summary = driver.create(world, args.scene, model=args.model, particles=args.particles, seed=args.seed)
+            projection = {"max_steps": args.max_steps} if args.max_steps else None
+            summary = driver.create(
+                world,
+                args.scene,
+                model=args.model,
+                method=args.method,
+                particles=args.particles,
+                seed=args.seed,
+                projection=projection,
+            )
             print(f"created {summary.scene_id}: {summary.particles_alive} particles, version {summary.belief_version}")
             for step in driver.play(args.scene, world.script(args.steps)):
                 r = step.result

@@ -256,11 +256,16 @@ class ZenohBeliefClient:
     def observe(self, scene_id: str, obs: Observation | Mapping[str, Any]) -> ObservationResult:
         """Publish and wait for the belief publication of this seq: what POST …/observations returns over HTTP.
 
-        A rejected observation publishes nothing, so over Zenoh it surfaces as a timeout, not as its error code.
+        A rejected observation publishes nothing, so over Zenoh it surfaces as a timeout, not as its error code
+        (except an unknown scene, which is checked for after the timeout and raised as SceneNotFound).
         """
         model = as_model(Observation, obs)
         self.publish_observation(scene_id, model)
-        return self.wait_for_belief(scene_id, model.seq, self._timeout)
+        try:
+            return self.wait_for_belief(scene_id, model.seq, self._timeout)
+        except TransportError:
+            self.get_scene(scene_id)  # an unknown scene says so (SceneNotFound) rather than as a timeout
+            raise
 
     def samples(self, scene_id: str, n: int = 10, format: SampleFormat = "grid") -> Samples:
         return self._scene_call(self._calls.samples(scene_id, n, format))

@@ -30,7 +30,14 @@ import zenoh
 from pydantic import BaseModel, ValidationError
 
 from shared import keys
-from shared.errors import ClaspError, InvalidInput, PayloadTooLarge, error_from_body, from_validation_error
+from shared.errors import (
+    ClaspError,
+    InvalidInput,
+    PayloadTooLarge,
+    Unavailable,
+    error_from_body,
+    from_validation_error,
+)
 from shared.schemas import (
     InformationGainRequest,
     LikelihoodRequest,
@@ -172,8 +179,21 @@ class ZenohBridge:
         if self._session is not None:
             return
         self._pool = ThreadPoolExecutor(max_workers=self._workers, thread_name_prefix="zenoh-bridge")
-        session = zenoh.open(zenoh_config(self._settings))
+        try:
+            session = zenoh.open(zenoh_config(self._settings))
+        except Exception:  # e.g. the listen port is taken: leave nothing running behind
+            self._pool.shutdown(wait=False)
+            self._pool = None
+            raise
         self._session = session
+        try:
+            self._declare(session)
+        except Exception:
+            self.close()
+            raise
+        log.info("zenoh bridge up: zid %s, listen %s", session.zid(), list(self._settings.zenoh_listen))
+
+    def _declare(self, session: zenoh.Session) -> None:
         p = self._prefix
         self._declared.append(session.declare_subscriber(keys.all_observations_key(p), self._on_observation))
         for name in keys.QUERY_NAMES:
@@ -185,7 +205,6 @@ class ZenohBridge:
             self._listening = True
         # the token last: a client that sees it can query at once
         self._declared.append(session.liveliness().declare_token(keys.server_token_key(str(session.zid()), p)))
-        log.info("zenoh bridge up: zid %s, listen %s", session.zid(), list(self._settings.zenoh_listen))
 
     def close(self) -> None:
         """Withdraw the token first (clients stop finding us), then stop taking work, then finish what runs."""
@@ -315,7 +334,7 @@ class ZenohBridge:
         self._count("queries")
         if not self._submit(self._answer, query):
             with query:
-                query.reply_err(json.dumps(ClaspError("server shutting down", code="not_ready").to_body()))
+                query.reply_err(json.dumps(Unavailable("server shutting down").to_body()))
 
     def _answer(self, query: zenoh.Query) -> None:
         """Pool thread: run the query against the service and reply once, with the result or the error body."""

@@ -160,3 +160,37 @@ def test_nobody_there_is_a_transport_error(zenoh_endpoint):
             client.publish_observation("s1", _obs(1))
         with pytest.raises(NotSupported):
             client.list_scenes()
+
+
+def test_observe_on_an_unknown_scene_says_so(bridge, zenoh_endpoint):
+    with ZenohBeliefClient(connect=[zenoh_endpoint], timeout=0.5) as client, pytest.raises(SceneNotFound):
+        client.observe("nope", _obs(1))
+
+
+def test_config_file_then_settings(tmp_path, zenoh_endpoint):
+    from server.settings import Settings
+    from server.zenoh_bridge import zenoh_config
+
+    conf_file = tmp_path / "zenoh.json5"
+    conf_file.write_text('{mode: "client", scouting: {multicast: {enabled: true}}, listen: {endpoints: []}}')
+    # only what was given explicitly overrides the file
+    conf = zenoh_config(Settings(zenoh_config=conf_file, zenoh_listen=[zenoh_endpoint]))
+    def get(c, key):
+        return json.loads(c.get_json(key))
+
+    assert get(conf, "mode") == "client"
+    assert get(conf, "scouting/multicast/enabled") is True
+    assert get(conf, "listen/endpoints") == [zenoh_endpoint]
+    plain = zenoh_config(Settings(zenoh_listen=[zenoh_endpoint]))
+    assert get(plain, "mode") == "peer" and get(plain, "scouting/multicast/enabled") is False
+
+
+def test_a_taken_port_fails_start_cleanly(fake_service, bridge, zenoh_endpoint):
+    from server.settings import Settings
+    from server.zenoh_bridge import ZenohBridge
+
+    second = ZenohBridge(fake_service, Settings(zenoh_listen=[zenoh_endpoint]), workers=1)
+    with pytest.raises(zenoh.ZError):
+        second.start()
+    assert second.zid is None
+    second.close()  # a no-op, not an error

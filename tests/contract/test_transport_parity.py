@@ -240,3 +240,32 @@ def test_liveliness_token_and_typed_errors(zc):
     assert len(zc.healthz()["servers"]) == 1
     with pytest.raises(SceneNotFound):
         zc.samples("no-such-scene")
+
+
+@pytest.mark.parametrize(
+    ("change", "code"),
+    [
+        ({"model": "no-such-model"}, "unknown_model"),
+        ({"method": "no-such-method"}, "unknown_method"),
+        ({"num_particles": 100_000}, "too_large_request"),
+        ({"objects": []}, "invalid_request"),
+    ],
+)
+def test_bad_creations_get_the_same_error_body(server, zc, scene_id, make_body, change, code):
+    sid = scene_id("badc")
+    body = {**make_body(BoxWorld.random(seed=4), sid), **change}
+    h_ok, h_body = hget(server, "POST", "/v1/scenes", body=body)
+    z_ok, z_body = zget(zc.session, keys.create_key(sid), payload=json.dumps(body).encode())
+    assert not h_ok and not z_ok
+    assert z_body == h_body and z_body["code"] == code
+    assert hget(server, "GET", f"/v1/scenes/{sid}")[1]["code"] == "scene_not_found"
+
+
+def test_fake_driver_command_line(server, capsys, scene_id):
+    from client.fake_driver import main
+
+    sid = scene_id("cli")
+    argv = ["--connect", server.zenoh_endpoint, "--http", server.http_url, "--scene", sid, "--particles", "2"]
+    assert main([*argv, "--steps", "2", "--max-steps", "2"]) == 0
+    out = capsys.readouterr().out
+    assert f"created {sid}" in out and "seq 2: version 2" in out
