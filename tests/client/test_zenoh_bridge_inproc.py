@@ -97,6 +97,10 @@ def test_observations_apply_in_order_and_publish_beliefs(zc, fake_service, bridg
     assert last.belief_version == 20
     assert [r.seq for r in seen] == list(range(1, 21))
     assert [r.belief_version for r in seen] == list(range(1, 21))
+    # the bridge counts an observation after the service returns, i.e. just after its belief was published
+    deadline = time.monotonic() + 5
+    while bridge.stats["observations_applied"] < 20 and time.monotonic() < deadline:
+        time.sleep(0.01)
     assert bridge.stats["observations_applied"] == 20 and bridge.stats["observations_rejected"] == 0
 
 
@@ -125,6 +129,9 @@ def test_bad_observations_are_counted_and_never_stop_the_subscriber(zc, bridge, 
         zc.wait_for_belief("s1", 2, timeout=0.3)
     assert timeout.value.code == "timeout"
     assert zc.observe("s1", _obs(4)).belief_version == 2
+    deadline = time.monotonic() + 5  # the unknown scene's observation drains on another pool thread
+    while bridge.stats["observations_rejected"] < 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
     assert bridge.stats["decode_errors"] == 2
     assert bridge.stats["observations_rejected"] == 2
 
@@ -175,6 +182,7 @@ def test_config_file_then_settings(tmp_path, zenoh_endpoint):
     conf_file.write_text('{mode: "client", scouting: {multicast: {enabled: true}}, listen: {endpoints: []}}')
     # only what was given explicitly overrides the file
     conf = zenoh_config(Settings(zenoh_config=conf_file, zenoh_listen=[zenoh_endpoint]))
+
     def get(c, key):
         return json.loads(c.get_json(key))
 
