@@ -13,6 +13,7 @@ backup, and loading it must not be able to run code.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import sqlite3
 import threading
@@ -20,7 +21,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 import torch
@@ -76,8 +77,10 @@ class SceneStore:
 
     def __init__(self, path: Path | str) -> None:
         self.path = Path(path)
+        self._owner: IO[bytes] | None = None
         if str(self.path) != ":memory:":
             self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._owner = _claim(self.path)
         self._lock = threading.Lock()
         self._db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None)
         self._db.execute("PRAGMA journal_mode=WAL")
@@ -95,6 +98,9 @@ class SceneStore:
             if self._db is not None:
                 self._db.close()
                 self._db = None  # type: ignore[assignment]
+            if self._owner is not None:
+                self._owner.close()  # releases the flock
+                self._owner = None
 
     def __enter__(self) -> SceneStore:
         return self
@@ -169,6 +175,22 @@ class SceneStore:
             scene = self.load(scene_id)
             if scene is not None:
                 yield scene
+
+
+def _claim(path: Path) -> IO[bytes]:
+    """Hold an exclusive lock beside the database for as long as this store is open.
+
+    Two servers on one state directory would each hold their own in-memory scenes and overwrite each other's
+    beliefs; the second one refuses to start instead. The kernel drops the lock when the process dies, even by
+    kill -9, so a crash never leaves a stale lock behind.
+    """
+    handle = open(path.with_name(path.name + ".lock"), "ab")  # noqa: SIM115 - held open on purpose
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.close()
+        raise RuntimeError(f"{path} is in use by another server (state directories are not shared)") from None
+    return handle
 
 
 class _Transaction:

@@ -87,3 +87,12 @@ def test_failed_record_leaves_nothing(tmp_path: Path) -> None:
         a = store.load("a")
         assert a is not None and a.version == 1 and decode_state(a.state) == {"v": 1} and len(a.observations) == 1
         assert store.load("missing") is None
+
+
+def test_one_server_per_state_dir(tmp_path: Path) -> None:
+    path = tmp_path / "clasp.sqlite3"
+    first = SceneStore(path)
+    with pytest.raises(RuntimeError, match="in use"):
+        SceneStore(path)
+    first.close()
+    SceneStore(path).close()  # released on close (and by the kernel if the process dies)
