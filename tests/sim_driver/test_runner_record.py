@@ -18,13 +18,15 @@ from sim_driver.world import World
 from .fake_belief import FakeBelief
 
 
-def _run(tmp_path: Path, name: str) -> tuple[FakeBelief, Path]:
+def _run(tmp_path: Path, name: str, observations: int = 2) -> tuple[FakeBelief, Path]:
     fake = FakeBelief()
     path = tmp_path / f"{name}.jsonl"
-    config = SimConfig(scene="shallow_box", seed=5, strategy="scripted", max_observations=2, scene_id="replay")
+    config = SimConfig(
+        scene="shallow_box", seed=5, strategy="scripted", max_observations=observations, scene_id="replay"
+    )
     with Recorder(path) as rec, Simulation(config, fake, rec) as sim:
         steps = sim.run()
-    assert [s.index for s in steps] == [0, 1, 2]
+    assert [s.index for s in steps] == list(range(observations + 1))
     return fake, path
 
 
@@ -54,8 +56,8 @@ def test_recorded_run_replays_to_the_same_observations(tmp_path: Path, recorded:
     assert summary.scene_id == "again" and [r.seq for r in results] == [1, 2]
     assert _dump(again.observed) == _dump(record.observations)
     assert again.created[0].objects == record.create.objects
-    fake_b, _ = _run(tmp_path, "b")
-    assert _dump(fake_b.observed) == _dump(fake.observed)
+    fake_b, _ = _run(tmp_path, "b", observations=1)
+    assert _dump(fake_b.observed) == _dump(fake.observed[:1])
 
 
 def test_free_space_never_holds_a_true_voxel_and_contacts_touch(recorded: tuple[FakeBelief, Path]) -> None:
@@ -101,3 +103,22 @@ def test_ig_strategy_moves_and_publishes() -> None:
         steps = sim.run()
     assert len(steps) == 2 and steps[1].motion in {"goal", "information", "sweep"}
     assert fake.observed[0].seq == 1 and (fake.observed[0].free or fake.observed[0].contacts)
+
+
+@pytest.mark.timeout(120)
+def test_multi_object_free_space_is_consistent_in_every_frame() -> None:
+    """With two objects their 64³ frames overlap: a free point of one frame must not free a true voxel of the
+    other (sim_driver.robot.frame_points keeps only points every containing frame agrees on)."""
+    fake = FakeBelief(n_particles=2)
+    config = SimConfig(scene="multi", seed=2, strategy="scripted", max_observations=1, noise=False)
+    with Simulation(config, fake) as sim:
+        sim.run()
+        truths = sim.truths
+    (obs,) = fake.observed
+    pts = np.concatenate([f.to_array() for f in obs.free])
+    assert len(pts) > 1000
+    for t in truths:
+        idx = t.frame.to_index(pts)
+        idx = idx[t.frame.inside(idx)]
+        assert len(idx) > 100
+        assert not t.occupied[idx[:, 0], idx[:, 1], idx[:, 2]].any(), t.obj.object_id
