@@ -126,6 +126,7 @@ def _project_all(ctx: Context, st: BeliefState, rows: np.ndarray, accept_failed:
         if ctx.free(j).size == 0 and not st.assign[:, rows, j].any():
             continue  # nothing constrains this object: every particle is satisfied as it is
         res = project(ctx.model, ctx.latents(st, j, rows), ctx.problem(st, j, rows), ctx.settings)
+        ctx.steps.extend(int(x) for x in res.steps)
         st.latents[j, rows] = res.z.detach().cpu().numpy()
         bad = rows[~res.success]
         failed[bad] = True

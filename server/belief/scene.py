@@ -23,7 +23,7 @@ from server.belief.constraints import ObjectConstraints, pack, points_to_mask, u
 from server.belief.info_gain import information_gain
 from server.belief.methods import get_method, update
 from server.belief.metrics import chamfer_scene, nn_distances, nn_to_grid, occupied_points, points_on_lattice
-from server.belief.projection import ProjectionSettings, make_settings, settings_for_model
+from server.belief.projection import ProjectionSettings, settings_for_model
 from server.belief.state import BeliefState, Context
 from shared.geometry import Frame
 
@@ -54,6 +54,8 @@ class UpdateResult:
     seconds: float
     particles: list[int] = field(default_factory=list)
     assignments_all: list[list[list[str]]] = field(default_factory=list)
+    steps_mean: float = 0.0  # Adam steps per particle projection (0 when nothing was projected)
+    steps_max: int = 0
 
 
 def _check_points(name: str, sets: list[np.ndarray] | None) -> list[np.ndarray]:
@@ -195,7 +197,8 @@ class SceneBelief:
         self.method = state["method"]
         self.spec = get_method(self.method)
         self.device = torch.device(state.get("device", "cpu"))
-        self.settings = make_settings(ProjectionSettings(**state["settings"]))
+        known = set(ProjectionSettings.__dataclass_fields__)
+        self.settings = ProjectionSettings(**{k: v for k, v in state["settings"].items() if k in known})
         self.num_particles = int(state["num_particles"])
         self.seed = int(state["seed"])
         self.rng = np.random.default_rng()
@@ -288,6 +291,8 @@ class SceneBelief:
             seconds=time.perf_counter() - t0,
             particles=[int(i) for i in rows],
             assignments_all=all_ids,
+            steps_mean=float(np.mean(ctx.steps)) if ctx.steps else 0.0,
+            steps_max=int(max(ctx.steps, default=0)),
         )
 
     # --- queries -------------------------------------------------------------------------------------------------

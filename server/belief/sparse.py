@@ -81,7 +81,7 @@ class SparseDecode:
     ancestors of S (or of S's 27-neighbourhood for the 3³-output variant).
     """
 
-    def __init__(self, decoder, idx: Tensor, sparse_levels: int = 2) -> None:
+    def __init__(self, decoder, idx: Tensor, sparse_levels: int = 4) -> None:
         self.dec = decoder
         self.has_out = getattr(decoder, "out", None) is not None
         r = decoder.config.resolution

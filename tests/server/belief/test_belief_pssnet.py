@@ -53,3 +53,20 @@ def test_backends_agree_on_the_deep_box(tiny) -> None:
     assert ra.particles == rb.particles and ra.projections_failed == rb.projections_failed
     np.testing.assert_allclose(za, zb, rtol=1e-3, atol=1e-4)
     np.testing.assert_allclose(ca, cb, rtol=0.05)
+
+
+def test_sweep_reports_every_candidate_and_writes_a_loadable_entry(tiny) -> None:
+    from server.belief.projection import settings_for_model
+    from server.belief.sweep import HELD_OUT, projection_entry, run
+
+    candidates = {"paper": make_settings("paper", max_steps=5), "cpu": make_settings("cpu", max_steps=5)}
+    result = run(tiny, particles=2, candidates=candidates, scenes=HELD_OUT[:1])
+    assert set(result["table"]) == {"paper", "cpu"} and result["chosen"] in candidates
+    entry = projection_entry(result, 2)
+    assert entry["sweep"]["chosen"] == result["chosen"]
+
+    class Shipped:
+        projection = entry
+
+    s = settings_for_model(Shipped())
+    assert s.lr == candidates[result["chosen"]].lr and s.max_steps == 5

@@ -1,0 +1,147 @@
+"""Choose a model's projection settings by a sweep on held-out deep-box scenes (engine issue).
+
+Every candidate runs the same CLASP update (one sweep behind the box, one contact at its true back face) on the
+same scenes and particles. Scenes are held out from the acceptance test: other depths, widths and offsets, with
+the paper's depth noise (seeds ≥ 100). Reported per candidate: the satisfied fraction (particles kept / drawn),
+Adam steps per projection, the mean Chamfer distance to the truth before and after, and seconds. The chosen
+candidate maximises the satisfied fraction times the relative CD reduction (a candidate that keeps few particles
+or does not improve the shape scores low either way); the whole table goes into the model JSON's "projection"
+entry under "sweep", so the choice can be re-checked.
+
+    python -m server.belief.sweep aab [--particles 10] [--write]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict
+
+import numpy as np
+
+from server.belief.projection import ProjectionSettings, make_settings
+from server.belief.scenarios import deep_box
+from server.belief.scene import ObjectInput, SceneBelief
+
+CANDIDATES: dict[str, ProjectionSettings] = {
+    "paper": make_settings("paper"),
+    "authors": make_settings("authors"),
+    "cpu": make_settings("cpu"),
+    "cpu_occ_logits": make_settings("cpu", occ_on_logits=True),
+    "lr0.03_logits": make_settings("paper", lr=0.03, free_on_logits=True, occ_on_logits=True),
+    "lr0.3_logits": make_settings("paper", lr=0.3, free_on_logits=True, occ_on_logits=True),
+    "cpu_hinge": make_settings("cpu", prior_mode="hinge"),
+}
+
+# (depth, width, height, offset (y, z), noise seed): none is the acceptance test's 32 × 20 × 20 noiseless box
+HELD_OUT = [
+    (24, 16, 16, (0, 0), 100),
+    (28, 24, 12, (3, -2), 101),
+    (34, 12, 20, (-4, 2), 102),
+    (36, 20, 28, (0, 3), 103),
+    (30, 28, 16, (2, 0), 104),
+    (40, 14, 14, (-2, -3), 105),
+]
+
+
+def evaluate(
+    model: object, settings: ProjectionSettings, particles: int = 10, seed: int = 0, scenes: list | None = None
+) -> dict:
+    """One candidate over every held-out scene: the means of the per-scene figures, and the figures."""
+    rows = []
+    for depth, width, height, offset, noise in scenes or HELD_OUT:
+        sc = deep_box(depth=depth, width=width, height=height, offset=offset, noise_seed=noise)
+        obj = ObjectInput("box", sc.frame, sc.known_occupied, sc.known_free)
+        b = SceneBelief(model, "clasp", [obj], num_particles=particles, seed=seed, settings=settings)
+        truth = {"box": sc.truth_points()}
+        _, _, before = b.likelihood(truth)
+        t0 = time.perf_counter()
+        r = b.update([sc.sweep], [sc.contacts[0]])
+        seconds = time.perf_counter() - t0
+        _, _, after = b.likelihood(truth)
+        rows.append(
+            {
+                "scene": f"{depth}x{width}x{height}@{offset}/noise{noise}",
+                "satisfied": r.particles_after / particles,
+                "steps_mean": r.steps_mean,
+                "cd_before_cm": 100 * before,
+                "cd_after_cm": 100 * after if np.isfinite(after) else None,
+                "seconds": seconds,
+            }
+        )
+    sat = float(np.mean([x["satisfied"] for x in rows]))
+    drops = [1 - x["cd_after_cm"] / x["cd_before_cm"] if x["cd_after_cm"] is not None else 0.0 for x in rows]
+    return {
+        "satisfied": sat,
+        "cd_drop": float(np.mean(drops)),
+        "score": sat * max(0.0, float(np.mean(drops))),
+        "steps_mean": float(np.mean([x["steps_mean"] for x in rows])),
+        "seconds": float(np.sum([x["seconds"] for x in rows])),
+        "scenes": rows,
+    }
+
+
+def run(
+    model: object,
+    particles: int = 10,
+    candidates: dict[str, ProjectionSettings] | None = None,
+    scenes: list | None = None,
+) -> dict:
+    """Evaluate every candidate; returns {"chosen": name, "settings": {...}, "table": {name: summary}}."""
+    table = {name: evaluate(model, s, particles, scenes=scenes) for name, s in (candidates or CANDIDATES).items()}
+    chosen = max(table, key=lambda n: (table[n]["score"], table[n]["satisfied"]))
+    return {"chosen": chosen, "settings": asdict((candidates or CANDIDATES)[chosen]), "table": table}
+
+
+def projection_entry(result: dict, particles: int) -> dict:
+    """The model JSON's "projection" value: the chosen fields (backend-independent) plus the sweep record."""
+    fields = {k: v for k, v in result["settings"].items() if k not in ("backend", "chunk", "sparse")}
+    summary = {name: {k: round(v, 4) for k, v in row.items() if k != "scenes"} for name, row in result["table"].items()}
+    return {
+        **fields,
+        "sweep": {
+            "chosen": result["chosen"],
+            "rule": "max satisfied fraction × mean relative CD drop, one clasp update (sweep + back contact)",
+            "particles": particles,
+            "scenes": [f"{d}x{w}x{h}@{o}/noise{n}" for d, w, h, o, n in HELD_OUT],
+            "candidates": summary,
+            "command": f"python -m server.belief.sweep <model> --particles {particles} --write",
+        },
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    import torch
+
+    from server.models import WEIGHTS_DIR, load_model
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("model")
+    p.add_argument("--particles", type=int, default=10)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--write", action="store_true", help="write the chosen settings into the model's JSON")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    model = load_model(args.model)
+    result = run(model, args.particles)
+    print(f"{'candidate':<16} {'satisfied':>9} {'CD drop':>8} {'score':>6} {'steps':>6} {'seconds':>8}")
+    for name, row in result["table"].items():
+        print(
+            f"{name:<16} {row['satisfied']:9.2f} {row['cd_drop']:8.2f} {row['score']:6.3f}"
+            f" {row['steps_mean']:6.1f} {row['seconds']:8.1f}"
+        )
+    print(f"chosen: {result['chosen']}")
+    entry = projection_entry(result, args.particles)
+    if args.write:
+        path = WEIGHTS_DIR / f"{args.model}.json"
+        doc = json.loads(path.read_text())
+        doc["projection"] = entry
+        path.write_text(json.dumps(doc, indent=2) + "\n")
+        print(f"wrote the projection settings into {path}")
+    else:
+        print(json.dumps(entry, indent=2))
+
+
+if __name__ == "__main__":
+    main()
