@@ -5,6 +5,7 @@ SIGKILL runs no shutdown hook, so whatever survives was on disk when the server 
 
 from __future__ import annotations
 
+import signal
 import threading
 import time
 from pathlib import Path
@@ -59,6 +60,14 @@ def test_kill9_after_k_acknowledged_observations(launch: Any, tmp_path: Path, bo
         # and the restored scene keeps going
         nxt = api.post("/v1/scenes/dur/observations", json=bodies.noop(K + 1))
         assert nxt.status_code == 200 and nxt.json()["belief_version"] == K + 1
+    again.stop()  # a graceful stop (SIGTERM: lifespan shutdown closes bridge and store) exits cleanly too
+    log = again.log.read_text()
+    # uvicorn re-raises the signal it handled after its graceful shutdown, so -SIGTERM is the clean exit
+    assert again.proc is not None and again.proc.returncode in (0, -signal.SIGTERM), log[-2000:]
+    assert "Traceback" not in log and "ERROR" not in log, log[-2000:]
+    with launch(state_dir).client() as api:
+        assert api.get("/v1/scenes/dur").json()["observations"] == K + 1
+        assert {s["scene_id"] for s in api.get("/v1/scenes").json()["scenes"]} == {"dur", "replay"}
 
 
 def test_kill9_during_an_update_keeps_the_last_acknowledged_state(launch: Any, tmp_path: Path, bodies: Any) -> None:
