@@ -51,17 +51,23 @@ class LinkField:
         if not ok.any():
             return out
         g = f[ok]
-        i0 = np.minimum(np.floor(g).astype(np.int64), shape - 2)
-        t = g - i0
-        acc = np.zeros(len(g))
-        for dx in (0, 1):
-            wx = t[:, 0] if dx else 1 - t[:, 0]
-            for dy in (0, 1):
-                wy = t[:, 1] if dy else 1 - t[:, 1]
-                for dz in (0, 1):
-                    wz = t[:, 2] if dz else 1 - t[:, 2]
-                    acc += wx * wy * wz * self.sdf[i0[:, 0] + dx, i0[:, 1] + dy, i0[:, 2] + dz]
-        out[ok] = acc
+        i0 = np.minimum(g.astype(np.int64), shape - 2)  # g >= 0, so truncation is floor
+        t = (g - i0).astype(np.float32)
+        sy, sz = int(shape[1]), int(shape[2])
+        base = (i0[:, 0] * sy + i0[:, 1]) * sz + i0[:, 2]
+        v = self.sdf.reshape(-1)
+        tx, ty, tz = t[:, 0], t[:, 1], t[:, 2]
+
+        def lerp_z(b: np.ndarray) -> np.ndarray:
+            lo = v[b]
+            return lo + (v[b + 1] - lo) * tz
+
+        y0 = lerp_z(base)
+        y0 = y0 + (lerp_z(base + sz) - y0) * ty
+        x1 = base + sy * sz
+        y1 = lerp_z(x1)
+        y1 = y1 + (lerp_z(x1 + sz) - y1) * ty
+        out[ok] = y0 + (y1 - y0) * tx
         return out
 
 
@@ -177,26 +183,50 @@ class Robot:
         return HALF_DIAGONAL * frame.voxel_size
 
 
+_CROSS: dict[tuple[Frame, Frame], tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _cross(a: Frame, b: Frame) -> tuple[np.ndarray, np.ndarray]:
+    """For every voxel of `a` (C order): whether its centre lies in `b`, and the flat index of b's voxel there."""
+    key = (a, b)
+    if key not in _CROSS:
+        idx = b.to_index(a.centres())
+        inside = b.inside(idx)
+        flat = np.zeros(len(idx), dtype=np.int64)
+        flat[inside] = np.ravel_multi_index(tuple(idx[inside].T), b.shape)
+        _CROSS[key] = (inside, flat)
+    return _CROSS[key]
+
+
+def frame_grids(robot: Robot, q: np.ndarray, frames: list[Frame], overlap: bool = False) -> list[np.ndarray]:
+    """Per object frame, the dense grid of voxels the robot occupies at `q` (see `frame_points` for the rules)."""
+    grids = [robot.occupied_in_frame(q, f, robot.chs_inflation(f) if overlap else 0.0) for f in frames]
+    if overlap or len(frames) < 2:
+        return grids
+    kept = []
+    for i, (fi, gi) in enumerate(zip(frames, grids, strict=True)):
+        keep = gi.reshape(-1).copy()
+        for j, (fj, gj) in enumerate(zip(frames, grids, strict=True)):
+            if i != j and keep.any():
+                inside, flat = _cross(fi, fj)
+                keep &= ~inside | gj.reshape(-1)[flat]
+        kept.append(keep.reshape(gi.shape))
+    return kept
+
+
+def grid_points(frames: list[Frame], grids: list[np.ndarray]) -> np.ndarray:
+    """(N, 3) world centres of the set voxels of every frame's grid."""
+    pts = [f.to_world(np.argwhere(g)) for f, g in zip(frames, grids, strict=True)]
+    return np.concatenate(pts) if pts else np.zeros((0, 3))
+
+
 def frame_points(robot: Robot, q: np.ndarray, frames: list[Frame], overlap: bool = False) -> np.ndarray:
     """(N, 3) world centres of the object-frame voxels the robot occupies at `q`, over every object's frame.
 
     Points are voxel centres of the objects' own grids, so the server floors them back into exactly those voxels.
     With `overlap` (CHS, IG waypoints) a voxel counts if it overlaps the robot. Without it (free space) the voxel's
-    centre must be inside the robot, and where frames overlap a point is kept only if every frame containing it
-    also has its voxel there inside the robot (a centre of one grid may fall in a voxel of another that is not).
+    centre must be inside the robot, and where frames overlap a voxel is kept only if, in every other frame
+    containing its centre, that frame's voxel is inside the robot too (a centre of one grid may fall in a voxel
+    of another that is not).
     """
-    grids = [robot.occupied_in_frame(q, f, robot.chs_inflation(f) if overlap else 0.0) for f in frames]
-    points = [f.to_world(np.argwhere(g)) for f, g in zip(frames, grids, strict=True)]
-    if not overlap and len(frames) > 1:
-        kept = []
-        for i, pts in enumerate(points):
-            keep = np.ones(len(pts), dtype=bool)
-            for j, (f, g) in enumerate(zip(frames, grids, strict=True)):
-                if i == j:
-                    continue
-                idx = f.to_index(pts)
-                inside = f.inside(idx)
-                keep[inside] &= g[idx[inside, 0], idx[inside, 1], idx[inside, 2]]
-            kept.append(pts[keep])
-        points = kept
-    return np.concatenate(points) if points else np.zeros((0, 3))
+    return grid_points(frames, frame_grids(robot, q, frames, overlap))

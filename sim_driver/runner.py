@@ -40,7 +40,7 @@ from sim_driver.camera import see
 from sim_driver.contact import Contact, ObjectTruth, sense
 from sim_driver.planner import HOME, Context, IGStrategy, Motion, ScriptedStrategy
 from sim_driver.record import Recorder
-from sim_driver.robot import Robot, frame_points
+from sim_driver.robot import Robot, frame_grids, frame_points, grid_points
 from sim_driver.world import World
 
 DEFAULT_MODELS = {"shallow_box": "aab", "deep_box": "aab", "mug": "mug", "pybullet_mug": "mug", "multi": "aab"}
@@ -120,8 +120,11 @@ def observation_of(
 ) -> tuple[Observation, int]:
     """The Observation of an executed motion (`waypoints` up to and including the contact one, if any)."""
     n_free = len(waypoints) - (1 if contact is not None else 0)
-    free = [frame_points(robot, q, frames) for q in waypoints[:n_free]]
-    free_pts = np.unique(np.concatenate(free), axis=0) if free else np.zeros((0, 3))
+    union = [np.zeros(f.shape, dtype=bool) for f in frames]
+    for q in waypoints[:n_free]:
+        for u, g in zip(union, frame_grids(robot, q, frames), strict=True):
+            u |= g
+    free_pts = grid_points(frames, union)
     body: dict = {"seq": seq, "free": [PointSet.from_array(free_pts)] if len(free_pts) else []}
     if contact is not None:
         chs = frame_points(robot, waypoints[-1], frames, overlap=True)
