@@ -82,10 +82,11 @@ class _Scene:
     update_lock: threading.Lock = field(default_factory=threading.Lock)
     lock: threading.RLock = field(default_factory=threading.RLock)
     deleted: bool = False
+    last_seq: int | None = None
 
-    @property
-    def last_seq(self) -> int | None:
-        return max(self.results) if self.results else None
+    def __post_init__(self) -> None:
+        if self.results and self.last_seq is None:
+            self.last_seq = max(self.results)
 
 
 class BeliefService:
@@ -172,13 +173,8 @@ class BeliefService:
         scene_id = req.scene_id or new_scene_id()
         seed = req.seed if req.seed is not None else secrets.randbelow(MAX_SEED)
         request = req.model_copy(update={"scene_id": scene_id, "seed": seed})
-        with self._lock:
+        with self._lock:  # fail fast before the encoder runs; checked again when the scene is inserted
             self._check_free(scene_id)
-            if len(self._scenes) >= self._settings.max_scenes:
-                raise InvalidInput(
-                    f"this server holds {len(self._scenes)} scenes, at most {self._settings.max_scenes}; delete one",
-                    code="too_large_request",
-                )
         objects = self._object_inputs(request, model)
         engine = _engine()
         projection = self._projection(model, request.projection)
@@ -280,6 +276,7 @@ class BeliefService:
             with scene.lock:
                 scene.belief = work
             scene.results[obs.seq] = result_json
+            scene.last_seq = obs.seq
             if self._metrics:
                 self._metrics.on_update(scene_id, seconds, result.particles_after, result.projections_failed)
             self._notify(result)  # under the update lock, so publications of one scene keep their order
@@ -413,8 +410,14 @@ class BeliefService:
         raise SceneNotFound(f"no scene {scene_id!r}")
 
     def _check_free(self, scene_id: str) -> None:
+        """Under `_lock`: the id is not taken and there is room for one more scene."""
         if scene_id in self._scenes or scene_id in self._unavailable:
             raise SceneExists(f"scene {scene_id!r} already exists")
+        if len(self._scenes) >= self._settings.max_scenes:
+            raise InvalidInput(
+                f"this server holds {len(self._scenes)} scenes, at most {self._settings.max_scenes}; delete one",
+                code="too_large_request",
+            )
 
     def _summary(self, scene: _Scene) -> SceneSummary:
         with scene.lock:
