@@ -86,6 +86,8 @@ def _start(settings: Settings, metrics: ServiceMetrics, stack: ExitStack) -> Bel
             bridge = bridge_cls(service, settings)
             bridge.start()
             stack.callback(bridge.close)
+            if isinstance(getattr(bridge, "stats", None), dict):
+                metrics.watch_counters("clasp_zenoh", lambda: bridge.stats)
     return service
 
 

@@ -9,9 +9,12 @@ alive, projection failures) that tells an operator a belief has collapsed before
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Callable, Iterator, Mapping
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client.core import CounterMetricFamily
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
+from prometheus_client.registry import Collector
 
 __all__ = ["CONTENT_TYPE_LATEST", "ServiceMetrics"]
 
@@ -80,6 +83,26 @@ class ServiceMetrics:
     def set_scene_count(self, n: int) -> None:
         self.scenes.set(n)
 
+    def watch_counters(self, prefix: str, counters: Callable[[], Mapping[str, int]]) -> None:
+        """Expose a component's own counters (e.g. the Zenoh bridge's `stats`) as ``{prefix}_{name}_total``.
+
+        Read at scrape time, so the component keeps its plain dict and knows nothing of Prometheus.
+        """
+        self.registry.register(_CounterView(prefix, counters))
+
     def render(self) -> bytes:
         """The Prometheus text exposition of this registry."""
         return generate_latest(self.registry)
+
+
+class _CounterView(Collector):
+    def __init__(self, prefix: str, counters: Callable[[], Mapping[str, int]]) -> None:
+        self.prefix = prefix
+        self.counters = counters
+
+    def collect(self) -> Iterator[CounterMetricFamily]:
+        for name, value in sorted(dict(self.counters()).items()):
+            yield CounterMetricFamily(f"{self.prefix}_{name}", f"{self.prefix} counter {name}", value=float(value))
+
+    def describe(self) -> list:
+        return []  # generated at scrape time; nothing to check at registration

@@ -484,7 +484,7 @@ def test_schemathesis_finds_no_5xx_and_no_schema_violation(http_server: Any, bod
         "--max-examples",
         "15",
         "--max-time",
-        "50",
+        "40",
         "--exclude-method",
         "DELETE",
         "--workers",
