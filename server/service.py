@@ -6,9 +6,11 @@ nor Zenoh. Methods are synchronous and thread-safe so the adapters can run them 
 
 Concurrency: each scene has an update lock that serializes its observations (the seq order matters) and a state
 lock held only for the instants its belief is read or swapped, so reads of a scene and everything on other scenes
-proceed while an update projects. Nothing is half-applied: an observation is validated, run on a copy of the
-belief, written to the store together with its result in one transaction, and only then swapped in and
-acknowledged. A repeated seq answers from the stored result; listeners hear only about applied updates.
+proceed while an update projects; at most `max_concurrent_updates` projections run at once across scenes.
+
+Nothing is half-applied: an observation is validated, run on a copy of the belief, written to the store together
+with its result in one transaction, and only then swapped in and acknowledged. A repeated seq answers from the
+stored result; listeners hear only about applied updates.
 """
 
 from __future__ import annotations
@@ -107,6 +109,7 @@ class BeliefService:
         self._scenes: dict[str, _Scene] = {}
         self._unavailable: dict[str, str] = {}  # stored scenes that could not be restored, and why
         self._lock = threading.Lock()
+        self._projecting = threading.BoundedSemaphore(settings.max_concurrent_updates)
         self._listeners: list[Listener] = []
         self._closed = False
         self._restore()
@@ -260,7 +263,8 @@ class BeliefService:
             work = self._working_copy(scene)
             started = time.perf_counter()
             try:
-                update = work.update(free, contacts, true_contacts)
+                with self._projecting:  # bounds memory and CPU oversubscription; reads never wait on it
+                    update = work.update(free, contacts, true_contacts)
             except ClaspError:
                 self._count_rejected("invalid")
                 raise

@@ -72,7 +72,21 @@ class FakeBelief:
     def particles_alive(self) -> int:
         return len(self.z)
 
+    running = 0  # updates in progress right now, and the most seen at once
+    most_running = 0
+    count_lock = threading.Lock()
+
     def update(self, free: list, contacts: list, true_contacts: Any) -> dict:
+        with FakeBelief.count_lock:
+            FakeBelief.running += 1
+            FakeBelief.most_running = max(FakeBelief.most_running, FakeBelief.running)
+        try:
+            return self._update(free, contacts)
+        finally:
+            with FakeBelief.count_lock:
+                FakeBelief.running -= 1
+
+    def _update(self, free: list, contacts: list) -> dict:
         FakeBelief.gate.wait(5)
         pts = np.concatenate(free) if free else np.zeros((0, 3))
         if len(pts) and pts[:, 0].max() > 1e6:
@@ -413,3 +427,21 @@ def test_depth_image_creation_builds_frames_around_each_label(make) -> None:
         svc.create_scene(
             req.model_copy(update={"scene_id": "c", "depth_image": DepthImage.from_array(np.full((h, w), np.nan), cam)})
         )
+
+
+def test_concurrent_projections_are_bounded(make) -> None:
+    svc = make(max_concurrent_updates=2)
+    for name in "abcd":
+        svc.create_scene(_create(name))
+    FakeBelief.gate.clear()
+    FakeBelief.most_running = 0
+    threads = [threading.Thread(target=svc.observe, args=(name, _obs(1))) for name in "abcd"]
+    for t in threads:
+        t.start()
+    time.sleep(0.2)
+    assert FakeBelief.running == 2, "two project, two queue"
+    assert svc.get_scene("d").observations == 0, "reads do not queue behind them"
+    FakeBelief.gate.set()
+    for t in threads:
+        t.join(5)
+    assert FakeBelief.most_running == 2 and all(svc.get_scene(n).observations == 1 for n in "abcd")
