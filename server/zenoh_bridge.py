@@ -11,9 +11,10 @@ What it declares, with the default prefix ``clasp`` (keys come from `shared.keys
 - a liveliness token ``clasp/servers/{zid}`` for as long as the bridge runs.
 
 Zenoh calls the handlers on its own few threads, so nothing slow runs there: queries go to a small thread pool,
-and observations go to a per-scene FIFO drained by that pool. The FIFO matters: observations of one scene must be
-applied in the order they were published (a later seq applied first would turn the earlier one into a 409), while
-different scenes may update concurrently.
+and observations go to a per-scene FIFO drained by a second pool. The FIFO matters: observations of one scene must
+be applied in the order they were published (a later seq applied first would turn the earlier one into a 409),
+while different scenes may update concurrently (up to `update_workers` at once). The pools are separate so that
+updates, which project for seconds, never hold up queries.
 """
 
 from __future__ import annotations
@@ -138,15 +139,20 @@ class ZenohBridge:
     counter is only ever incremented under `_lock`.
     """
 
-    def __init__(self, service: BeliefService, settings: Settings, *, workers: int = 4) -> None:
+    def __init__(
+        self, service: BeliefService, settings: Settings, *, workers: int = 4, update_workers: int = 2
+    ) -> None:
         self._service = service
         self._settings = settings
         self._prefix = keys.validate_prefix(settings.zenoh_prefix)
         self._max_payload = int(getattr(settings, "max_body_bytes", 64 * 1024 * 1024))
+        # two pools, so that long updates (seconds of projection) never hold up the queries of other scenes
         self._workers = workers
+        self._update_workers = update_workers
         self._lock = threading.Lock()
         self._session: zenoh.Session | None = None
-        self._pool: ThreadPoolExecutor | None = None
+        self._pool: ThreadPoolExecutor | None = None  # queries
+        self._update_pool: ThreadPoolExecutor | None = None  # per-scene observation drains
         self._declared: list[Any] = []
         self._queues: dict[str, deque[bytes]] = {}
         self._draining: set[str] = set()
@@ -178,12 +184,12 @@ class ZenohBridge:
         """Open the session and declare the subscriber, queryables and liveliness token."""
         if self._session is not None:
             return
-        self._pool = ThreadPoolExecutor(max_workers=self._workers, thread_name_prefix="zenoh-bridge")
+        self._pool = ThreadPoolExecutor(max_workers=self._workers, thread_name_prefix="zenoh-query")
+        self._update_pool = ThreadPoolExecutor(max_workers=self._update_workers, thread_name_prefix="zenoh-update")
         try:
             session = zenoh.open(zenoh_config(self._settings))
         except Exception:  # e.g. the listen port is taken: leave nothing running behind
-            self._pool.shutdown(wait=False)
-            self._pool = None
+            self._shutdown_pools()
             raise
         self._session = session
         try:
@@ -217,10 +223,15 @@ class ZenohBridge:
             except Exception:  # closing must go on whatever one entity says
                 log.debug("undeclare failed", exc_info=True)
         self._declared.clear()
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
+        self._shutdown_pools()
         session.close()
+
+    def _shutdown_pools(self) -> None:
+        """Queued work is dropped (never acknowledged); what runs finishes, so no update is cut in half."""
+        pools, self._pool, self._update_pool = (self._pool, self._update_pool), None, None
+        for pool in pools:
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
 
     def __enter__(self) -> ZenohBridge:
         self.start()
@@ -233,8 +244,8 @@ class ZenohBridge:
         with self._lock:
             self.stats[name] += by
 
-    def _submit(self, fn: Callable[..., None], *args: Any) -> bool:
-        pool = self._pool
+    def _submit(self, fn: Callable[..., None], *args: Any, updates: bool = False) -> bool:
+        pool = self._update_pool if updates else self._pool
         if pool is None:
             return False
         try:
@@ -265,7 +276,7 @@ class ZenohBridge:
             if scene_id in self._draining:
                 return
             self._draining.add(scene_id)
-        if not self._submit(self._drain, scene_id):
+        if not self._submit(self._drain, scene_id, updates=True):
             with self._lock:
                 self._draining.discard(scene_id)
 

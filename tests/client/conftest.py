@@ -50,6 +50,7 @@ class FakeService:
         self.scenes: dict[str, dict] = {}
         self.listeners: list[Callable[[ObservationResult], None]] = []
         self.calls: list[str] = []
+        self.release = threading.Event()
 
     def ready(self) -> bool:
         return True
@@ -102,6 +103,8 @@ class FakeService:
 
     def observe(self, scene_id: str, obs: Observation) -> ObservationResult:
         self.calls.append(f"observe:{obs.seq}")
+        if scene_id.startswith("slow"):  # a long projection, until the test releases it (bounded)
+            self.release.wait(timeout=10)
         with self.lock:
             s = self._scene(scene_id)
             if obs.seq in s["results"]:

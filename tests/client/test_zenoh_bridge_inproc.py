@@ -202,3 +202,20 @@ def test_a_taken_port_fails_start_cleanly(fake_service, bridge, zenoh_endpoint):
         second.start()
     assert second.zid is None
     second.close()  # a no-op, not an error
+
+
+def test_long_updates_do_not_hold_up_queries(zc, fake_service, make_create):
+    for sid in ("slow1", "slow2", "fast"):
+        zc.create_scene(make_create(sid))
+    try:
+        zc.publish_observation("slow1", _obs(1))
+        zc.publish_observation("slow2", _obs(1))  # both update workers are now busy
+        time.sleep(0.2)
+        started = time.monotonic()
+        for _ in range(5):
+            assert zc.get_scene("fast").belief_version == 0
+            assert zc.samples("slow1", n=1).belief_version == 0
+        assert time.monotonic() - started < 3
+    finally:
+        fake_service.release.set()
+    assert zc.wait_for_belief("slow1", 1, timeout=10).belief_version == 1
