@@ -458,7 +458,9 @@ def test_update_runs_off_the_event_loop(api: httpx.Client, bodies: Any) -> None:
     t.join(300)
     assert result["r"].status_code == 200
     assert checks >= 1, "the update finished before it could be observed; make it slower"
-    assert worst < 2.0, f"a read took {worst:.2f}s during an update"
+    seconds = result["r"].json()["seconds"]
+    # a read that waited on the update would take about as long as the update itself
+    assert worst < max(0.25, 0.5 * seconds), f"a read took {worst:.2f}s during a {seconds:.2f}s update"
 
 
 def test_schemathesis_finds_no_5xx_and_no_schema_violation(http_server: Any, bodies: Any, tmp_path: Path) -> None:
