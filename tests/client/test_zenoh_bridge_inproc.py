@@ -219,3 +219,17 @@ def test_long_updates_do_not_hold_up_queries(zc, fake_service, make_create):
     finally:
         fake_service.release.set()
     assert zc.wait_for_belief("slow1", 1, timeout=10).belief_version == 1
+
+
+def test_a_client_rides_out_a_server_restart(fake_service, zenoh_endpoint, make_create):
+    from server.settings import Settings
+    from server.zenoh_bridge import ZenohBridge
+
+    settings = Settings(zenoh_listen=[zenoh_endpoint])
+    fake_service.create_scene(SceneCreate.model_validate(make_create("s1")))
+    with ZenohBeliefClient(connect=[zenoh_endpoint], discovery_timeout=10.0) as client:  # before the server
+        with ZenohBridge(fake_service, settings, workers=1):
+            assert client.observe("s1", _obs(1)).belief_version == 1
+        with ZenohBridge(fake_service, settings, workers=1):  # same endpoint: the peer session reconnects
+            assert client.get_scene("s1").belief_version == 1
+            assert client.observe("s1", _obs(2)).belief_version == 2

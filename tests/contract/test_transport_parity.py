@@ -269,3 +269,15 @@ def test_fake_driver_command_line(server, capsys, scene_id):
     assert main([*argv, "--steps", "2", "--max-steps", "2"]) == 0
     out = capsys.readouterr().out
     assert f"created {sid}" in out and "seq 2: version 2" in out
+
+
+def test_metrics_count_zenoh_traffic(server, zc):
+    zc.healthz()
+    with pytest.raises(SceneNotFound):
+        zc.get_scene("no-such-scene")
+    text = httpx.get(f"{server.http_url}/metrics", timeout=10).text
+    counters = {
+        line.split()[0]: float(line.split()[1]) for line in text.splitlines() if line.startswith("clasp_zenoh_")
+    }
+    assert counters.get("clasp_zenoh_queries_total", 0) >= 1
+    assert counters.get("clasp_zenoh_query_errors_total", 0) >= 1
