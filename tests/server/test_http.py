@@ -508,3 +508,21 @@ def test_schemathesis_finds_no_5xx_and_no_schema_violation(http_server: Any, bod
         metrics = api.get("/metrics").text
     reached = 'code="200",method="POST",route="/v1/scenes/{scene_id}/observations"'
     assert reached in metrics, "generated observations were applied, not all rejected"
+
+
+def test_not_ready_until_the_lifespan_has_run(tmp_path: Path) -> None:
+    """Before startup (or after shutdown) the app answers 503 not_ready rather than failing inside a route."""
+    from fastapi.testclient import TestClient
+
+    from server.app import create_app
+    from server.settings import Settings
+
+    app = create_app(Settings(state_dir=tmp_path, models=["tiny"], zenoh_enabled=False))
+    client = TestClient(app)  # not entered: the lifespan does not run
+    assert client.get("/healthz").status_code == 200
+    for path in ("/readyz", "/v1/models", "/v1/scenes"):
+        r = client.get(path)
+        assert r.status_code == 503 and r.json()["code"] == "not_ready", path
+    with TestClient(app) as running:
+        assert running.get("/readyz").status_code == 200
+    assert client.get("/readyz").status_code == 503, "not ready again once shut down"
