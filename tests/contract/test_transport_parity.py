@@ -281,3 +281,26 @@ def test_metrics_count_zenoh_traffic(server, zc):
     }
     assert counters.get("clasp_zenoh_queries_total", 0) >= 1
     assert counters.get("clasp_zenoh_query_errors_total", 0) >= 1
+
+
+def test_the_typed_http_client_covers_every_route(server, http, scene_id, make_body):
+    import asyncio
+
+    from client import AsyncBeliefClient
+
+    assert http.healthz() and http.readyz()
+    assert "tiny" in [m.name for m in http.models()]
+    sid = scene_id("routes")
+    created = http.create_scene(make_body(BoxWorld.random(seed=8), sid))
+    assert sid in [s.scene_id for s in http.list_scenes().scenes]
+    assert http.get_scene(sid) == created
+
+    async def async_side() -> None:
+        async with AsyncBeliefClient(server.http_url) as ac:
+            assert await ac.get_scene(sid) == created
+            assert (await ac.samples(sid, n=1, format="points")).belief_version == 0
+
+    asyncio.run(async_side())
+    assert http.delete_scene(sid) is None
+    with pytest.raises(SceneNotFound):
+        http.get_scene(sid)
