@@ -89,6 +89,8 @@ def _sim_config(**kw: object) -> object:
         raise typer.BadParameter(f"unknown scene {kw['scene']!r}; one of {', '.join(SCENES)}", param_hint="--scene")
     if kw["strategy"] not in STRATEGIES:
         raise typer.BadParameter(f"one of {', '.join(STRATEGIES)}", param_hint="--strategy")
+    if kw.get("create_from", "grids") not in ("grids", "depth"):
+        raise typer.BadParameter("grids or depth", param_hint="--create-from")
     return SimConfig(**kw)
 
 
@@ -109,6 +111,9 @@ def sim(
     particles: int = typer.Option(100, help="particles of the scene"),
     noise: bool = typer.Option(True, "--noise/--no-noise", help="the paper's depth noise on the camera image"),
     gui: bool = typer.Option(False, "--gui", help="open PyBullet's GUI instead of DIRECT"),
+    create_from: str = typer.Option(
+        "grids", help="grids (send each object's 2.5-D views) | depth (send the depth image; the server carves)"
+    ),
 ) -> None:
     """Run the simulated KUKA iiwa against a running belief server, printing a row per observation."""
     from pathlib import Path
@@ -125,6 +130,7 @@ def sim(
         strategy=strategy,
         noise=noise,
         gui=gui,
+        create_from=create_from,
     )
     out = Path(output) if output else None
     rec = Path(record) if record else None

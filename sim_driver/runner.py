@@ -20,10 +20,13 @@ from typing import Protocol
 
 import numpy as np
 
+from shared.geometry import view_from_depth
 from shared.schemas import (
     Candidate,
+    DepthImage,
     InformationGainRequest,
     InformationGainResult,
+    LabelledObject,
     LikelihoodRequest,
     LikelihoodResult,
     ObjectView,
@@ -33,10 +36,11 @@ from shared.schemas import (
     Samples,
     SceneCreate,
     SceneSummary,
+    Segmentation,
     VoxelGrid,
 )
+from sim_driver.camera import Image, see
 from sim_driver.camera import ObjectView as SimView
-from sim_driver.camera import see
 from sim_driver.contact import Contact, ObjectTruth, sense
 from sim_driver.planner import HOME, Context, IGStrategy, Motion, ScriptedStrategy
 from sim_driver.record import Recorder
@@ -76,6 +80,7 @@ class SimConfig:
     n_samples: int = 10  # sampled worlds for the goal TSRs (paper: 10)
     scene_id: str | None = None
     gui: bool = False
+    create_from: str = "grids"  # "grids": send each object's views; "depth": send the image, the server carves
 
     def model_name(self) -> str:
         return self.model or DEFAULT_MODELS[self.scene]
@@ -115,6 +120,20 @@ def creation_request(config: SimConfig, views: list[SimView]) -> SceneCreate:
     )
 
 
+def depth_request(config: SimConfig, image: Image, labels: dict[str, int]) -> SceneCreate:
+    """The depth-image form of SceneCreate: the raw (noisy) image and segmentation, one label per object."""
+    return SceneCreate(
+        scene_id=config.scene_id,
+        model=config.model_name(),
+        method=config.method,
+        num_particles=config.num_particles,
+        seed=config.seed,
+        objects=[LabelledObject(object_id=k, label=v) for k, v in labels.items()],
+        depth_image=DepthImage.from_array(image.depth, image.camera),
+        segmentation=Segmentation.from_array(image.segmentation),
+    )
+
+
 def observation_of(
     robot: Robot, frames: list, waypoints: np.ndarray, contact: Contact | None, seq: int
 ) -> tuple[Observation, int]:
@@ -137,6 +156,8 @@ class Simulation:
     """A run in progress: owns its World; call `start()` once, then `step()` until it returns None."""
 
     def __init__(self, config: SimConfig, client: BeliefAPI, recorder: Recorder | None = None) -> None:
+        if config.create_from not in ("grids", "depth"):
+            raise ValueError(f"create_from is 'grids' or 'depth', not {config.create_from!r}")
         if config.strategy not in STRATEGIES:
             raise ValueError(f"unknown strategy {config.strategy!r}; one of {', '.join(STRATEGIES)}")
         self.config = config
@@ -182,13 +203,28 @@ class Simulation:
     def start(self) -> Step:
         """See the scene, create it on the server, record the request and truth; step 0 (vision only)."""
         t0 = time.perf_counter()
-        _, self.views = see(self.world, self.rng if self.config.noise else None, voxel_size=self.robot.voxel_size)
+        image, self.views = see(self.world, self.rng if self.config.noise else None, voxel_size=self.robot.voxel_size)
+        if self.config.create_from == "depth":
+            request = depth_request(self.config, image, {o.object_id: o.body for o in self.world.objects})
+            summary = self.client.create_scene(request)
+            # the server placed the frames: carve the same image into them, so robot and server share grids
+            frames = {o.object_id: o.frame() for o in summary.objects}
+            self.views = [
+                SimView(
+                    v.object_id,
+                    v.label,
+                    frames[v.object_id],
+                    *view_from_depth(image.camera, image.depth, image.segmentation == v.label, frames[v.object_id]),
+                )
+                for v in self.views
+            ]
+        else:
+            request = creation_request(self.config, self.views)
+            summary = self.client.create_scene(request)
         self.truths = [
             ObjectTruth(obj, v.frame, self.world.truth_grid(obj, v.frame))
             for obj, v in zip(self.world.objects, self.views, strict=True)
         ]
-        request = creation_request(self.config, self.views)
-        summary = self.client.create_scene(request)
         self.scene_id = summary.scene_id
         if self.recorder is not None:
             self.recorder.write(

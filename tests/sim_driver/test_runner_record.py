@@ -122,3 +122,18 @@ def test_multi_object_free_space_is_consistent_in_every_frame() -> None:
         idx = idx[t.frame.inside(idx)]
         assert len(idx) > 100
         assert not t.occupied[idx[:, 0], idx[:, 1], idx[:, 2]].any(), t.obj.object_id
+
+
+def test_depth_creation_request_carries_the_image_and_labels(world: World) -> None:
+    """`create_from="depth"`: the server gets the raw image and builds the frames with shared.geometry."""
+    from shared.geometry import frame_around
+    from sim_driver.runner import depth_request
+
+    image, (view,) = see(world, np.random.default_rng(0))
+    req = depth_request(SimConfig(), image, {"box": world.objects[0].body})
+    assert req.labelled and req.objects[0].label == world.objects[0].body
+    depth = req.depth_image.to_array()
+    assert np.array_equal(np.isfinite(depth), np.isfinite(image.depth))
+    labels = req.segmentation.to_array(image.camera.height, image.camera.width)
+    points = req.depth_image.camera().backproject(depth, labels == world.objects[0].body)
+    assert np.allclose(frame_around(points).origin, view.frame.origin, atol=1e-5)
