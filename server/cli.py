@@ -70,15 +70,106 @@ def serve(
 
 
 @app.command()
-def train() -> None:
+def train(
+    dataset: str = typer.Option("aab", help="aab | mug"),
+    network: str = typer.Option("pssnet", help="pssnet | vae_gan"),
+    config: str = typer.Option("cpu", help="named config: tiny (tests), cpu (shipped), paper (authors' width, GPU)"),
+    name: str = typer.Option(None, help="output name (default: the dataset, or <dataset>_vae_gan)"),
+    minutes: float = typer.Option(None, help="wall-clock budget; the learning-rate schedule follows elapsed time"),
+    steps: int = typer.Option(None, help="step budget instead of --minutes"),
+    output: str = typer.Option(None, help="directory for <name>.safetensors + .json (default: server/weights)"),
+    runs: str = typer.Option("runs", help="checkpoints go to <runs>/<name>/"),
+    resume: bool = typer.Option(False, help="continue from <runs>/<name>/checkpoint.* with the same schedule"),
+    batch_size: int = typer.Option(16),
+    lr: float = typer.Option(None, help="peak learning rate (default 2e-3 PSSNet, 1e-4 VAE_GAN generator)"),
+    seed: int = typer.Option(0),
+    threads: int = typer.Option(1, help="torch CPU threads"),
+    eval_shapes: int = typer.Option(1000, help="held-out shapes evaluated at the end (noise on, fixed seed)"),
+    eval_only: bool = typer.Option(False, help="only recompute the held-out figures of <output>/<name> into its JSON"),
+) -> None:
     """Train a shape-completion network and write safetensors + JSON."""
-    _not_yet("train")
+    import json
+
+    from server.train import TrainArgs, evaluate_saved
+    from server.train import train as run_training
+
+    if eval_only:
+        out = name or (dataset if network == "pssnet" else f"{dataset}_{network}")
+        doc = evaluate_saved(out, dataset, output or TrainArgs().output, n=eval_shapes)
+        typer.echo(json.dumps(doc["metrics"], indent=2))
+        return
+    if (minutes is None) == (steps is None):
+        raise typer.BadParameter("give exactly one of --minutes or --steps")
+    args = TrainArgs(
+        dataset=dataset,
+        network=network,
+        config=config,
+        name=name or (dataset if network == "pssnet" else f"{dataset}_{network}"),
+        minutes=minutes,
+        steps=steps,
+        batch_size=batch_size,
+        lr=lr if lr is not None else (2e-3 if network == "pssnet" else 1e-4),
+        seed=seed,
+        threads=threads,
+        runs=runs,
+        resume=resume,
+        eval_boxes=eval_shapes,
+    )
+    if output is not None:
+        args.output = output
+    doc = run_training(args)
+    typer.echo(f"wrote {args.output}/{args.name}.safetensors ({doc['steps']} steps, {doc['train_minutes']} min)")
 
 
 @app.command()
-def models() -> None:
+def models(
+    json_output: bool = typer.Option(False, "--json", help="print a JSON list instead of a table"),
+    weights_dir: str = typer.Option(None, help="directory of *.safetensors + *.json (default: server/weights)"),
+) -> None:
     """List the shipped, trained models."""
-    _not_yet("models")
+    import json
+    from pathlib import Path
+
+    from server.models import load_model, shipped_models
+
+    d = Path(weights_dir) if weights_dir else None
+    rows = [load_model(n, d).summary() for n in shipped_models(d)]
+    if json_output:
+        typer.echo(json.dumps(rows, indent=2))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title="shipped shape models")
+    for col in (
+        "name",
+        "network",
+        "resolution",
+        "latent",
+        "parameters",
+        "IoU mean",
+        "IoU best-of-10",
+        "visible recall",
+    ):
+        table.add_column(col)
+
+    def fmt(metrics: dict, key: str) -> str:
+        v = metrics.get(key)
+        return f"{v:.3f}" if isinstance(v, int | float) else "-"
+
+    for r in rows:
+        m = r["metrics"]
+        table.add_row(
+            r["name"],
+            r["network"],
+            str(r["resolution"]),
+            str(r["latent_size"]),
+            f"{r['parameters']:,}",
+            fmt(m, "iou_mean_decode"),
+            fmt(m, "iou_best_of_n"),
+            fmt(m, "visible_recall"),
+        )
+    Console().print(table)
 
 
 def _sim_config(**kw: object) -> object:
@@ -230,7 +321,6 @@ def service(
         progress=None if json_out else lambda msg: typer.echo(msg, err=True),
     )
     typer.echo(json.dumps(result) if json_out else format_service(result))
-
 
 
 if __name__ == "__main__":

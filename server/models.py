@@ -1,0 +1,203 @@
+"""Shipped shape models: safetensors weights + a JSON sidecar that alone rebuilds the network.
+
+The JSON carries the network kind and its config, so loading never guesses; it is checked against the tensors
+(names and shapes) before anything is copied, and a mismatch fails with `ModelFileError` naming what differs.
+Weights are stored as float16 to keep files a few MB; they are loaded as float32. `torch.load` is never used.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+from torch import Tensor, nn
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+VOXEL_SIZE = 0.01  # metres per voxel of every training set here
+
+
+class ModelFileError(ValueError):
+    """A weights file and its JSON do not describe the same network (or one of them is missing or unreadable)."""
+
+
+@dataclass
+class ShapeModel:
+    """A frozen network plus what the engine needs to use it: config, held-out metrics, projection settings."""
+
+    name: str  # 'aab', 'mug', 'aab_vae_gan', 'tiny'
+    network: str  # 'pssnet' | 'vae_gan'
+    net: nn.Module  # the PSSNet (for vae_gan: its generator), eval mode, requires_grad False
+    config: object  # the net's config dataclass (.resolution, .latent_size)
+    metrics: dict = field(default_factory=dict)
+    projection: dict = field(default_factory=dict)
+    voxel_size: float = VOXEL_SIZE
+    meta: dict = field(default_factory=dict)  # everything else from the JSON (dataset, seed, commit, steps, ...)
+
+    @property
+    def resolution(self) -> int:
+        return self.config.resolution
+
+    @property
+    def latent_size(self) -> int:
+        return self.config.latent_size
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.net.parameters()).device
+
+    def encode(self, known_occupied: Tensor, known_free: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, R, R, R) bool/float each -> mean, logvar (B, L) of the visual prior."""
+        x = torch.stack([known_occupied, known_free], 1).to(self.device, torch.float32)
+        return self.net.encode(x)
+
+    def decode(self, z: Tensor) -> Tensor:
+        """(B, L) -> occupancy logits (B, R, R, R); differentiable in z (projection descends through it)."""
+        return self.net.decode(z)
+
+    def parameters_count(self) -> int:
+        return sum(p.numel() for p in self.net.parameters())
+
+    def summary(self) -> dict:
+        """The `{name, network, resolution, latent_size, parameters, metrics}` row of `clasp models --json`."""
+        return {
+            "name": self.name,
+            "network": self.network,
+            "resolution": self.resolution,
+            "latent_size": self.latent_size,
+            "parameters": self.parameters_count(),
+            "metrics": self.metrics,
+        }
+
+
+def build_net(network: str, config: dict | str) -> tuple[nn.Module, object]:
+    """A freshly initialised network and its config, from a config name or a config dict."""
+    if network == "pssnet":
+        from server.nets.pssnet import PSSNet, PSSNetConfig, get_config
+
+        cfg = get_config(config) if isinstance(config, str) else PSSNetConfig.from_dict(config)
+        return PSSNet(cfg), cfg
+    if network == "vae_gan":
+        from server.nets.pssnet import PSSNetConfig
+        from server.nets.vae_gan import VAE_GAN, get_config
+
+        cfg = get_config(config) if isinstance(config, str) else PSSNetConfig.from_dict(config)
+        return VAE_GAN(cfg), cfg
+    raise ValueError(f"unknown network {network!r}; known: pssnet, vae_gan")
+
+
+def inference_net(network: str, net: nn.Module) -> nn.Module:
+    """The part of a trained network the engine uses: PSSNet itself, or VAE_GAN's generator (no critic)."""
+    return net.vae if network == "vae_gan" else net
+
+
+def _freeze(model: ShapeModel) -> ShapeModel:
+    model.net.eval()
+    for p in model.net.parameters():
+        p.requires_grad_(False)
+    return model
+
+
+def build_untrained(network: str = "pssnet", config: str = "tiny", seed: int = 0) -> ShapeModel:
+    """A randomly initialised, frozen model: for tests that need the interface, not the accuracy."""
+    torch.manual_seed(seed)
+    net, _ = build_net(network, config)
+    gen = inference_net(network, net)
+    name = config if network == "pssnet" else f"{config}_{network}"
+    return _freeze(ShapeModel(name=name, network=network, net=gen, config=gen.config, meta={"config_name": config}))
+
+
+def save_model(
+    directory: Path, name: str, network: str, net: nn.Module, config: object, meta: dict, dtype=torch.float16
+) -> tuple[Path, Path]:
+    """Write <directory>/<name>.safetensors (inference weights only) and <name>.json; returns both paths."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    gen = inference_net(network, net)
+    tensors = {k: v.detach().to("cpu", dtype).contiguous() for k, v in gen.state_dict().items()}
+    weights, sidecar = directory / f"{name}.safetensors", directory / f"{name}.json"
+    tmp = weights.with_suffix(".tmp")
+    save_file(tensors, str(tmp), metadata={"name": name, "network": network})
+    tmp.replace(weights)
+    doc = {
+        "name": name,
+        "network": network,
+        "config": gen.config.to_dict(),
+        "voxel_size": meta.pop("voxel_size", VOXEL_SIZE),
+        "dtype": str(dtype).removeprefix("torch."),
+        "metrics": meta.pop("metrics", {}),
+        "projection": meta.pop("projection", {}),
+        **meta,
+    }
+    sidecar.write_text(json.dumps(doc, indent=2) + "\n")
+    return weights, sidecar
+
+
+def shipped_models(weights_dir: Path | None = None) -> list[str]:
+    """Names of the models whose weights and JSON are both in `weights_dir` (default: the shipped ones)."""
+    d = Path(weights_dir) if weights_dir is not None else WEIGHTS_DIR
+    return sorted(p.stem for p in d.glob("*.safetensors") if p.with_suffix(".json").exists())
+
+
+def _check_tensors(name: str, expected: dict[str, Tensor], found: dict[str, Tensor]) -> None:
+    missing = sorted(set(expected) - set(found))
+    unexpected = sorted(set(found) - set(expected))
+    shapes = [
+        f"{k}: file {tuple(found[k].shape)} vs config {tuple(v.shape)}"
+        for k, v in expected.items()
+        if k in found and tuple(found[k].shape) != tuple(v.shape)
+    ]
+    if missing or unexpected or shapes:
+        parts = []
+        if shapes:
+            parts.append("shape mismatch " + "; ".join(shapes[:4]) + (" ..." if len(shapes) > 4 else ""))
+        if missing:
+            parts.append(f"missing tensors {missing[:4]}{' ...' if len(missing) > 4 else ''}")
+        if unexpected:
+            parts.append(f"unexpected tensors {unexpected[:4]}{' ...' if len(unexpected) > 4 else ''}")
+        raise ModelFileError(f"model {name!r}: the weights do not match the config in its JSON: " + ", ".join(parts))
+
+
+def load_model(name: str, weights_dir: Path | None = None, device: str = "cpu") -> ShapeModel:
+    """Load <weights_dir>/<name>.safetensors + .json into a frozen ShapeModel on `device`."""
+    d = Path(weights_dir) if weights_dir is not None else WEIGHTS_DIR
+    weights, sidecar = d / f"{name}.safetensors", d / f"{name}.json"
+    if not weights.exists() or not sidecar.exists():
+        known = shipped_models(d)
+        raise ModelFileError(f"no model {name!r} in {d} (need {name}.safetensors and {name}.json); found {known}")
+    try:
+        doc = json.loads(sidecar.read_text())
+        network, config = doc["network"], doc["config"]
+    except (json.JSONDecodeError, KeyError) as e:
+        raise ModelFileError(f"model {name!r}: unreadable JSON {sidecar}: {e}") from e
+    try:
+        if network == "vae_gan":
+            from server.nets.pssnet import PSSNet, PSSNetConfig
+
+            cfg = PSSNetConfig.from_dict(config)
+            net = PSSNet(cfg)
+        else:
+            net, cfg = build_net(network, config)
+    except (TypeError, ValueError) as e:
+        raise ModelFileError(f"model {name!r}: invalid config in {sidecar}: {e}") from e
+    try:
+        tensors = load_file(str(weights))
+    except Exception as e:  # safetensors raises its own error types for truncated or foreign files
+        raise ModelFileError(f"model {name!r}: unreadable weights {weights}: {e}") from e
+    _check_tensors(name, net.state_dict(), tensors)
+    net.load_state_dict({k: v.float() for k, v in tensors.items()})
+    net.to(device)
+    meta = {k: v for k, v in doc.items() if k not in ("name", "network", "config", "metrics", "projection")}
+    model = ShapeModel(
+        name=name,
+        network=network,
+        net=net,
+        config=cfg,
+        metrics=doc.get("metrics", {}),
+        projection=doc.get("projection", {}),
+        voxel_size=float(doc.get("voxel_size", VOXEL_SIZE)),
+        meta=meta,
+    )
+    return _freeze(model)

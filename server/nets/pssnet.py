@@ -1,0 +1,276 @@
+"""PSSNet: the probabilistic shape-completion VAE whose latent CLASP projects (DESIGN.md §3, Saund & Berenson 2020).
+
+Input: a 2-channel 64³ grid (known_occupied, known_free) from one view along +x. Output: 64³ occupancy logits.
+The 200-d latent is split into 176 shape features and a 24-d box part (the 8 corners of the object's bounding box,
+in grid coordinates scaled to [-1, 1]). Training follows the authors: the decoder sees the sampled features plus
+the *true* box, and the box part is fitted by a Gaussian NLL, so its variance is calibrated; at inference the box
+is sampled from the encoder's Gaussian. That variance is where the samples' diversity on occluded depth comes from:
+single-view conditional VAEs learn to ignore feature noise, so "best of 10" would equal the mean without it.
+
+Two additions, both switchable in the config, make the narrow network that trains on a 2-core CPU work:
+- coordinate channels on the encoder input, so conv + ReLU + max-pool can read off extents directly
+  (ReLU(coord + occupied·K − K) pooled with max is the occupied voxels' largest coordinate);
+- a soft box rendered from the 24 box dims and fed to every decoder stage, so the decoder only learns the residual
+  between the bounding box and the shape. It stays differentiable in the box corners, which is what projection
+  needs: a contact behind the seen face can pull the back face out.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import asdict, dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+@dataclass
+class PSSNetConfig:
+    resolution: int = 64  # grid side; must be 4·2^k so four pools reach 4³
+    latent_size: int = 200  # authors' 200-d latent
+    box_size: int = 24  # last dims of the latent: 8 corners × 3; 0 disables the box part (VAE_GAN)
+    width: int = 8  # base channels: encoder width·(1,2,4,8), decoder the reverse; the authors used 64
+    encoder_kernel: int = 3  # Conv3d kernel of each encoder block (authors: 2; odd keeps "same" padding symmetric)
+    stem_stride: int = 1  # 2 replaces the first conv + pool by a 2×2×2 stride-2 conv: 8× less work at 64³ on CPU
+    decoder_min_channels: int = 4  # floor on the decoder's channels so the 32³ stage keeps a few at tiny widths
+    coord_channels: bool = True  # append x, y, z coordinates to the encoder input (see module docstring)
+    box_render: bool = True  # feed the rendered soft box to each decoder stage
+    box_tau: float = 0.5  # render edge softness in voxels: sharp enough for 1-voxel IoU, soft enough for gradients
+    pos_weight: float = 3.0  # BCE weight on occupied voxels: measured here to lift recall and IoU for thin boxes
+    kl_weight: float = 1.0  # ELBO weight on the feature KL (reconstruction is a sum over voxels)
+    free_bits: float = 0.0  # KL floor per feature dim (nats); 0 is the plain ELBO
+    box_weight: float = 1.0  # weight of the Gaussian NLL of the true box
+    box_teacher_noise: float = 0.5  # std (voxels) of noise on the true box given to the decoder in training,
+    # so it tolerates the encoder's small box errors at inference
+    logvar_min: float = -12.0  # clamp on predicted log-variances: keeps the NLL finite on exact visible edges
+    logvar_max: float = 4.0
+    extra: dict = field(default_factory=dict)  # free-form notes carried into checkpoints
+
+    @property
+    def feature_size(self) -> int:
+        return self.latent_size - self.box_size
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> PSSNetConfig:
+        names = {f for f in cls.__dataclass_fields__}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown PSSNetConfig fields: {sorted(unknown)}")
+        return cls(**d)
+
+
+CONFIGS: dict[str, PSSNetConfig] = {
+    # trains in seconds: for tests only
+    "tiny": PSSNetConfig(width=2, encoder_kernel=2, stem_stride=2, decoder_min_channels=2),
+    # the shipped CPU models: trains to useful accuracy in about an hour on one core
+    "cpu": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0),
+    # the authors' width (64-128-256-512 encoder, k=2): about 22.5M parameters, for GPUs
+    "paper": PSSNetConfig(width=64, encoder_kernel=2, coord_channels=False, box_render=False, pos_weight=1.0),
+}
+
+
+def get_config(name: str) -> PSSNetConfig:
+    if name not in CONFIGS:
+        raise ValueError(f"unknown PSSNet config {name!r}; known: {sorted(CONFIGS)}")
+    c = CONFIGS[name]
+    return PSSNetConfig.from_dict({**c.to_dict(), "extra": dict(c.extra)})
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# box helpers
+
+
+def box_corners(lo: Tensor, hi: Tensor, resolution: int) -> Tensor:
+    """(B, 3) voxel-index lower corners and exclusive upper corners -> (B, 24) box latent in [-1, 1].
+
+    Corner c = 4·bx + 2·by + bz takes hi on the axes whose bit is set, so dim 3c + a is corner c's axis a.
+    """
+    lo_n = lo.float() / resolution * 2 - 1
+    hi_n = hi.float() / resolution * 2 - 1
+    bits = torch.tensor([[(c >> 2) & 1, (c >> 1) & 1, c & 1] for c in range(8)], dtype=torch.bool, device=lo.device)
+    corners = torch.where(bits[None], hi_n[:, None, :], lo_n[:, None, :])  # (B, 8, 3)
+    return corners.reshape(-1, 24)
+
+
+def box_extents(box: Tensor) -> tuple[Tensor, Tensor]:
+    """(B, 24) box latent -> (lo, hi), each (B, 3) in [-1, 1] units: the mean of the four corners on each side.
+
+    The mean (not min/max) spreads a constraint's gradient over all corners that describe a face.
+    """
+    corners = box.reshape(-1, 8, 3)
+    bits = torch.tensor([[(c >> 2) & 1, (c >> 1) & 1, c & 1] for c in range(8)], dtype=box.dtype, device=box.device)
+    hi = (corners * bits).sum(1) / 4
+    lo = (corners * (1 - bits)).sum(1) / 4
+    return lo, hi
+
+
+def render_box(box: Tensor, resolution: int, tau_voxels: float) -> Tensor:
+    """(B, 24) box latent -> (B, 1, r, r, r) soft occupancy in [0, 1] at grid side `resolution`.
+
+    sigmoid(d / tau) of the signed distance d to the nearest face (positive inside), so every voxel centre inside
+    the box, corners included, is above 0.5 and every one outside below; the distance is the minimum of three
+    per-axis profiles, which costs B·r³ comparisons and no more.
+    """
+    lo, hi = box_extents(box)
+    u = (torch.arange(resolution, device=box.device, dtype=box.dtype) + 0.5) / resolution * 2 - 1  # (r,)
+    d = torch.minimum(u[None, None] - lo[..., None], hi[..., None] - u[None, None])  # (B, 3, r) inside > 0
+    dx, dy, dz = d[:, 0, :, None, None], d[:, 1, None, :, None], d[:, 2, None, None, :]
+    dist = torch.minimum(torch.minimum(dx, dy), dz)  # (B, r, r, r)
+    return torch.sigmoid(dist / (tau_voxels * 2 / resolution))[:, None]
+
+
+def coordinate_grid(resolution: int, device: torch.device, dtype: torch.dtype) -> Tensor:
+    """(1, 3, r, r, r) voxel-centre coordinates in [-1, 1]."""
+    u = (torch.arange(resolution, device=device, dtype=dtype) + 0.5) / resolution * 2 - 1
+    return torch.stack(torch.meshgrid(u, u, u, indexing="ij"))[None]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# modules
+
+
+class EncoderBlock(nn.Module):
+    """Conv3d "same" + ReLU + MaxPool(2): the authors' block; halves the side. With stride 2, a patchifying
+    2×2×2 stride-2 conv + ReLU instead, which halves the side without ever holding full-resolution features."""
+
+    def __init__(self, c_in: int, c_out: int, kernel: int, stride: int = 1) -> None:
+        super().__init__()
+        self.kernel, self.stride = kernel, stride
+        self.conv = nn.Conv3d(c_in, c_out, 2, stride=2) if stride == 2 else nn.Conv3d(c_in, c_out, kernel)
+
+    def forward(self, x: Tensor) -> Tensor:
+        if self.stride == 2:
+            return F.relu(self.conv(x))
+        k = self.kernel - 1  # "same" padding, the extra voxel after (TF convention) for even kernels
+        x = F.pad(x, (k // 2, k - k // 2) * 3)
+        return F.max_pool3d(F.relu(self.conv(x)), 2)
+
+
+class Encoder(nn.Module):
+    """(B, 2, R, R, R) -> mean, logvar (B, L)."""
+
+    def __init__(self, config: PSSNetConfig) -> None:
+        super().__init__()
+        self.config = config
+        w = config.width
+        chans = [2 + (3 if config.coord_channels else 0), w, 2 * w, 4 * w, 8 * w]
+        strides = [config.stem_stride, 1, 1, 1]
+        self.blocks = nn.ModuleList(
+            EncoderBlock(a, b, config.encoder_kernel, s) for a, b, s in zip(chans, chans[1:], strides, strict=False)
+        )
+        self.side = config.resolution // 16
+        self.head = nn.Linear(chans[-1] * self.side**3, 2 * config.latent_size)
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        c = self.config
+        if c.coord_channels:
+            coords = coordinate_grid(c.resolution, x.device, x.dtype).expand(x.shape[0], -1, -1, -1, -1)
+            x = torch.cat([x, coords], 1)  # (B, 5, R, R, R)
+        for block in self.blocks:
+            x = block(x)  # (B, C, R/2^i, ...)
+        h = self.head(x.flatten(1).float())  # (B, 2L)
+        mean, logvar = h.chunk(2, dim=1)
+        return mean, logvar.clamp(c.logvar_min, c.logvar_max)
+
+
+class Decoder(nn.Module):
+    """(B, L) -> logits (B, R, R, R): Dense to 4³, then four 2×2×2 stride-2 transposed convs, the last one straight
+    to 1-channel logits at 64³ (a full-resolution feature stage with a 3³ output conv cost 5× more on CPU). With
+    `box_render`, the soft box is an extra input channel of each stage and, scaled, a bias on the output logits."""
+
+    def __init__(self, config: PSSNetConfig) -> None:
+        super().__init__()
+        self.config = config
+        w, m = config.width, config.decoder_min_channels
+        self.chans = [8 * w, max(4 * w, m), max(2 * w, m), max(w, m), 1]
+        self.side = config.resolution // 16
+        self.extra = 1 if (config.box_render and config.box_size > 0) else 0
+        self.fc = nn.Linear(config.latent_size, self.chans[0] * self.side**3)
+        self.ups = nn.ModuleList(
+            nn.ConvTranspose3d(a + self.extra, b, 2, stride=2) for a, b in itertools.pairwise(self.chans)
+        )
+        if self.extra:
+            # start as "the rendered box" (logit about ±4 next to the faces, saturating at ±8 away from them), so
+            # training refines a box rather than noise, and the empty bulk of the grid costs almost no loss
+            self.box_scale = nn.Parameter(torch.tensor(8.0))
+
+    def forward(self, z: Tensor) -> Tensor:
+        c = self.config
+        b = z.shape[0]
+        x = F.relu(self.fc(z)).view(b, self.chans[0], self.side, self.side, self.side)  # (B, 8w, 4, 4, 4)
+        box = z[:, -c.box_size :].float() if self.extra else None
+        for i, up in enumerate(self.ups):
+            if box is not None:
+                x = torch.cat([x, render_box(box, x.shape[-1], c.box_tau * x.shape[-1] / c.resolution).to(x.dtype)], 1)
+            x = up(x)  # side doubles: (B, C_i, 2s, 2s, 2s)
+            if i < len(self.ups) - 1:
+                x = F.relu(x)
+        logits = x[:, 0].float()  # (B, R, R, R)
+        if box is not None:
+            logits = logits + self.box_scale * (2 * render_box(box, c.resolution, c.box_tau)[:, 0] - 1)
+        return logits
+
+
+class PSSNet(nn.Module):
+    """The VAE. `forward(x, target)` returns (logits, losses) with losses None when no target is given."""
+
+    def __init__(self, config: PSSNetConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = Encoder(config)
+        self.decoder = Decoder(config)
+
+    def encode(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, 2, R, R, R) float (known_occupied, known_free) -> mean, logvar (B, L)."""
+        return self.encoder(x)
+
+    def decode(self, z: Tensor) -> Tensor:
+        """(B, L) -> occupancy logits (B, R, R, R)."""
+        return self.decoder(z)
+
+    def forward(
+        self, x: Tensor, target: Tensor | None = None, box: Tensor | None = None
+    ) -> tuple[Tensor, dict[str, Tensor] | None]:
+        """x (B, 2, R, R, R); target (B, R, R, R) occupancy; box (B, 24) true box latent (required with target
+        when the config has a box part). Without a target: decode the mean latent."""
+        c = self.config
+        mean, logvar = self.encode(x)
+        if target is None:
+            return self.decode(mean), None
+        nf = c.feature_size
+        f_mean, f_logvar = mean[:, :nf], logvar[:, :nf]
+        feats = f_mean + torch.randn_like(f_mean) * (0.5 * f_logvar).exp()  # reparameterised sample
+        kl_dims = 0.5 * (f_mean.pow(2) + f_logvar.exp() - 1 - f_logvar)  # (B, F) analytic KL to N(0, I)
+        # optional per-dim floor over the batch ("free bits"), else the plain ELBO's KL
+        kl = kl_dims.mean(0).clamp(min=c.free_bits).sum() if c.free_bits > 0 else kl_dims.sum(1).mean()
+        losses: dict[str, Tensor] = {}
+        if c.box_size > 0:
+            if box is None:
+                raise ValueError("PSSNet with a box part needs the true box to train")
+            b_mean, b_logvar = mean[:, nf:], logvar[:, nf:]
+            nll = 0.5 * ((box - b_mean).pow(2) * (-b_logvar).exp() + b_logvar + math.log(2 * math.pi))
+            losses["box"] = nll.sum(1).mean()
+            teacher = box + torch.randn_like(box) * (c.box_teacher_noise * 2 / c.resolution)
+            z = torch.cat([feats, teacher], 1)
+        else:
+            z = feats
+        logits = self.decode(z)
+        pw = torch.tensor(c.pos_weight, device=logits.device)
+        bce = F.binary_cross_entropy_with_logits(logits, target.float(), pos_weight=pw, reduction="none")
+        losses["recon"] = bce.flatten(1).sum(1).mean()
+        losses["kl"] = kl
+        total = losses["recon"] + c.kl_weight * kl
+        if "box" in losses:
+            total = total + c.box_weight * losses["box"]
+        losses["loss"] = total
+        return logits, losses
+
+    def sample_latent(self, mean: Tensor, logvar: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
+        """(B, L) posterior -> (n, B, L) draws."""
+        eps = torch.randn((n, *mean.shape), generator=generator, device=mean.device, dtype=mean.dtype)
+        return mean[None] + eps * (0.5 * logvar).exp()[None]

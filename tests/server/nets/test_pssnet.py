@@ -1,0 +1,83 @@
+"""PSSNet: shapes, a backward pass, overfitting one batch, and the box latent's geometry."""
+
+from __future__ import annotations
+
+import itertools
+
+import pytest
+import torch
+
+from server.data.aab import AABDataset
+from server.nets.pssnet import CONFIGS, PSSNet, box_corners, box_extents, get_config, render_box
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return AABDataset(seed=3).batch(0, 2)
+
+
+def tiny() -> PSSNet:
+    torch.manual_seed(0)
+    return PSSNet(get_config("tiny"))
+
+
+def test_shapes(batch) -> None:
+    net = tiny()
+    mean, logvar = net.encode(batch.inputs())
+    assert mean.shape == logvar.shape == (2, 200)
+    assert net.decode(mean).shape == (2, 64, 64, 64)
+    logits, losses = net(batch.inputs())
+    assert logits.shape == (2, 64, 64, 64) and losses is None
+    logits, losses = net(batch.inputs(), batch.occupied, batch.box)
+    assert set(losses) == {"loss", "recon", "kl", "box"}
+    assert all(torch.isfinite(v) for v in losses.values())
+
+
+def test_backward_reaches_every_parameter(batch) -> None:
+    net = tiny()
+    _, losses = net(batch.inputs(), batch.occupied, batch.box)
+    losses["loss"].backward()
+    missing = [n for n, p in net.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
+    assert not missing
+
+
+def test_decode_is_differentiable_in_the_box_part() -> None:
+    """Projection moves the box corners through the decoder, so their gradient must not vanish."""
+    net = tiny()
+    lo, hi = torch.tensor([[20, 20, 20]]), torch.tensor([[30, 34, 38]])
+    z = torch.cat([torch.zeros(1, 176), box_corners(lo, hi, 64)], 1).requires_grad_(True)
+    net.decode(z)[0, 31, 25, 25].backward()  # just behind the back face
+    assert z.grad[0, 176:].abs().sum() > 0
+
+
+def test_overfits_one_batch(batch) -> None:
+    """Adam on one batch, with the sampling noise fixed so the objective is deterministic, keeps lowering it."""
+    net = tiny()
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    history = []
+    for _ in range(12):
+        torch.manual_seed(1)  # same reparameterisation and teacher noise every step
+        _, losses = net(batch.inputs(), batch.occupied, batch.box)
+        opt.zero_grad()
+        losses["loss"].backward()
+        opt.step()
+        history.append({k: float(v.detach()) for k, v in losses.items()})
+    assert history[-1]["loss"] < 0.92 * history[0]["loss"]
+    assert history[-1]["box"] < history[0]["box"] - 15  # the box head learns the batch's boxes
+    assert all(a["loss"] > b["loss"] for a, b in itertools.pairwise(history))
+
+
+def test_box_corners_round_trip_and_render(batch) -> None:
+    lo, hi = box_extents(batch.box)
+    corners = box_corners(((lo + 1) / 2 * 64).round().long(), ((hi + 1) / 2 * 64).round().long(), 64)
+    assert torch.allclose(corners, batch.box, atol=1e-6)
+    rendered = render_box(batch.box, 64, 0.5)[:, 0] > 0.5
+    assert torch.equal(rendered, batch.occupied)  # the true box latent renders exactly the box
+
+
+def test_named_configs() -> None:
+    assert {"tiny", "cpu", "paper"} <= set(CONFIGS)
+    n = sum(p.numel() for p in PSSNet(get_config("paper")).parameters())
+    assert 20e6 < n < 25e6  # the authors' ≈22.5M
+    with pytest.raises(ValueError, match="unknown PSSNet config"):
+        get_config("huge")

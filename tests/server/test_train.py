@@ -1,0 +1,99 @@
+"""`clasp train` on a handful of steps: files, JSON, resumable checkpoints, schedule, evaluation figures."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from server.cli import app
+from server.models import load_model
+from server.train import TrainArgs, iou, lr_at, train, visible_surface, x_extent
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def tiny_args(tmp_path, **kw) -> TrainArgs:
+    base = dict(
+        config="tiny", name="t", steps=2, output=str(tmp_path / "w"), runs=str(tmp_path / "runs"), eval_boxes=4,
+        eval_samples=2, progress=False, warmup_steps=1,
+    )  # fmt: skip
+    return TrainArgs(**{**base, **kw})
+
+
+def test_train_writes_a_loadable_model_with_its_record(tmp_path) -> None:
+    doc = train(tiny_args(tmp_path))
+    weights = tmp_path / "w" / "t.safetensors"
+    assert weights.exists() and weights.stat().st_size < 20e6
+    on_disk = json.loads((tmp_path / "w" / "t.json").read_text())
+    assert on_disk == doc
+    for key in ("config", "dataset", "seed", "git_commit", "steps", "train_minutes", "metrics", "network"):
+        assert key in doc
+    assert doc["steps"] == 2 and doc["dataset"] == "aab" and doc["network"] == "pssnet"
+    for key in ("iou_mean_decode", "iou_best_of_n", "visible_recall", "x_extent_span", "x_extent_span_ge4"):
+        assert 0 <= doc["metrics"][key] <= 64
+    model = load_model("t", tmp_path / "w")
+    assert model.metrics == doc["metrics"] and model.config.width == 2
+
+
+def test_resume_continues_the_same_run(tmp_path) -> None:
+    train(tiny_args(tmp_path, steps=2))
+    ckpt = json.loads((tmp_path / "runs" / "t" / "checkpoint.json").read_text())
+    assert ckpt["step"] == 2
+    doc = train(tiny_args(tmp_path, steps=3, resume=True))
+    assert doc["steps"] == 3
+
+
+def test_vae_gan_and_mug_train(tmp_path) -> None:
+    doc = train(tiny_args(tmp_path, network="vae_gan", name="g", steps=1, lr=1e-4))
+    assert doc["network"] == "vae_gan" and load_model("g", tmp_path / "w").config.box_size == 0
+    doc = train(tiny_args(tmp_path, dataset="mug", name="m", steps=1))
+    assert doc["dataset"] == "mug"
+
+
+def test_cli_train(tmp_path) -> None:
+    out = tmp_path / "w"
+    argv = ["train", "--config", "tiny", "--steps", "1", "--name", "c", "--output", str(out)]
+    argv += ["--runs", str(tmp_path / "runs"), "--eval-shapes", "2"]
+    result = CliRunner().invoke(app, argv)
+    assert result.exit_code == 0, result.output
+    assert (out / "c.safetensors").exists() and json.loads((out / "c.json").read_text())["steps"] == 1
+    bad = CliRunner().invoke(app, ["train", "--config", "tiny", "--output", str(out)])
+    assert bad.exit_code != 0  # neither --minutes nor --steps
+
+
+def test_schedule_warms_up_then_decays() -> None:
+    a = TrainArgs(lr=1e-3, warmup_steps=10, min_lr_ratio=0.1)
+    assert lr_at(a, 0, 0.0) == pytest.approx(1e-4)
+    assert lr_at(a, 9, 0.0) == pytest.approx(1e-3)
+    assert lr_at(a, 100, 0.5) == pytest.approx(0.55e-3)
+    assert lr_at(a, 100, 1.0) == pytest.approx(1e-4)
+
+
+def test_evaluation_figures_on_known_grids() -> None:
+    g = torch.zeros(2, 64, 64, 64, dtype=torch.bool)
+    g[0, 10:20, 5:9, 5:9] = True
+    h = g.clone()
+    h[0, 15:20] = False
+    assert x_extent(g).tolist() == [10, 0]
+    assert iou(h, g).tolist() == [0.5, 1.0]
+    vis = visible_surface(g)
+    assert vis.sum() == 16 and vis[0, 10].sum() == 16
+
+
+def test_mug_handle_diversity_figures() -> None:
+    from server.models import build_untrained
+    from server.train import evaluate_mug_handles
+
+    out = evaluate_mug_handles(build_untrained(), n=20, samples=2)
+    assert out["mug_hidden_handle_shapes"] > 0  # some held-out mugs hide their handle behind the body
+    assert 0 <= out["mug_hidden_handle_present_fraction"] <= 1
+    assert 0 <= out["mug_hidden_handle_pairwise_angle_deg"] <= 180
