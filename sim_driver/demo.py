@@ -40,6 +40,18 @@ def _sample_points(client: BeliefAPI, scene_id: str, n: int) -> list[np.ndarray]
     return out
 
 
+def outcome(steps: list[Step]) -> str:
+    """One line: contacts made and the mean CD before any motion against after the last one."""
+    contacts = sum(s.contact for s in steps)
+    first, last = steps[0].mean_cd, steps[-1].mean_cd
+    if first is None or last is None:
+        change = "mean CD unavailable (empty belief)"
+    else:
+        verdict = "better" if last < first else "not better"
+        change = f"mean CD {first * 100:.2f} cm (vision only) -> {last * 100:.2f} cm: {verdict}"
+    return f"{len(steps) - 1} observations, {contacts} with contact; {change}"
+
+
 def run_sim(
     config: SimConfig,
     client: BeliefAPI,
@@ -61,6 +73,7 @@ def run_sim(
             while (step := sim.step()) is not None:
                 echo(report.row(step))
             steps = sim.steps
+            echo(outcome(steps))
             if output:
                 after = _sample_points(client, sim.scene_id, PLOT_SAMPLES)
                 truth = np.concatenate([t.frame.to_world(np.argwhere(t.occupied)) for t in sim.truths])
