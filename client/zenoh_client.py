@@ -54,6 +54,7 @@ T = TypeVar("T")
 DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
 _POLL = 0.02  # seconds between matching checks while waiting for declarations to arrive
 _KEEP_RESULTS = 1024  # belief publications remembered per scene for wait_for_belief
+_MAX_DECLARED = 256  # queriers, and separately publishers, kept declared for reuse
 
 
 class NotSupported(ClaspError):
@@ -90,6 +91,16 @@ def _wait_until(predicate: Callable[[], bool], timeout: float) -> bool:
         if time.monotonic() >= deadline:
             return False
         time.sleep(_POLL)
+
+
+def _evict(entities: OrderedDict[str, Any]) -> None:
+    """Undeclare the least recently used entities beyond _MAX_DECLARED (caller holds the client's lock)."""
+    while len(entities) > _MAX_DECLARED:
+        _, entity = entities.popitem(last=False)
+        try:
+            entity.undeclare()
+        except Exception:  # an entity of a closed session has nothing left to undeclare
+            log.debug("undeclare failed", exc_info=True)
 
 
 class _BeliefLog:
@@ -160,8 +171,10 @@ class ZenohBeliefClient:
         conf = client_config(connect=connect, listen=listen, mode=mode, scouting=scouting, config_file=config_file)
         self._session = session if session is not None else zenoh.open(conf)
         self._lock = threading.Lock()
-        self._queriers: dict[str, zenoh.Querier] = {}
-        self._publishers: dict[str, zenoh.Publisher] = {}
+        # declared once per key and reused (declaring per call costs a round of declarations); least recently
+        # used ones are undeclared beyond _MAX_DECLARED, so a client touching many scenes stays bounded
+        self._queriers: OrderedDict[str, zenoh.Querier] = OrderedDict()
+        self._publishers: OrderedDict[str, zenoh.Publisher] = OrderedDict()
         self._logs: dict[str, _BeliefLog] = {}
         self._watchers: dict[str, zenoh.Subscriber[Any]] = {}
 
@@ -198,6 +211,8 @@ class ZenohBeliefClient:
                 target = zenoh.QueryTarget.BEST_MATCHING
                 querier = self._session.declare_querier(key, target=target, timeout=self._timeout)
                 self._queriers[key] = querier
+                _evict(self._queriers)
+            self._queriers.move_to_end(key)
             return querier
 
     def _ask(self, key: str, call: Call[T]) -> T:
@@ -307,6 +322,8 @@ class ZenohBeliefClient:
             if publisher is None:
                 publisher = self._session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
                 self._publishers[key] = publisher
+                _evict(self._publishers)
+            self._publishers.move_to_end(key)
         if not _wait_until(lambda: publisher.matching_status.matching, self._discovery):
             raise TransportError(f"no server subscribes to {key} (waited {self._discovery:g} s)")
         publisher.put(model.model_dump_json(by_alias=True, exclude_none=True))
@@ -341,6 +358,14 @@ class ZenohBeliefClient:
                 return
             self._watchers[scene_id] = subscription._subscriber
 
+    def unwatch(self, scene_id: str) -> None:
+        """Stop remembering the scene's belief publications (and forget those remembered)."""
+        with self._lock:
+            subscriber = self._watchers.pop(scene_id, None)
+            self._logs.pop(scene_id, None)
+        if subscriber is not None:
+            BeliefSubscription(subscriber).close()
+
     def wait_for_belief(self, scene_id: str, seq: int, timeout: float = 30.0) -> ObservationResult:
         """The belief publication of `seq`, waiting up to `timeout` seconds (watching the scene from now on).
 
@@ -349,7 +374,9 @@ class ZenohBeliefClient:
         """
         self.watch(scene_id)
         with self._lock:
-            belief_log = self._logs[scene_id]
+            belief_log = self._logs.get(scene_id)
+        if belief_log is None:  # unwatch() ran meanwhile
+            raise TransportError(f"stopped watching {scene_id} while waiting for seq {seq}")
         result = belief_log.wait(seq, timeout)
         if result is None:
             raise TransportError(f"no belief publication of {scene_id} seq {seq} in {timeout:g} s", code="timeout")

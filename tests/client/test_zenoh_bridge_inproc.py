@@ -233,3 +233,17 @@ def test_a_client_rides_out_a_server_restart(fake_service, zenoh_endpoint, make_
         with ZenohBridge(fake_service, settings, workers=1):  # same endpoint: the peer session reconnects
             assert client.get_scene("s1").belief_version == 1
             assert client.observe("s1", _obs(2)).belief_version == 2
+
+
+def test_declared_entities_stay_bounded(zc, make_create, monkeypatch):
+    import client.zenoh_client as zmod
+
+    monkeypatch.setattr(zmod, "_MAX_DECLARED", 3)
+    for k in range(6):
+        zc.create_scene(make_create(f"b{k}"))
+        assert zc.get_scene(f"b{k}").scene_id == f"b{k}"
+        zc.observe(f"b{k}", _obs(1))
+    assert len(zc._queriers) <= 3 and len(zc._publishers) <= 3
+    assert zc.get_scene("b0").belief_version == 1  # an evicted querier is simply declared again
+    zc.unwatch("b0")
+    assert "b0" not in zc._watchers
