@@ -83,8 +83,23 @@ def nn_to_grid(points: np.ndarray, grid: np.ndarray, frame: Frame) -> np.ndarray
     out[cell] = np.linalg.norm(p[cell] - frame.to_world(idx[cell]), axis=1)
     rest = ~cell
     if rest.any():
-        out[rest] = nn_distances(p[rest], occupied_points(boundary(g), frame))
+        out[rest] = _nn_lattice(p[rest], np.argwhere(boundary(g)), frame)
     return out
+
+
+def _nn_lattice(points: np.ndarray, lattice: np.ndarray, frame: Frame) -> np.ndarray:
+    """(N, 3) world points -> (N,) distance (m) to the nearest of `lattice` (M, 3) voxel indices of `frame`.
+
+    Computed in voxel units centred on the lattice, where voxel centres are small integers: float32 and the fast
+    |a|² + |b|² − 2ab matmul are then exact for lattice-aligned queries (all terms are integers below 2^24); for
+    other queries the cancellation costs up to ~1e-5 voxel, far below anything a Chamfer distance resolves.
+    """
+    q = torch.as_tensor((np.asarray(points, dtype=np.float64) - np.asarray(frame.origin)) / frame.voxel_size - 0.5)
+    t = torch.as_tensor(np.asarray(lattice, dtype=np.float32))
+    q = q.float()
+    step = max(1, (_CHUNK_ELEMENTS * 2) // max(1, t.shape[0]))
+    out = [torch.cdist(q[s : s + step], t).min(1).values for s in range(0, q.shape[0], step)]
+    return torch.cat(out).double().numpy() * frame.voxel_size
 
 
 def chamfer_scene(a: list[tuple[np.ndarray, Frame]], b: list[tuple[np.ndarray, Frame]]) -> float:

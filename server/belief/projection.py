@@ -56,6 +56,9 @@ class ProjectionSettings:
     stop_on_unchanged: bool = True  # fail when the loss is exactly the previous one (paper/authors)
     backend: str = "batched"  # reference | batched
     sparse: bool = True  # batched backend: decode only the constrained voxels (exact; see sparse.py)
+    active_set: bool = True  # sparse: between full checks, decode only free voxels near δ (and every CHS)
+    active_margin: float = 3.0  # a free voxel is "near δ" when its logit > logit δ − margin at the last full check
+    active_refresh: int = 5  # full check of every constrained voxel at least every this many steps
     chunk: int = 64  # batched backend: rows decoded per forward/backward (bounds memory)
 
     def __post_init__(self) -> None:
@@ -246,25 +249,49 @@ def project(model: Decoder, z0: torch.Tensor, problem: Problem, settings: Projec
     )
     if settings.backend == "reference":
         return _project_reference(model, z0, problem, settings, tau)
-    decode, problem = _sparse(model, problem) if settings.sparse else (None, problem)
-    return _project_batched(model, z0, problem, settings, tau, decode)
+    view = _SparseView.build(model, problem) if settings.sparse else None
+    return _project_batched(model, z0, problem, settings, tau, view)
 
 
-def _sparse(model: Decoder, problem: Problem) -> tuple[object | None, Problem]:
-    """A decoder of just the constrained voxels S = free ∪ CHS, and the problem re-indexed into S; or (None, same
-    problem) when the model has no exact sparse decode."""
-    from server.belief.sparse import SparseDecode
+@dataclass
+class _SparseView:
+    """A decoder of the voxels `voxels` (sorted flat indices) and the problem re-indexed into them."""
 
-    chs = problem.chs_idx[problem.chs_valid]
-    voxels = torch.unique(torch.cat([problem.free_idx, chs]))  # (S,) sorted
-    if voxels.numel() == 0:
-        return None, problem
-    decode = SparseDecode.for_model(model, voxels)
-    if decode is None:
-        return None, problem
-    free = torch.searchsorted(voxels, problem.free_idx)
+    voxels: torch.Tensor  # (S,)
+    decode: object  # z (B, L) -> (B, S) logits
+    problem: Problem
+
+    @staticmethod
+    def build(model: Decoder, problem: Problem) -> _SparseView | None:
+        """The view of every constrained voxel S = free ∪ CHS; None when the model has no exact sparse decode."""
+        from server.belief.sparse import SparseDecode
+
+        voxels = torch.unique(torch.cat([problem.free_idx, problem.chs_idx[problem.chs_valid]]))
+        if voxels.numel() == 0:
+            return None
+        decode = SparseDecode.for_model(model, voxels)
+        return None if decode is None else _SparseView(voxels, decode, _reindex(problem, voxels, problem.free_idx))
+
+    def active(self, hot: torch.Tensor) -> _SparseView:
+        """The sub-view of the CHS voxels and the free voxels flagged `hot` ((F,) bool over problem.free_idx)."""
+        from server.belief.sparse import SparseDecode
+
+        p = self.problem
+        free_pos = p.free_idx[hot]  # positions in self.voxels
+        keep = torch.unique(torch.cat([free_pos, p.chs_idx[p.chs_valid]]))
+        if keep.numel() == 0:  # nothing near δ and no contact: keep one voxel so the decode has a shape
+            keep = p.free_idx[:1]
+        voxels = self.voxels[keep]
+        decode = SparseDecode(self.decode.dec, voxels)
+        sub = _reindex(replace(p, free_idx=free_pos), keep, free_pos)
+        return _SparseView(voxels, decode, sub)
+
+
+def _reindex(problem: Problem, voxels: torch.Tensor, free_idx: torch.Tensor) -> Problem:
+    """`problem` with `free_idx` and its CHS indices mapped to positions in the sorted `voxels` (all present)."""
+    free = torch.searchsorted(voxels, free_idx)
     chs_idx = torch.where(problem.chs_valid, torch.searchsorted(voxels, problem.chs_idx), 0)
-    return decode, replace(problem, free_idx=free, chs_idx=chs_idx)
+    return replace(problem, free_idx=free, chs_idx=chs_idx)
 
 
 def _decode_flat(model: Decoder, z: torch.Tensor) -> torch.Tensor:
@@ -340,17 +367,23 @@ def _project_batched(
     problem: Problem,
     settings: ProjectionSettings,
     tau: float,
-    decode: object | None = None,
+    view: _SparseView | None = None,
 ) -> ProjectionResult:
     """All particles in one batch; a row leaves as soon as it is satisfied or has failed.
 
-    `decode` (z (B, L) -> (B, V') logits) is the sparse decoder that `problem`'s indices refer to; None: dense.
+    With a sparse `view`, only the constrained voxels are decoded; with `active_set`, between full checks only the
+    CHS voxels and the free voxels whose logit came within `active_margin` of logit δ at the last full check. That
+    loses nothing while the other free voxels stay below δ (they add exactly 0 to L_free and its gradient); a row
+    that looks satisfied on the active voxels is confirmed on all of them before it leaves, and a failed
+    confirmation forces a full step, so accept/reject is always decided on every constrained voxel.
     """
-    if decode is None:
-
-        def decode(z: torch.Tensor) -> torch.Tensor:
-            return _decode_flat(model, z)
-
+    if view is None:
+        full_decode, full_problem = (lambda q: _decode_flat(model, q)), problem
+    else:
+        full_decode, full_problem = view.decode, view.problem
+    use_active = view is not None and settings.active_set
+    delta_logit = math.log(settings.delta / (1 - settings.delta))
+    sub: _SparseView | None = None
     b = z0.shape[0]
     device = z0.device
     z = z0.detach().clone()
@@ -360,12 +393,25 @@ def _project_batched(
     last = np.zeros(b)
     prev = torch.full((b,), math.nan, dtype=torch.float64)
     active = torch.arange(b, device=device)
+    force_full = True
     for t in range(settings.max_steps + 1):
+        full_step = not use_active or sub is None or force_full or t % settings.active_refresh == 0
+        decode, prob = (full_decode, full_problem) if full_step else (sub.decode, sub.problem)
+        force_full = False
+        hot = torch.zeros(full_problem.free_idx.numel(), dtype=torch.bool, device=device)
         keep_rows, grads = [], []
         for start in range(0, len(active), settings.chunk):
             rows = active[start : start + settings.chunk]
             za = z[rows].clone().requires_grad_(True)
-            loss, sat = losses(decode(za), za, problem.rows(rows), settings, tau)
+            logits = decode(za)
+            loss, sat = losses(logits, za, prob.rows(rows), settings, tau)
+            if not full_step and bool(sat.any()):  # confirm on every constrained voxel before leaving
+                with torch.no_grad():
+                    _, sat_all = losses(full_decode(za[sat]), za[sat], full_problem.rows(rows[sat]), settings, tau)
+                if not bool(sat_all.all()):
+                    sat = sat.clone()
+                    sat[torch.flatnonzero(sat)[~sat_all]] = False
+                    force_full = True
             value = loss.detach().double().cpu()
             sat_np = sat.cpu().numpy()
             r_np = rows.cpu().numpy()
@@ -375,16 +421,21 @@ def _project_batched(
             if settings.stop_on_unchanged:
                 failed |= value == prev[r_np]
             prev[r_np] = value
-            keep = ~torch.as_tensor(sat_np) & ~failed
+            keep = (~torch.as_tensor(sat_np) & ~failed).to(device)
             if not bool(keep.any()):
                 continue
-            (g,) = torch.autograd.grad(loss[keep.to(device)].sum(), za)
-            keep_rows.append(rows[keep.to(device)])
-            grads.append(g[keep.to(device)])
+            if full_step and use_active:
+                lf = logits.detach()[keep][:, full_problem.free_idx]
+                hot |= (lf > delta_logit - settings.active_margin).any(0)
+            (g,) = torch.autograd.grad(loss[keep].sum(), za)
+            keep_rows.append(rows[keep])
+            grads.append(g[keep])
         if not keep_rows:
             break
         active = torch.cat(keep_rows)
         adam.step(z, active, torch.cat(grads))
+        if full_step and use_active:
+            sub = view.active(hot)
     return ProjectionResult(z, success, steps, last)
 
 

@@ -62,14 +62,14 @@ def _tconv2(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
 class _Level:
     """One sparsely evaluated transposed-conv level.
 
-    The level computes all 8 kernel taps of each of its `n_parents` parent voxels (8 small matmuls in one einsum,
-    no per-voxel weights), then keeps the children it needs: column `select[i]` = tap·n_parents + parent of
-    needed voxel i. The coarsest sparse level first gathers its parents from the dense grid (`gather`).
+    The level computes all 8 kernel taps of each of its `n_parents` parent voxels (one matmul, no per-voxel
+    weights), then keeps the children it needs: row `select[i]` = 8·parent + tap of needed voxel i. The coarsest
+    sparse level first gathers its parents from the dense grid (`gather`).
     """
 
     side: int  # output side of this level
     u: Tensor  # (N, 3) coordinates of the needed voxels at `side`
-    select: Tensor  # (N,) column in the (8 · n_parents)-wide block of all taps
+    select: Tensor  # (N,) row in the (n_parents · 8)-long block of all taps
     n_parents: int
     gather: Tensor | None  # (n_parents,) flat dense indices of the parents, only for the coarsest sparse level
 
@@ -110,7 +110,7 @@ class SparseDecode:
             pflat = ((u[:, 0] // 2) * h + u[:, 1] // 2) * h + u[:, 2] // 2  # parent, flat at side h
             parents, ppos = torch.unique(pflat, return_inverse=True)
             coarsest = k == self.n_sparse - 1
-            levels.append(_Level(side, u, tap * parents.numel() + ppos, parents.numel(), parents if coarsest else None))
+            levels.append(_Level(side, u, ppos * 8 + tap, parents.numel(), parents if coarsest else None))
             needed, side = parents, h
         self.levels = levels[::-1]  # coarse to fine
 
@@ -140,26 +140,29 @@ class SparseDecode:
             x = F.relu(_tconv2(x, up.weight, up.bias))
         if box is not None:
             x = torch.cat([x, render_box(box, x.shape[-1], c.box_tau * x.shape[-1] / r).to(x.dtype)], 1)
-        cols = x.flatten(2)  # (B, C, side³) dense features; below, (B, C, N) on each level's needed voxels
+        # channels last from here on: (B, voxels, C), so every level is one plain matmul with no permutes
+        cols = x.flatten(2).transpose(1, 2)  # (B, side³, C)
         for k, (lvl, up) in enumerate(zip(self.levels, dec.ups[n_dense:], strict=True)):
             if lvl.gather is not None:
-                cols = torch.index_select(cols, 2, lvl.gather)  # (B, C, n_parents)
-            y = torch.einsum("bcn,cdt->bdtn", cols, up.weight.reshape(up.weight.shape[0], up.weight.shape[1], 8))
-            f = torch.index_select(y.flatten(2), 2, lvl.select) + up.bias.view(1, -1, 1)  # (B, D, N)
+                cols = torch.index_select(cols, 1, lvl.gather)  # (B, n_parents, C)
+            c_in, d = up.weight.shape[0], up.weight.shape[1]
+            w = up.weight.reshape(c_in, d, 8).transpose(1, 2).reshape(c_in, 8 * d)  # (C, 8·D) tap-major
+            y = (cols @ w).view(b, lvl.n_parents * 8, d)  # (B, n_parents · 8, D): row = parent · 8 + tap
+            f = torch.index_select(y, 1, lvl.select) + up.bias  # (B, N, D)
             last = k == len(self.levels) - 1
             if last and not self.has_out:
-                logits = f[:, 0]
+                logits = f[..., 0]
                 if box is not None:
                     logits = logits + dec.box_scale * (2 * _box_at(box, lvl.u, lvl.side, c.box_tau * lvl.side / r) - 1)
                 return logits.float()
             f = F.relu(f)
             if box is not None:
-                f = torch.cat([f, _box_at(box, lvl.u, lvl.side, c.box_tau * lvl.side / r)[:, None].to(f.dtype)], 1)
+                f = torch.cat([f, _box_at(box, lvl.u, lvl.side, c.box_tau * lvl.side / r)[..., None].to(f.dtype)], 2)
             cols = f
-        # the 3³-output variant: cols are the finest features on N(S) in `needed` order
-        g = torch.cat([cols, cols.new_zeros(b, cols.shape[1], 1)], 2)[:, :, self.slot]  # (B, C, S, 27)
-        w_out = dec.out.weight[0].reshape(g.shape[1], 27)  # (C, 27), kx-major
-        return (torch.einsum("bcsk,ck->bs", g, w_out) + dec.out.bias[0]).float()
+        # the 3³-output variant: cols are the finest features on N(S) in `needed` order, (B, N, C)
+        g = torch.cat([cols, cols.new_zeros(b, 1, cols.shape[2])], 1)[:, self.slot]  # (B, S, 27, C)
+        w_out = dec.out.weight[0].reshape(g.shape[3], 27)  # (C, 27), kx-major
+        return (torch.einsum("bskc,ck->bs", g, w_out) + dec.out.bias[0]).float()
 
 
 def _box_at(box: Tensor, u: Tensor, side: int, tau_voxels: float) -> Tensor:

@@ -45,8 +45,8 @@ def test_grid_chamfer_is_the_full_resolution_point_chamfer_in_metres() -> None:
         b[2:9, 3:7, 1:11] = True
         b ^= rng.random(F.shape) < 0.02
         want = chamfer(occupied_points(a, F), occupied_points(b, F))
-        assert chamfer_grids(a, b, F) == pytest.approx(want, rel=1e-12)
-        assert chamfer_grids(b, a, F) == pytest.approx(want, rel=1e-12)
+        assert chamfer_grids(a, b, F) == pytest.approx(want, rel=1e-6)
+        assert chamfer_grids(b, a, F) == pytest.approx(want, rel=1e-6)
     one = np.zeros(F.shape, bool)
     one[1, 1, 1] = True
     two = one.copy()
@@ -60,7 +60,7 @@ def test_nn_to_grid_exact_for_arbitrary_points() -> None:
     g[3:9, 3:9, 3:9] = True
     pts = rng.uniform(-0.02, 0.14, size=(300, 3))
     brute = np.linalg.norm(pts[:, None] - occupied_points(g, F)[None], axis=2).min(1)
-    np.testing.assert_allclose(nn_to_grid(pts, g, F), brute, rtol=1e-12)
+    np.testing.assert_allclose(nn_to_grid(pts, g, F), brute, rtol=1e-5, atol=1e-4 * F.voxel_size)  # float32
     assert boundary(g).sum() == 6**3 - 4**3
 
 
