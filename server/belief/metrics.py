@@ -102,22 +102,68 @@ def _nn_lattice(points: np.ndarray, lattice: np.ndarray, frame: Frame) -> np.nda
     return torch.cat(out).double().numpy() * frame.voxel_size
 
 
-def chamfer_scene(a: list[tuple[np.ndarray, Frame]], b: list[tuple[np.ndarray, Frame]]) -> float:
+def edt_squared(grid: np.ndarray) -> torch.Tensor:
+    """(X, Y, Z) bool -> (X, Y, Z) float32 exact squared distance (voxels²) from each centre to the nearest True
+    centre (inf when there is none).
+
+    Separable (Saito–Toriwaki): d²(x, y, z) = min over x' of [min over y' of [min over z' of f + (z − z')²]
+    + (y − y')²] + (x − x')², each 1-D pass a brute-force min over the line, exact in float32 for grids ≤ 2^11.
+    """
+    f = torch.where(torch.as_tensor(np.asarray(grid, dtype=bool)), 0.0, torch.inf)
+    for axis in (2, 1, 0):
+        n = f.shape[axis]
+        i = torch.arange(n, dtype=torch.float32)
+        d2 = (i[:, None] - i[None, :]) ** 2  # (n_out, n_in)
+        g = f.movedim(axis, -1)  # (..., n_in)
+        g = (g[..., None, :] + d2).amin(-1)  # (..., n_out)
+        f = g.movedim(-1, axis)
+    return f
+
+
+class GridTarget:
+    """A bool grid in a frame, answering nearest-occupied-centre distances; its distance transform is computed
+    once, so repeated queries from points on its own lattice (every particle of the same object) are a gather."""
+
+    def __init__(self, grid: np.ndarray, frame: Frame) -> None:
+        self.grid = np.asarray(grid, dtype=bool)
+        self.frame = frame
+        self._edt: np.ndarray | None = None
+
+    def nn(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) world points -> (N,) exact distances (m) to the nearest occupied centre (inf when empty)."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        if not self.grid.any():
+            return np.full(len(p), np.inf)
+        f = self.frame
+        idx = f.to_index(p)
+        on = f.inside(idx) & (np.abs(f.to_world(idx) - p).max(axis=1, initial=0.0) <= 1e-6 * f.voxel_size)
+        out = np.empty(len(p))
+        if on.any():
+            if self._edt is None:
+                self._edt = np.sqrt(edt_squared(self.grid).numpy().astype(np.float64)) * f.voxel_size
+            out[on] = self._edt[idx[on, 0], idx[on, 1], idx[on, 2]]
+        if (~on).any():
+            out[~on] = nn_to_grid(p[~on], self.grid, f)
+        return out
+
+
+def chamfer_scene(a: list[tuple[np.ndarray, Frame]], b: list[tuple[np.ndarray, Frame] | GridTarget]) -> float:
     """Full-resolution Chamfer distance (metres) between two scenes, each a union of (bool grid, frame) objects.
 
     The nearest neighbour in a union is the nearest over its parts, so each direction is a min over `nn_to_grid`.
+    `b`'s parts may be `GridTarget`s, whose distance transform is reused across calls (one truth, many particles).
     """
     pa = [occupied_points(g, f) for g, f in a]
-    pb = [occupied_points(g, f) for g, f in b]
+    pb = [occupied_points(t.grid, t.frame) if isinstance(t, GridTarget) else occupied_points(*t) for t in b]
     na, nb = sum(len(x) for x in pa), sum(len(x) for x in pb)
     if na == 0 and nb == 0:
         return 0.0
     if na == 0 or nb == 0:
         return float("inf")
 
-    def directed(points: list[np.ndarray], targets: list[tuple[np.ndarray, Frame]]) -> float:
+    def directed(points: list[np.ndarray], targets: list[tuple[np.ndarray, Frame] | GridTarget]) -> float:
         q = np.concatenate(points)
-        d = np.min(np.stack([nn_to_grid(q, g, f) for g, f in targets]), axis=0)
+        d = np.min(np.stack([t.nn(q) if isinstance(t, GridTarget) else nn_to_grid(q, *t) for t in targets]), axis=0)
         return float(d.mean())
 
     return directed(pa, b) + directed(pb, a)

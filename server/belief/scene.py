@@ -22,7 +22,14 @@ import torch
 from server.belief.constraints import ObjectConstraints, pack, points_to_mask, unpack
 from server.belief.info_gain import information_gain
 from server.belief.methods import get_method, update
-from server.belief.metrics import chamfer_scene, nn_distances, nn_to_grid, occupied_points, points_on_lattice
+from server.belief.metrics import (
+    GridTarget,
+    chamfer_scene,
+    nn_distances,
+    nn_to_grid,
+    occupied_points,
+    points_on_lattice,
+)
 from server.belief.projection import ProjectionSettings, settings_for_model
 from server.belief.state import BeliefState, Context
 from shared.geometry import Frame
@@ -376,6 +383,7 @@ class SceneBelief:
                 raise ValueError(f"truth for {oid!r} contains NaN or infinite coordinates")
         index = {oid: j for j, oid in enumerate(self.object_ids)}
         lattice = {oid: points_on_lattice(pts[oid], self.frames[index[oid]]) for oid in names}
+        targets = {o: GridTarget(g, self.frames[index[o]]) for o, g in lattice.items() if g is not None}
         truth_all = np.concatenate([pts[o] for o in names]) if names else np.zeros((0, 3))
         rows, _ = self._decoded()
         grids = {oid: self._grids(index[oid]) for oid in names}
@@ -383,7 +391,7 @@ class SceneBelief:
         for p in range(rows.size):
             parts = [(grids[oid][p].reshape(self.frames[index[oid]].shape), self.frames[index[oid]]) for oid in names]
             if all(lattice[o] is not None for o in names):
-                cd = chamfer_scene(parts, [(lattice[o], self.frames[index[o]]) for o in names])
+                cd = chamfer_scene(parts, [targets[o] for o in names])
             else:
                 cd = _chamfer_points_to_parts(truth_all, parts)
             cds.append(cd)

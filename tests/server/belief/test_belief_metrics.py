@@ -9,11 +9,13 @@ import pytest
 
 from server.belief.info_gain import entropy, first_contact, information_gain
 from server.belief.metrics import (
+    GridTarget,
     boundary,
     chamfer,
     chamfer_grids,
     chamfer_paper,
     chamfer_scene,
+    edt_squared,
     iou,
     max_pool3,
     nn_to_grid,
@@ -62,6 +64,18 @@ def test_nn_to_grid_exact_for_arbitrary_points() -> None:
     brute = np.linalg.norm(pts[:, None] - occupied_points(g, F)[None], axis=2).min(1)
     np.testing.assert_allclose(nn_to_grid(pts, g, F), brute, rtol=1e-5, atol=1e-4 * F.voxel_size)  # float32
     assert boundary(g).sum() == 6**3 - 4**3
+
+
+def test_distance_transform_target_matches_brute_force() -> None:
+    rng = np.random.default_rng(2)
+    g = rng.random(F.shape) < 0.03
+    target = GridTarget(g, F)
+    on = F.to_world(np.argwhere(rng.random(F.shape) < 0.1))  # lattice points: the EDT path
+    off = rng.uniform(-0.02, 0.14, size=(50, 3))  # off-lattice: the boundary path
+    for pts in (on, off):
+        brute = np.linalg.norm(pts[:, None] - occupied_points(g, F)[None], axis=2).min(1)
+        np.testing.assert_allclose(target.nn(pts), brute, rtol=1e-5, atol=1e-4 * F.voxel_size)
+    assert edt_squared(np.zeros(F.shape, bool)).isinf().all()
 
 
 def test_scene_chamfer_over_two_frames() -> None:
