@@ -410,7 +410,7 @@ def _project_batched(
                     _, sat_all = losses(full_decode(za[sat]), za[sat], full_problem.rows(rows[sat]), settings, tau)
                 if not bool(sat_all.all()):
                     sat = sat.clone()
-                    sat[torch.flatnonzero(sat)[~sat_all]] = False
+                    sat[torch.nonzero(sat).flatten()[~sat_all]] = False
                     force_full = True
             value = loss.detach().double().cpu()
             sat_np = sat.cpu().numpy()

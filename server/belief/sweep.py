@@ -29,7 +29,9 @@ CANDIDATES: dict[str, ProjectionSettings] = {
     "authors": make_settings("authors"),
     "cpu": make_settings("cpu"),
     "cpu_occ_logits": make_settings("cpu", occ_on_logits=True),
+    "lr0.01_logits": make_settings("paper", free_on_logits=True, occ_on_logits=True),
     "lr0.03_logits": make_settings("paper", lr=0.03, free_on_logits=True, occ_on_logits=True),
+    "lr0.05_logits": make_settings("paper", lr=0.05, free_on_logits=True, occ_on_logits=True),
     "lr0.3_logits": make_settings("paper", lr=0.3, free_on_logits=True, occ_on_logits=True),
     "cpu_hinge": make_settings("cpu", prior_mode="hinge"),
 }

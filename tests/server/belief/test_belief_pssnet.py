@@ -70,3 +70,32 @@ def test_sweep_reports_every_candidate_and_writes_a_loadable_entry(tiny) -> None
 
     s = settings_for_model(Shipped())
     assert s.lr == candidates[result["chosen"]].lr and s.max_steps == 5
+
+
+def test_active_set_exits_are_confirmed_on_every_constrained_voxel(tiny) -> None:
+    """With a margin that never marks a free voxel "near δ", the active steps see only the CHS: every apparent
+    success must be re-checked on all voxels, and whatever is reported satisfied is satisfied on the dense decode."""
+    from server.belief.projection import Problem, project
+
+    sc = deep_box()
+    c = ObjectInput("box", sc.frame, sc.known_occupied, sc.known_free)
+    b = SceneBelief(tiny, "clasp", [c], num_particles=6, seed=1, settings=make_settings("cpu"))
+    b.update([sc.sweep], [])  # only to map the observation into the grid
+    o = b.constraints("box")
+    o.add_observation([], [sc.contacts[0]], None)
+    prob = Problem.build(o.free_flat(), o.chs_flat(), np.ones((6, 1), bool), torch.zeros(200), torch.zeros(200))
+    from server.nets.pssnet import box_corners
+
+    # boxes reaching through the back face into the swept space: the contact is explained, the free space is not
+    z0 = torch.as_tensor(b._state.latents[0]).clone()
+    depth = torch.arange(6)[:, None]
+    z0[:, -24:] = box_corners(torch.tensor([[16, 22, 22]]) + 0 * depth, torch.tensor([[52, 42, 42]]) + depth, 64)
+    s = make_settings("cpu", occ_on_logits=True, max_steps=30, active_margin=-100.0, active_refresh=1000)
+    res = project(tiny, z0, prob, s)
+    with torch.no_grad():
+        w = torch.sigmoid(tiny.decode(res.z)).reshape(6, -1).numpy()
+    ok = (w[:, o.free_flat()].max(1) <= 0.4) & (w[:, o.chs_flat()[0]].max(1) >= 0.5)
+    assert (ok[res.success]).all()
+    with torch.no_grad():
+        w0 = torch.sigmoid(tiny.decode(z0)).reshape(6, -1).numpy()
+    assert (w0[:, o.free_flat()].max(1) > 0.4).any(), "the scenario must start with a free-space violation"
