@@ -17,17 +17,21 @@ import numpy as np
 
 from sim_driver.runner import Step
 
-HEADER = f"{'obs':>4} {'motion':>11} {'contact':>8} {'particles':>9} {'mean CD (cm)':>13} {'seconds':>8}"
+HEADER = f"{'obs':>4} {'motion':>11} {'contact':>12} {'particles':>9} {'empty':>5} {'mean CD (cm)':>13} {'seconds':>8}"
 
 
 def row(step: Step) -> str:
+    """One table line; `empty` counts particles with no shape, which the mean CD leaves out."""
     cd = "-" if step.mean_cd is None else f"{step.mean_cd * 100:.2f}"
     contact = ("yes " + ",".join(step.touched)) if step.contact else "no"
-    return f"{step.index:>4} {step.motion:>11} {contact:>8} {step.particles:>9} {cd:>13} {step.seconds:>8.1f}"
+    return (
+        f"{step.index:>4} {step.motion:>11} {contact:>12} {step.particles:>9} {step.empty:>5} {cd:>13} "
+        f"{step.seconds:>8.1f}"
+    )
 
 
 def summary(scene: str, steps: Sequence[Step]) -> dict:
-    """The `summary.json` of issue 6."""
+    """The `summary.json` of issue 6 (plus `empty_particles`: particles with no shape, left out of mean_cd)."""
     return {
         "scene": scene,
         "observations": [
@@ -37,6 +41,7 @@ def summary(scene: str, steps: Sequence[Step]) -> dict:
                 "particles": s.particles,
                 "mean_cd": s.mean_cd,
                 "seconds": round(s.seconds, 3),
+                "empty_particles": s.empty,
             }
             for s in steps
         ],

@@ -98,6 +98,7 @@ class Step:
     motion: str = "vision"
     touched: list[str] = field(default_factory=list)
     waypoints: int = 0
+    empty: int = 0  # particles that decode to no shape (excluded from mean_cd)
 
 
 def creation_request(config: SimConfig, views: list[SimView]) -> SceneCreate:
@@ -196,8 +197,18 @@ class Simulation:
             ]
         )
 
-    def mean_cd(self) -> float | None:
-        return self.client.likelihood(self.scene_id, self.truth_request()).mean_chamfer
+    def mean_cd(self) -> tuple[float | None, int]:
+        """(mean Chamfer distance to the truth over the particles that hold a shape, how many hold none).
+
+        The server's `mean_chamfer` is undefined once any particle decodes empty (its CD is infinite); the table
+        then shows the mean over the others and counts the empty ones beside it, rather than nothing.
+        """
+        answer = self.client.likelihood(self.scene_id, self.truth_request())
+        cds = np.asarray(answer.chamfer, dtype=np.float64)
+        finite = cds[np.isfinite(cds) & (cds < 1e300)]
+        if answer.mean_chamfer is not None and len(finite) == len(cds):
+            return answer.mean_chamfer, 0
+        return (float(finite.mean()) if len(finite) else None), int(len(cds) - len(finite))
 
     # -- the loop ------------------------------------------------------------------------------------------------
     def start(self) -> Step:
@@ -236,7 +247,8 @@ class Simulation:
             self.recorder.write("create", request=request.model_dump(mode="json", exclude_none=True))
             truth = self.truth_request().model_dump(mode="json", exclude_none=True)
             self.recorder.write("truth", objects=truth["objects"])
-        step = Step(0, False, summary.particles_alive, self.mean_cd(), time.perf_counter() - t0)
+        cd, empty = self.mean_cd()
+        step = Step(0, False, summary.particles_alive, cd, time.perf_counter() - t0, empty=empty)
         self._record_result(step, None)
         self.steps.append(step)
         return step
@@ -305,7 +317,7 @@ class Simulation:
                 pybullet_touching=bool(contact and contact.touching),
                 voxel_overlap=bool(contact and contact.voxel_overlap),
             )
-        cd = self.mean_cd() if result.particles_after > 0 else None
+        cd, empty = self.mean_cd() if result.particles_after > 0 else (None, 0)
         step = Step(
             len(self.steps),
             contact is not None,
@@ -315,6 +327,7 @@ class Simulation:
             motion.kind,
             touched,
             len(executed),
+            empty,
         )
         self._record_result(step, result)
         self.steps.append(step)

@@ -22,7 +22,7 @@ def test_demo_runs_end_to_end_and_writes_its_outputs(tmp_path: Path) -> None:
     summary = json.loads((out / "summary.json").read_text())
     assert summary["scene"] == "shallow_box"
     assert [o["index"] for o in summary["observations"]] == [0, 1, 2]
-    assert set(summary["observations"][0]) == {"index", "contact", "particles", "mean_cd", "seconds"}
+    assert {"index", "contact", "particles", "mean_cd", "seconds"} <= set(summary["observations"][0])
     assert summary["observations"][2]["contact"]  # the second sweep touches the 6 cm box
     for name in ("cd_by_observation.png", "samples.png", "run.jsonl", "server.log"):
         assert (out / name).stat().st_size > 0
