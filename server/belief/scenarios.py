@@ -1,10 +1,14 @@
 """The standard deep-box observation: one definition for the acceptance test, the bench and the settings sweep.
 
 A box deeper than the camera can tell (`depth` voxels along +x, seen face-on) sits in a 64³ grid whose frame is
-the world (origin 0, 1 cm voxels). Vision sees only its front face. The robot then sweeps the space right behind
-the true back face (free), and touches the back face with a small pad (contact): the pad's occupancy minus all
-known free space is a CHS of the box's last two layers. With `depth` well beyond the prior's typical box, the
-vision-only belief is too shallow and the contact is far from its predicted mass; the sweep stops it overshooting.
+the world (origin 0, 1 cm voxels). Vision sees only its front face. Two robot observations follow:
+1. the robot sweeps the space right behind the true back face (free) and touches the back face's centre with a
+   small pad (contact): the pad's occupancy minus all known free space is a CHS of the box's last two layers;
+2. it slides along the box's +y side (free space hugging that face over its whole depth) and touches the back
+   face at that side's edge.
+The first pins the depth; the second the occluded side face too, which vision saw only through noise. With `depth`
+beyond the prior's typical box, the vision-only belief is too shallow and the first contact is far from its
+predicted mass; the sweeps stop projection from overshooting.
 """
 
 from __future__ import annotations
@@ -26,9 +30,15 @@ class DeepBox:
     truth: np.ndarray  # (R, R, R) bool
     known_occupied: np.ndarray
     known_free: np.ndarray
-    sweep: np.ndarray  # free points behind the box
-    contacts: list[np.ndarray]  # robot occupancy at each contact (pads on the back face)
+    sweep: np.ndarray  # free points behind the box (observation 1)
+    contacts: list[np.ndarray]  # robot occupancy at each contact (pads on the back face), one per observation
     true_contacts: list[np.ndarray]  # the true box voxels each pad touched
+    side_sweep: np.ndarray  # free points along the +y side face (observation 2)
+
+    def observation(self, k: int) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+        """(free, contacts, true_contacts) of observation k ∈ {0, 1}, as `SceneBelief.update` takes them."""
+        free = [self.sweep] if k == 0 else [self.side_sweep]
+        return free, [self.contacts[k]], [self.true_contacts[k]]
 
     def truth_points(self) -> np.ndarray:
         return self.frame.to_world(np.argwhere(self.truth))
@@ -62,10 +72,18 @@ def deep_box(
     known_occupied, known_free = view_along_x(truth, rng)
     # the sweep: everything behind the true back face within 4 voxels of the box's outline
     sweep = _block((back, max(0, y0 - 4), max(0, z0 - 4)), (r, min(r, y0 + width + 4), min(r, z0 + height + 4)))
+    y1, z1 = y0 + width, z0 + height
+    side = _block((FRONT, y1, max(0, z0 - 2)), (min(r, back + 2), min(r, y1 + 3), min(r, z1 + 2)))
     contacts, true_contacts = [], []
-    for dy, dz in [(width // 2 - 3, height // 2 - 3), (2, 2)]:  # a pad at the centre, then one near a corner
-        pad = _block((back - 2, y0 + dy, z0 + dz), (back + 2, y0 + dy + 6, z0 + dz + 6))
+    zc = z0 + height // 2 - 3
+    pads = [
+        _block((back - 2, y0 + width // 2 - 3, zc), (back + 2, y0 + width // 2 + 3, zc + 6)),  # back centre
+        _block((back - 2, y1 - 6, zc), (back + 2, min(r, y1 + 2), zc + 6)),  # back face at the +y edge
+    ]
+    for pad in pads:
         contacts.append(frame.to_world(pad))
         touched = pad[truth[pad[:, 0], pad[:, 1], pad[:, 2]]]
         true_contacts.append(frame.to_world(touched))
-    return DeepBox(frame, truth, known_occupied, known_free, frame.to_world(sweep), contacts, true_contacts)
+    return DeepBox(
+        frame, truth, known_occupied, known_free, frame.to_world(sweep), contacts, true_contacts, frame.to_world(side)
+    )

@@ -1,6 +1,7 @@
 """Acceptance on the shipped `aab` model (engine issue): the deep-box check.
 
-A box 32 voxels deep seen face-on; the robot sweeps the space behind it and touches its true back face. Requires
+A box 32 voxels deep seen face-on; the robot sweeps the space behind it and touches its true back face, then
+slides along its side and touches the back face's edge (server/belief/scenarios.py). Requires
 server/weights/aab.safetensors: this test does not skip without it, it fails, so a missing model is visible.
 """
 
@@ -36,7 +37,7 @@ def test_deep_box_clasp_update(aab, scene) -> None:
     b = belief(aab, scene)
     truth = {"box": scene.truth_points()}
     _, _, cd_before = b.likelihood(truth)
-    r = b.update([scene.sweep], [scene.contacts[0]])
+    r = b.update(*scene.observation(0))
     assert r.particles_after > N // 2, f"most particles should survive, {r.particles_after}/{N} did"
     _, _, cd_after = b.likelihood(truth)
     assert cd_after <= 0.7 * cd_before, f"mean CD {100 * cd_before:.2f} cm -> {100 * cd_after:.2f} cm"
@@ -50,13 +51,13 @@ def test_deep_box_clasp_update(aab, scene) -> None:
     assert (w[:, chs].max(1) >= 0.5).all()
     # deterministic: the same seed gives the same result
     again = belief(aab, scene)
-    r2 = again.update([scene.sweep], [scene.contacts[0]])
+    r2 = again.update(*scene.observation(0))
     assert r2.particles == r.particles
     np.testing.assert_array_equal(again._state.latents, b._state.latents)
 
 
 def test_deep_box_rejection_keeps_nothing_after_two_contacts(aab, scene) -> None:
     b = belief(aab, scene, "rejection")
-    b.update([scene.sweep], [scene.contacts[0]])
-    r = b.update([], [scene.contacts[1]])
+    b.update(*scene.observation(0))
+    r = b.update(*scene.observation(1))
     assert r.particles_after == 0 and r.empty
