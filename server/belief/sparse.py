@@ -168,17 +168,21 @@ class SparseDecode:
 def _box_at(box: Tensor, u: Tensor, side: int, tau_voxels: float) -> Tensor:
     """(B, 24), (N, 3) coordinates at `side` -> (B, N): pssnet.render_box at those voxels only.
 
-    Mirrors render_box's formula (sigmoid of the signed distance to the nearest face, the min of three per-axis
-    profiles); `_verify` compares with the real render_box through the dense decode, so a change there turns the
-    sparse path off instead of making it wrong.
+    Mirrors render_box's formula, sigmoid(min over axes of the signed distance to the faces / τ), written as the
+    min over axes of per-axis sigmoids (sigmoid is monotone, so the two are equal) to do the sigmoid on (B, 3, side)
+    instead of (B, N). `_verify` compares with the real render_box through the dense decode, so a change there
+    turns the sparse path off instead of making it wrong.
     """
     from server.nets.pssnet import box_extents
 
     lo, hi = box_extents(box)
     t = (torch.arange(side, device=box.device, dtype=box.dtype) + 0.5) / side * 2 - 1  # (side,)
     d = torch.minimum(t[None, None] - lo[..., None], hi[..., None] - t[None, None])  # (B, 3, side), inside > 0
-    dist = torch.minimum(torch.minimum(d[:, 0, u[:, 0]], d[:, 1, u[:, 1]]), d[:, 2, u[:, 2]])  # (B, N)
-    return torch.sigmoid(dist / (tau_voxels * 2 / side))
+    p = torch.sigmoid(d / (tau_voxels * 2 / side))  # (B, 3, side)
+    px = torch.index_select(p[:, 0], 1, u[:, 0])  # (B, N)
+    py = torch.index_select(p[:, 1], 1, u[:, 1])
+    pz = torch.index_select(p[:, 2], 1, u[:, 2])
+    return torch.minimum(torch.minimum(px, py), pz)
 
 
 def _coords(flat: Tensor, r: int) -> Tensor:
