@@ -22,7 +22,7 @@ from shared.geometry import (
     frame_around,
     view_from_depth,
 )
-from sim_driver.world import OBJECT_SITE, World
+from sim_driver.world import OBJECT_SITE, TABLE_TOP, World
 
 WIDTH = 160
 HEIGHT = 160
@@ -100,8 +100,25 @@ def add_noise(
     return Image(image.camera, depth, image.segmentation)
 
 
-def object_views(world: World, image: Image, voxel_size: float = DEFAULT_VOXEL_SIZE) -> list[ObjectView]:
+def below_support(frame: Frame, support_height: float) -> np.ndarray:
+    """(X, Y, Z) bool: voxels lying wholly below the support surface (the table top), so no object's."""
+    z = frame.origin[2] + (np.arange(frame.shape[2]) + 0.5) * frame.voxel_size
+    below = z <= support_height - frame.voxel_size / 2
+    return np.broadcast_to(below[None, None, :], frame.shape).copy()
+
+
+def object_views(
+    world: World,
+    image: Image,
+    voxel_size: float = DEFAULT_VOXEL_SIZE,
+    support_height: float | None = TABLE_TOP,
+) -> list[ObjectView]:
     """Per scene object: a 64³ frame around its visible pixels and (known_occupied, known_free) in it.
+
+    With `support_height` the voxels below the table top are known free too: the robot knows its table, and
+    nothing of an object resting on it lies below it. Without that, the camera leaves everything under the
+    table top unknown (it sees the top surface), which the networks never saw in training (there, every column
+    that misses the object is free) and they fill that space with object.
 
     An object the camera does not see at all is an error: the belief needs a visual prior for every object.
     """
@@ -113,6 +130,8 @@ def object_views(world: World, image: Image, voxel_size: float = DEFAULT_VOXEL_S
             raise ValueError(f"object {obj.object_id!r} is not visible from the camera")
         frame = frame_around(points, voxel_size)
         occ, free = view_from_depth(image.camera, image.depth, mask, frame)
+        if support_height is not None:
+            free |= below_support(frame, support_height) & ~occ
         views.append(ObjectView(obj.object_id, obj.body, frame, occ, free))
     return views
 
@@ -122,9 +141,10 @@ def see(
     rng: np.random.Generator | None = None,
     noise_std_voxels: float = NOISE_STD_VOXELS,
     voxel_size: float = DEFAULT_VOXEL_SIZE,
+    support_height: float | None = TABLE_TOP,
 ) -> tuple[Image, list[ObjectView]]:
     """Render, add noise when `rng` is given, and convert: what the robot knows before it moves."""
     image = render(world)
     if rng is not None:
         image = add_noise(image, [o.body for o in world.objects], rng, noise_std_voxels, voxel_size)
-    return image, object_views(world, image, voxel_size)
+    return image, object_views(world, image, voxel_size, support_height)

@@ -45,7 +45,7 @@ from sim_driver.contact import Contact, ObjectTruth, sense
 from sim_driver.planner import HOME, Context, IGStrategy, Motion, ScriptedStrategy
 from sim_driver.record import Recorder
 from sim_driver.robot import Robot, frame_grids, frame_points, grid_points
-from sim_driver.world import World
+from sim_driver.world import TABLE_TOP, World
 
 DEFAULT_MODELS = {"shallow_box": "aab", "deep_box": "aab", "mug": "mug", "pybullet_mug": "mug", "multi": "aab"}
 STRATEGIES = ("ig", "scripted")
@@ -81,6 +81,7 @@ class SimConfig:
     scene_id: str | None = None
     gui: bool = False
     create_from: str = "grids"  # "grids": send each object's views; "depth": send the image, the server carves
+    table_known: bool = True  # grids: voxels below the table top are known free (see camera.object_views)
 
     def model_name(self) -> str:
         return self.model or DEFAULT_MODELS[self.scene]
@@ -214,7 +215,9 @@ class Simulation:
     def start(self) -> Step:
         """See the scene, create it on the server, record the request and truth; step 0 (vision only)."""
         t0 = time.perf_counter()
-        image, self.views = see(self.world, self.rng if self.config.noise else None, voxel_size=self.robot.voxel_size)
+        support = TABLE_TOP if self.config.table_known and self.config.create_from == "grids" else None
+        rng = self.rng if self.config.noise else None
+        image, self.views = see(self.world, rng, voxel_size=self.robot.voxel_size, support_height=support)
         if self.config.create_from == "depth":
             request = depth_request(self.config, image, {o.object_id: o.body for o in self.world.objects})
             summary = self.client.create_scene(request)

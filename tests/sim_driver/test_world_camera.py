@@ -60,3 +60,17 @@ def test_noise_moves_the_surface_but_keeps_it_seeded(world: World) -> None:
 def test_unknown_scene_is_refused() -> None:
     with pytest.raises(ValueError, match="unknown scene"):
         World("nope")
+
+
+def test_below_the_table_top_is_known_free_only_when_asked(world: World) -> None:
+    from sim_driver.world import TABLE_TOP
+
+    image = render(world)
+    (plain,) = object_views(world, image, support_height=None)
+    (table,) = object_views(world, image)
+    truth = world.truth_grid(world.objects[0], table.frame)
+    z = table.frame.origin[2] + (np.arange(RESOLUTION) + 0.5) * table.frame.voxel_size
+    below = z < TABLE_TOP - 0.005
+    assert table.known_free[:, :, below].all() and not plain.known_free[:, :, below].all()
+    assert not (table.known_free & truth).any()
+    assert np.array_equal(table.known_free[:, :, ~below], plain.known_free[:, :, ~below])
