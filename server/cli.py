@@ -244,7 +244,7 @@ def sim(
 @app.command()
 def demo(
     scene: str = typer.Option("shallow_box", help="shallow_box | deep_box | mug | pybullet_mug | multi"),
-    output: str = typer.Option("demo-output", help="directory for summary.json, the PNGs, the record and logs"),
+    output: str = typer.Option("out/demo", help="directory for summary.json, the PNGs, the record and logs"),
     seed: int = typer.Option(0, help="scene placement, camera noise and planner seed"),
     max_observations: int = typer.Option(4, help="motions after the vision-only step"),
     strategy: str = typer.Option("scripted", help="scripted (sweeps, default: quick and sure to touch) | ig"),
