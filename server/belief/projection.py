@@ -371,11 +371,12 @@ def _project_batched(
 ) -> ProjectionResult:
     """All particles in one batch; a row leaves as soon as it is satisfied or has failed.
 
-    With a sparse `view`, only the constrained voxels are decoded; with `active_set`, between full checks only the
-    CHS voxels and the free voxels whose logit came within `active_margin` of logit δ at the last full check. That
-    loses nothing while the other free voxels stay below δ (they add exactly 0 to L_free and its gradient); a row
-    that looks satisfied on the active voxels is confirmed on all of them before it leaves, and a failed
-    confirmation forces a full step, so accept/reject is always decided on every constrained voxel.
+    With a sparse `view`, only the constrained voxels are decoded. With `active_set`, the gradient is taken only
+    through the CHS voxels and the free voxels whose logit is within `active_margin` of logit δ ("hot"): the other
+    free voxels are below δ and add exactly 0 to L_free and its gradient, so this is exact whenever the hot set is
+    current. It is refreshed by a no-grad decode of every constrained voxel at step 0, every `active_refresh`
+    steps, and whenever a row that looks satisfied on the hot voxels fails the check on all of them (every exit
+    is confirmed that way), so accept/reject is always decided on every constrained voxel.
     """
     if view is None:
         full_decode, full_problem = (lambda q: _decode_flat(model, q)), problem
@@ -383,7 +384,6 @@ def _project_batched(
         full_decode, full_problem = view.decode, view.problem
     use_active = view is not None and settings.active_set
     delta_logit = math.log(settings.delta / (1 - settings.delta))
-    sub: _SparseView | None = None
     b = z0.shape[0]
     device = z0.device
     z = z0.detach().clone()
@@ -393,49 +393,71 @@ def _project_batched(
     last = np.zeros(b)
     prev = torch.full((b,), math.nan, dtype=torch.float64)
     active = torch.arange(b, device=device)
+    sub: _SparseView | None = None
     force_full = True
+
+    def settle(rows: torch.Tensor, loss: torch.Tensor, sat: torch.Tensor, t: int) -> torch.Tensor:
+        """Record step t's loss and satisfaction of `rows`; returns (len(rows),) bool: the rows that go on."""
+        value = loss.detach().double().cpu()
+        sat_np = sat.cpu().numpy()
+        r_np = rows.cpu().numpy()
+        last[r_np], steps[r_np] = value.numpy(), t
+        success[r_np[sat_np]] = True
+        failed = ~torch.isfinite(value) | torch.tensor(t == settings.max_steps)
+        if settings.stop_on_unchanged:
+            failed |= value == prev[r_np]
+        prev[r_np] = value
+        return (~torch.as_tensor(sat_np) & ~failed).to(device)
+
     for t in range(settings.max_steps + 1):
-        full_step = not use_active or sub is None or force_full or t % settings.active_refresh == 0
-        decode, prob = (full_decode, full_problem) if full_step else (sub.decode, sub.problem)
+        refresh = use_active and (sub is None or force_full or t % settings.active_refresh == 0)
         force_full = False
-        hot = torch.zeros(full_problem.free_idx.numel(), dtype=torch.bool, device=device)
         keep_rows, grads = [], []
-        for start in range(0, len(active), settings.chunk):
-            rows = active[start : start + settings.chunk]
-            za = z[rows].clone().requires_grad_(True)
-            logits = decode(za)
-            loss, sat = losses(logits, za, prob.rows(rows), settings, tau)
-            if not full_step and bool(sat.any()):  # confirm on every constrained voxel before leaving
-                with torch.no_grad():
-                    _, sat_all = losses(full_decode(za[sat]), za[sat], full_problem.rows(rows[sat]), settings, tau)
-                if not bool(sat_all.all()):
-                    sat = sat.clone()
-                    sat[torch.nonzero(sat).flatten()[~sat_all]] = False
-                    force_full = True
-            value = loss.detach().double().cpu()
-            sat_np = sat.cpu().numpy()
-            r_np = rows.cpu().numpy()
-            last[r_np], steps[r_np] = value.numpy(), t
-            success[r_np[sat_np]] = True
-            failed = ~torch.isfinite(value) | torch.tensor(t == settings.max_steps)
-            if settings.stop_on_unchanged:
-                failed |= value == prev[r_np]
-            prev[r_np] = value
-            keep = (~torch.as_tensor(sat_np) & ~failed).to(device)
-            if not bool(keep.any()):
-                continue
-            if full_step and use_active:
-                lf = logits.detach()[keep][:, full_problem.free_idx]
-                hot |= (lf > delta_logit - settings.active_margin).any(0)
-            (g,) = torch.autograd.grad(loss[keep].sum(), za)
-            keep_rows.append(rows[keep])
-            grads.append(g[keep])
+        if refresh:  # judge every row on every constrained voxel, then descend through the hot ones only
+            hot = torch.zeros(full_problem.free_idx.numel(), dtype=torch.bool, device=device)
+            going = []
+            with torch.no_grad():
+                for start in range(0, len(active), settings.chunk):
+                    rows = active[start : start + settings.chunk]
+                    logits = full_decode(z[rows])
+                    loss, sat = losses(logits, z[rows], full_problem.rows(rows), settings, tau)
+                    keep = settle(rows, loss, sat, t)
+                    hot |= (logits[keep][:, full_problem.free_idx] > delta_logit - settings.active_margin).any(0)
+                    going.append(rows[keep])
+            active = torch.cat(going)
+            if len(active) == 0:
+                break
+            sub = view.active(hot)
+            for start in range(0, len(active), settings.chunk):
+                rows = active[start : start + settings.chunk]
+                za = z[rows].clone().requires_grad_(True)
+                loss, _ = losses(sub.decode(za), za, sub.problem.rows(rows), settings, tau)
+                (g,) = torch.autograd.grad(loss.sum(), za)
+                keep_rows.append(rows)
+                grads.append(g)
+        else:
+            decode, prob = (sub.decode, sub.problem) if use_active else (full_decode, full_problem)
+            for start in range(0, len(active), settings.chunk):
+                rows = active[start : start + settings.chunk]
+                za = z[rows].clone().requires_grad_(True)
+                loss, sat = losses(decode(za), za, prob.rows(rows), settings, tau)
+                if use_active and bool(sat.any()):  # confirm on every constrained voxel before leaving
+                    with torch.no_grad():
+                        _, ok = losses(full_decode(za[sat]), za[sat], full_problem.rows(rows[sat]), settings, tau)
+                    if not bool(ok.all()):
+                        sat = sat.clone()
+                        sat[torch.nonzero(sat).flatten()[~ok]] = False
+                        force_full = True
+                keep = settle(rows, loss, sat, t)
+                if not bool(keep.any()):
+                    continue
+                (g,) = torch.autograd.grad(loss[keep].sum(), za)
+                keep_rows.append(rows[keep])
+                grads.append(g[keep])
         if not keep_rows:
             break
         active = torch.cat(keep_rows)
         adam.step(z, active, torch.cat(grads))
-        if full_step and use_active:
-            sub = view.active(hot)
     return ProjectionResult(z, success, steps, last)
 
 
