@@ -23,6 +23,7 @@ class BackendRun:
     seconds: float
     kept: dict[int, float]  # particle index -> CD (m) to the truth, for the particles that survived
     projections_failed: int
+    steps_mean: float
 
 
 def _load(model_name: str, device: str):
@@ -44,7 +45,8 @@ def run_backend(model, backend: str, particles: int, seed: int, device: str, **o
     result = belief.update([scene.sweep], [scene.contacts[0]])
     seconds = time.perf_counter() - t0
     _, cds, _ = belief.likelihood({"box": scene.truth_points()})
-    return BackendRun(backend, seconds, dict(zip(result.particles, cds, strict=True)), result.projections_failed)
+    kept = dict(zip(result.particles, cds, strict=True))
+    return BackendRun(backend, seconds, kept, result.projections_failed, result.steps_mean)
 
 
 def agreement(a: BackendRun, b: BackendRun, particles: int, tolerance: float = 0.05) -> float:
@@ -87,6 +89,8 @@ def projection_bench(
         "kept_batched": len(bat.kept),
         "mean_cd_reference": _mean(ref.kept.values()),
         "mean_cd_batched": _mean(bat.kept.values()),
+        "steps_mean_reference": ref.steps_mean,
+        "steps_mean_batched": bat.steps_mean,
     }
 
 
@@ -100,11 +104,11 @@ def format_projection(r: dict) -> str:
     lines = [
         f"standard CLASP update: deep box, {r['particles']} particles, one sweep + one contact; model {r['model']}",
         f"device {r['device']}, {r['threads']} torch threads, seed {r['seed']}",
-        f"{'backend':<10} {'seconds':>9} {'kept':>5} {'mean CD (cm)':>13}",
+        f"{'backend':<10} {'seconds':>9} {'kept':>5} {'mean CD (cm)':>13} {'steps':>6}",
     ]
     for b in ("reference", "batched"):
         cd = r[f"mean_cd_{b}"]
         cd_text = f"{100 * cd:13.3f}" if cd is not None else f"{'-':>13}"
-        lines.append(f"{b:<10} {r[f'{b}_s']:9.3f} {r[f'kept_{b}']:5d} {cd_text}")
+        lines.append(f"{b:<10} {r[f'{b}_s']:9.3f} {r[f'kept_{b}']:5d} {cd_text} {r[f'steps_mean_{b}']:6.1f}")
     lines.append(f"ratio (reference / batched): {r['ratio']}x   agreement: {r['agreement']:.3f}")
     return "\n".join(lines)

@@ -287,7 +287,9 @@ def projection(
     particles: int = typer.Option(100, help="Particles in the standard update."),
     seed: int = typer.Option(0, help="Seed of the initial belief (the same for both backends)."),
     device: str = typer.Option("cpu", help="torch device."),
-    threads: int = typer.Option(0, help="torch intra-op threads for both backends (0: torch's default)."),
+    threads: int = typer.Option(
+        1, help="torch intra-op threads for both backends (0: torch's default; 1 resists a shared, busy CPU)."
+    ),
 ) -> None:
     """Time one standard CLASP update on the reference and batched backends."""
     import json
