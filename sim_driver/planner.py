@@ -298,7 +298,8 @@ class ScriptedStrategy:
             high = max(top + APPROACH_ABOVE, z + 0.1)
             descent = [np.array([x, ys[0], h]) for h in np.linspace(high, z, 4)[:-1]]
             path = self._through(ctx, [*descent, *[np.array([x, y, z]) for y in ys]])
-            if path is not None:
+            fixed = Obstacles(ctx.world, ctx.robot, clearance=0.0)  # the table and floor; objects are for touching
+            if path is not None and fixed.path_free(path[::4]):
                 return Motion(path, "sweep")
         return None
 
