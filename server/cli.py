@@ -275,9 +275,62 @@ def demo(
 
 
 @app.command(name="eval")
-def evaluate() -> None:
-    """Reproduce the paper's evaluation: record with the sim, replay every method."""
-    _not_yet("eval")
+def evaluate(
+    scenes: list[str] | None = typer.Option(
+        None, "--scenes", help="repeatable or comma-separated (default: all five; --quick: deep_box)"
+    ),
+    methods: list[str] | None = typer.Option(
+        None, "--methods", help="engine methods and clasp_vae_gan (CLASP over VAE_GAN); default: every one"
+    ),
+    trials: int | None = typer.Option(None, help="trials per scene, seeds seed…seed+T-1 (default 5; --quick 1)"),
+    particles: int | None = typer.Option(None, help="particles of each replayed belief (default 100; --quick 8)"),
+    record_particles: int | None = typer.Option(None, help="particles while recording (default 10; --quick 5)"),
+    observations: int | None = typer.Option(None, help="robot motions per trial (default 5; --quick 3)"),
+    seed: int = typer.Option(0, help="seed of trial 0"),
+    jobs: int = typer.Option(1, help="worker processes, one trial each"),
+    model: str | None = typer.Option(None, help="PSSNet for every scene instead of the per-scene table"),
+    vae_gan_model: str | None = typer.Option(None, help="VAE_GAN for every scene instead of the table"),
+    allow_untrained: bool = typer.Option(False, help="use the untrained tiny networks where weights are missing"),
+    output: str = typer.Option("eval-output", help="directory for results.csv, the PNGs and RESULTS.md"),
+    quick: bool = typer.Option(False, "--quick", help="deep_box, one trial, few particles, every method (CI)"),
+    report_only: bool = typer.Option(False, help="only redraw the PNGs and RESULTS.md from OUTPUT's CSVs"),
+) -> None:
+    """Reproduce the paper's evaluation: record each (scene, trial) with the simulated robot, replay the same
+    observations for every method and network, write results.csv, boxplots, likelihood plots and RESULTS.md."""
+    import shlex
+    import sys
+    from pathlib import Path
+
+    out = Path(output)
+    if report_only:
+        from server.eval.report import write_report
+
+        typer.echo(f"wrote {write_report(out)}")
+        return
+    from dataclasses import replace
+
+    from server.eval import EvalConfig, evaluate, quick_config
+
+    def listed(values: list[str] | None) -> tuple[str, ...] | None:
+        return tuple(x.strip() for v in values for x in v.split(",") if x.strip()) if values else None
+
+    given = {
+        "scenes": listed(scenes),
+        "variants": listed(methods),
+        "trials": trials,
+        "particles": particles,
+        "record_particles": record_particles,
+        "observations": observations,
+        "pssnet_model": model,
+        "vae_gan_model": vae_gan_model,
+    }
+    try:
+        config = quick_config(**given) if quick else EvalConfig(**{k: v for k, v in given.items() if v is not None})
+        config = replace(config, seed=seed, jobs=jobs, allow_untrained=config.allow_untrained or allow_untrained)
+        evaluate(config, out, typer.echo, command=shlex.join(["clasp", *sys.argv[1:]]))
+    except ValueError as exc:
+        typer.echo(f"clasp eval: {exc}", err=True)
+        raise typer.Exit(2) from None
 
 
 @bench_app.command()

@@ -1,0 +1,124 @@
+"""What an evaluation runs: the scene → network table, the compared variants, and one run's settings.
+
+A *variant* is one row of the paper's figures: a belief-update method over a network family. Every method runs
+on the scene's PSSNet; CLASP also runs on the scene's VAE_GAN (paper §5, "CLASP on two network architectures").
+
+Which network a scene uses (one network serves every object of a scene, as `SceneBelief` takes one model):
+
+| scene | PSSNet | VAE_GAN | why |
+|---|---|---|---|
+| shallow_box, deep_box | aab | aab_vae_gan | the paper's Cheezit scenes used AAB-trained networks |
+| mug, pybullet_mug | mug | mug_vae_gan | the mug networks; no mug VAE_GAN is trained here, so that row is absent |
+| multi | aab | aab_vae_gan | box + mug: the paper used its all-of-YCB network, which has no counterpart here; |
+| | | | the box is the larger object and the disambiguation this scene tests needs both objects explainable |
+| | | | by *some* shape, which box completions of the mug are (a mug network would complete the box as a mug) |
+
+A name that is not shipped in `server/weights` falls back (in `--quick` runs only, and said so in RESULTS.md) to
+the untrained `tiny` network of the same family, so CI needs no trained weights.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+from server.belief.methods import METHODS
+
+# scene -> (PSSNet model, VAE_GAN model): the one table of which shipped network evaluates which scene
+SCENE_MODELS: dict[str, tuple[str, str]] = {
+    "shallow_box": ("aab", "aab_vae_gan"),
+    "deep_box": ("aab", "aab_vae_gan"),
+    "mug": ("mug", "mug_vae_gan"),
+    "pybullet_mug": ("mug", "mug_vae_gan"),
+    "multi": ("aab", "aab_vae_gan"),
+}
+UNTRAINED = {"pssnet": "tiny", "vae_gan": "tiny_vae_gan"}  # untrained stand-ins (quick runs without weights)
+VAE_GAN_VARIANT = "clasp_vae_gan"  # the --methods name of CLASP over the scene's VAE_GAN
+
+
+@dataclass(frozen=True)
+class Variant:
+    """A method over a network family; `name` is how --methods, plots and tables call it."""
+
+    name: str
+    method: str  # an engine method (server.belief.METHODS)
+    family: str  # pssnet | vae_gan
+    label: str  # legend text, in the paper's words
+
+
+VARIANTS: dict[str, Variant] = {
+    v.name: v
+    for v in [
+        Variant("clasp", "clasp", "pssnet", "PSSNet + CLASP"),
+        Variant("clasp_ignore_prior", "clasp_ignore_prior", "pssnet", "CLASP: ignore prior"),
+        Variant("clasp_accept_failed", "clasp_accept_failed", "pssnet", "CLASP: accept failed projections"),
+        Variant("clasp_no_disambiguation", "clasp_no_disambiguation", "pssnet", "CLASP: no contact disambiguation"),
+        Variant("clasp_replenish", "clasp_replenish", "pssnet", "CLASP + replenish"),
+        Variant("rejection", "rejection", "pssnet", "Rejection sampling"),
+        Variant("soft_rejection", "soft_rejection", "pssnet", "Soft rejection sampling"),
+        Variant("direct_edit", "direct_edit", "pssnet", "Direct edit"),
+        Variant("ood", "ood", "pssnet", "OOD prediction"),
+        Variant(VAE_GAN_VARIANT, "clasp", "vae_gan", "VAE_GAN + CLASP"),
+    ]
+}
+assert {v.method for v in VARIANTS.values()} == set(METHODS), "every engine method is evaluated"
+
+# the paper's two figure sets: ablations of CLASP, and the alternatives to it (CLASP in both, as the reference)
+ABLATIONS = ("clasp", "clasp_ignore_prior", "clasp_accept_failed", "clasp_no_disambiguation", "clasp_replenish")
+BASELINES = ("clasp", "rejection", "soft_rejection", "direct_edit", "ood", VAE_GAN_VARIANT)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """One evaluation. Recording uses few particles (the authors' robot runs used 10), replay `particles`."""
+
+    scenes: tuple[str, ...] = tuple(SCENE_MODELS)
+    variants: tuple[str, ...] = tuple(VARIANTS)
+    trials: int = 5
+    particles: int = 100  # per replayed belief (paper: 100)
+    record_particles: int = 10  # of the CLASP belief the robot plans with while recording (authors: 10)
+    observations: int = 5  # robot motions per trial after the vision-only step
+    seed: int = 0  # trial t uses seed + t for the scene placement, camera noise, planner and belief draws
+    jobs: int = 1  # worker processes, one (scene, trial) each
+    pssnet_model: str | None = None  # override SCENE_MODELS' PSSNet for every scene
+    vae_gan_model: str | None = None  # override SCENE_MODELS' VAE_GAN for every scene
+    allow_untrained: bool = False  # fall back to the untrained tiny networks when weights are missing
+    quick: bool = False
+    extra: dict[str, Any] = field(default_factory=dict)  # free-form facts for RESULTS.md (command line, ...)
+
+    def __post_init__(self) -> None:
+        unknown = [s for s in self.scenes if s not in SCENE_MODELS]
+        if unknown:
+            raise ValueError(f"unknown scenes {unknown}; one of {', '.join(SCENE_MODELS)}")
+        bad = [v for v in self.variants if v not in VARIANTS]
+        if bad:
+            raise ValueError(f"unknown methods {bad}; one of {', '.join(VARIANTS)}")
+        for name, value in (("trials", self.trials), ("particles", self.particles), ("jobs", self.jobs)):
+            if value < 1:
+                raise ValueError(f"{name} must be at least 1, got {value}")
+        if self.record_particles < 1 or self.observations < 0:
+            raise ValueError("record_particles must be ≥ 1 and observations ≥ 0")
+
+    def model_for(self, scene: str, family: str) -> str:
+        """The network name `family` uses on `scene` (before any untrained fallback)."""
+        pssnet, vae_gan = SCENE_MODELS[scene]
+        if family == "pssnet":
+            return self.pssnet_model or pssnet
+        return self.vae_gan_model or vae_gan
+
+    def asdict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def quick_config(**overrides: Any) -> EvalConfig:
+    """`--quick`: deep_box, one trial, few particles and motions, every method; untrained fallback allowed."""
+    base = EvalConfig(
+        scenes=("deep_box",),
+        trials=1,
+        particles=8,
+        record_particles=5,
+        observations=3,
+        allow_untrained=True,
+        quick=True,
+    )
+    return replace(base, **{k: v for k, v in overrides.items() if v is not None})

@@ -1,0 +1,183 @@
+"""Stage two: the recorded observation sequence of a trial is fed, in order, to a fresh `SceneBelief` per variant,
+in this process, so every method and network sees exactly the same data (the authors' design).
+
+After the vision-only belief and after every observation, each particle slot gets one row: its full-resolution
+Chamfer distance to the truth (`chamfer`, metres, `server.belief.metrics`), the authors' pooled variant
+(`chamfer_paper`), and whether it is a valid member of the belief (`valid`: surviving, and not marked invalid by
+soft rejection). Slots that are not valid have no distances: the paper measures accepted samples only.
+
+Every variant's belief of a trial starts from the same seed, so the PSSNet variants share their vision-only
+particles bit for bit; those are measured once per trial (checked equal, not assumed).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from server.belief.metrics import chamfer, max_pool3
+from shared.geometry import Frame
+
+COLUMNS = ("scene", "trial", "method", "network", "observation", "contacts", "particle", "chamfer", "chamfer_paper",
+           "valid")  # fmt: skip
+UPDATE_COLUMNS = ("scene", "trial", "method", "network", "observation", "contacts", "seconds", "particles_before",
+                  "particles_after", "projections_failed")  # fmt: skip
+
+
+@dataclass
+class Step:
+    """One recorded observation as the engine takes it: world-frame (N, 3) point sets."""
+
+    free: list[np.ndarray]
+    contacts: list[np.ndarray]
+    true_contacts: list[np.ndarray] | None
+
+
+@dataclass
+class Trial:
+    """A record read back: the vision input, the truth, and the observations in order."""
+
+    scene: str
+    trial: int
+    seed: int
+    objects: list[Any]  # server.belief.ObjectInput
+    truth: dict[str, tuple[np.ndarray, Frame]]  # object id -> (bool grid, its frame)
+    steps: list[Step]
+
+    @property
+    def contacts(self) -> list[int]:
+        """Contacts made so far, after the vision step (index 0) and after each observation."""
+        out = [0]
+        for s in self.steps:
+            out.append(out[-1] + len(s.contacts))
+        return out
+
+    def truth_points(self) -> dict[str, np.ndarray]:
+        return {oid: f.to_world(np.argwhere(g)) for oid, (g, f) in self.truth.items()}
+
+
+def load_trial(path: Path, scene: str, trial: int) -> Trial:
+    """Parse a sim driver record (grids form of SceneCreate) into engine inputs."""
+    from server.belief import ObjectInput
+    from sim_driver.record import read_record
+
+    rec = read_record(path)
+    if rec.create is None or rec.create.labelled:
+        raise ValueError(f"{path}: needs a grids-form creation request (the eval records with create_from=grids)")
+    objects = [
+        ObjectInput(v.object_id, v.frame(), v.known_occupied.to_dense(), v.known_free.to_dense())
+        for v in rec.create.objects
+    ]
+    truth = {oid: (g.to_dense(), g.frame()) for oid, g in rec.truth.items()}
+    steps = [
+        Step(
+            [p.to_array() for p in o.free],
+            [p.to_array() for p in o.contacts],
+            [p.to_array() for p in o.true_contacts] if o.true_contacts is not None else None,
+        )
+        for o in rec.observations
+    ]
+    return Trial(scene, trial, int(rec.meta.get("seed", rec.create.seed or 0)), objects, truth, steps)
+
+
+def chamfer_paper_scene(parts: list[tuple[np.ndarray, Frame]], truth: list[tuple[np.ndarray, Frame]]) -> float:
+    """The authors' Chamfer (`server.belief.metrics.chamfer_paper`) over a scene of several object grids.
+
+    Each grid is 3× max-pooled in its own frame; pooled voxel centres are placed in pooled units
+    (origin / 3 voxels + index), so objects keep their relative positions, and the distance is scaled by the fine
+    voxel size like the authors' (about a third of the physical distance). For one object it equals
+    `chamfer_paper`: the shared origin offset cancels.
+    """
+
+    def points(grids: list[tuple[np.ndarray, Frame]]) -> np.ndarray:
+        out = [np.argwhere(max_pool3(g)) + np.asarray(f.origin) / (3 * f.voxel_size) for g, f in grids]
+        return np.concatenate(out) if out else np.zeros((0, 3))
+
+    return chamfer(points(parts), points(truth)) * truth[0][1].voxel_size
+
+
+def _measure(belief: Any, trial: Trial, names: list[str]) -> dict[int, tuple[float, float]]:
+    """Engine row -> (chamfer, chamfer_paper) of every valid particle of `belief`."""
+    _, cds, _ = belief.likelihood(trial.truth_points())
+    truth = [trial.truth[oid] for oid in names]
+    frames = dict(zip(belief.object_ids, belief.frames, strict=True))
+    out = {}
+    for (row, grids), cd in zip(belief.samples(), cds, strict=True):
+        out[row] = (float(cd), chamfer_paper_scene([(grids[o], frames[o]) for o in names], truth))
+    return out
+
+
+def _rows(trial: Trial, method: str, network: str, obs: int, particles: int, measured: dict) -> list[dict]:
+    contacts = trial.contacts[obs]
+    rows = []
+    for i in range(particles):
+        cd, cdp = measured.get(i, (None, None))
+        rows.append(
+            {
+                "scene": trial.scene,
+                "trial": trial.trial,
+                "method": method,
+                "network": network,
+                "observation": obs,
+                "contacts": contacts,
+                "particle": i,
+                "chamfer": cd,
+                "chamfer_paper": cdp,
+                "valid": i in measured,
+            }
+        )
+    return rows
+
+
+class Replayer:
+    """Replays one trial for any number of variants, sharing the vision-only measurement across them."""
+
+    def __init__(self, trial: Trial, particles: int) -> None:
+        self.trial = trial
+        self.particles = particles
+        self._vision: dict[str, tuple[np.ndarray, dict]] = {}  # network -> (initial latents, measurement)
+
+    def run(
+        self, method: str, model: Any, network: str, tick: Callable[[int], None] | None = None
+    ) -> tuple[list[dict], list[dict]]:
+        """(particle rows, update rows) of `method` over `model` (named `network` in the CSV)."""
+        from server.belief import SceneBelief
+
+        t = self.trial
+        names = [o.object_id for o in t.objects if o.object_id in t.truth]
+        belief = SceneBelief(model, method, t.objects, self.particles, seed=t.seed)
+        latents = belief.state_dict()["latents"]
+        cached = self._vision.get(network)
+        if cached is not None and np.array_equal(cached[0], latents):
+            measured = cached[1]
+        else:
+            measured = _measure(belief, t, names)
+            self._vision[network] = (latents, measured)
+        rows = _rows(t, method, network, 0, self.particles, measured)
+        updates = []
+        if tick:
+            tick(1)
+        for k, step in enumerate(t.steps, start=1):
+            result = belief.update(step.free, step.contacts, step.true_contacts)
+            updates.append(
+                {
+                    "scene": t.scene,
+                    "trial": t.trial,
+                    "method": method,
+                    "network": network,
+                    "observation": k,
+                    "contacts": t.contacts[k],
+                    "seconds": round(result.seconds, 3),
+                    "particles_before": result.particles_before,
+                    "particles_after": result.particles_after,
+                    "projections_failed": result.projections_failed,
+                }
+            )
+            rows += _rows(t, method, network, k, self.particles, _measure(belief, t, names) if not result.empty else {})
+            if tick:
+                tick(1)
+        return rows, updates

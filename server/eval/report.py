@@ -1,0 +1,230 @@
+"""RESULTS.md and the PNGs of a run, drawn from its CSVs and run.json only (so they can be redrawn later).
+
+The acceptance criteria of the experiments issue are computed here from the data, each with the figure it rests
+on and a plain verdict, so a reader never has to trust prose about whether a number was met.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from server.eval.config import SCENE_MODELS, VARIANTS
+from server.eval.results import FINAL, Results, read_results, variant_of
+
+CM = 100.0
+FULL_SCENES = set(SCENE_MODELS)
+
+
+@dataclass
+class Check:
+    criterion: str
+    scene: str
+    figure: str
+    ok: bool | None  # None: not applicable / no data
+
+    @property
+    def verdict(self) -> str:
+        return {True: "met", False: "**missed**", None: "n/a"}[self.ok]
+
+
+def _cm(v: float | None) -> str:
+    return "–" if v is None else f"{v * CM:.2f}"
+
+
+def _mean(results: Results, scene: str, variant: str, obs: int | str) -> float | None:
+    c = results.cell(scene, variant, obs)
+    return c.mean() if c else None
+
+
+def checks(results: Results, info: dict) -> list[Check]:
+    """The issue's acceptance criteria, each evaluated per scene where it applies."""
+    out: list[Check] = []
+    for s in results.scenes():
+        present = results.variants(s)
+        if "clasp" in present:
+            a, b = _mean(results, s, "clasp", 0), _mean(results, s, "clasp", FINAL)
+            ok = None if a is None or b is None else b < a
+            if b is None:
+                ok = False
+            out.append(Check("CLASP lowers the mean CD from obs 0 to the last", s, f"{_cm(a)} → {_cm(b)} cm", ok))
+            means = {v: results.pooled(s, v, 2).mean() for v in present}
+            reached = results.pooled(s, "clasp", 2).slots
+            if not reached:
+                out.append(Check("with ≥ 2 contacts CLASP's mean CD is the lowest", s, "no trial reached 2", None))
+            else:
+                rivals = {v: m for v, m in means.items() if v != "clasp" and m is not None}
+                best = min(rivals, key=rivals.get) if rivals else None
+                mine = means["clasp"]
+                ok = mine is not None and (best is None or mine <= rivals[best])
+                fig = f"CLASP {_cm(mine)} cm" + (f", best other {best} {_cm(rivals[best])} cm" if best else "")
+                out.append(Check("with ≥ 2 contacts CLASP's mean CD is the lowest", s, fig, ok))
+        if "ood" in present:
+            a, b = _mean(results, s, "ood", 0), _mean(results, s, "ood", FINAL)
+            ok = None if a is None or b is None else b > a
+            out.append(Check("OOD is worse than vision alone (final vs obs 0)", s, f"{_cm(a)} → {_cm(b)} cm", ok))
+        if "clasp_accept_failed" in present and "clasp" in present:
+            a, b = _mean(results, s, "clasp_accept_failed", FINAL), _mean(results, s, "clasp", FINAL)
+            obs = results.observations(s)
+            gaps = [
+                (_mean(results, s, "clasp_accept_failed", k) or np.nan) - (_mean(results, s, "clasp", k) or np.nan)
+                for k in obs
+            ]
+            trend = ", ".join("–" if np.isnan(g) else f"{g * CM:+.2f}" for g in gaps)
+            ok = None if a is None or b is None else a > b
+            what = "accepting failed projections degrades (final CD above CLASP's)"
+            out.append(Check(what, s, f"gap to CLASP by obs: {trend} cm", ok))
+        if "clasp_replenish" in present and "clasp" in present:
+            c = results.cell(s, "clasp_replenish", FINAL)
+            kept = c.survivors() if c else 0.0
+            a, b = _mean(results, s, "clasp_replenish", FINAL), _mean(results, s, "clasp", FINAL)
+            ok = kept >= 0.9 and a is not None and (b is None or a <= b)
+            fig = f"kept {kept:.0%}; final CD {_cm(a)} vs CLASP {_cm(b)} cm"
+            out.append(Check("clasp_replenish keeps ≥ 90% and is no worse than CLASP", s, fig, ok))
+    if "deep_box" in results.scenes() and "rejection" in results.variants("deep_box"):
+        c = results.pooled("deep_box", "rejection", 2)
+        if not c.slots:
+            out.append(Check("rejection keeps no valid particle by 2 contacts", "deep_box", "no trial reached 2", None))
+        else:
+            n = sum(c.valid.values())
+            out.append(Check("rejection keeps no valid particle by 2 contacts", "deep_box", f"{n} valid", n == 0))
+    if "multi" in results.scenes() and {"clasp", "clasp_no_disambiguation"} <= set(results.variants("multi")):
+        a, b = results.pooled("multi", "clasp", 2).mean(), results.pooled("multi", "clasp_no_disambiguation", 2).mean()
+        reached = bool(results.pooled("multi", "clasp", 2).slots)
+        ok = None if not reached else (a is not None and (b is None or a < b))
+        fig = f"CLASP {_cm(a)} vs no disambiguation {_cm(b)} cm" if reached else "no trial reached 2"
+        out.append(Check("disambiguation beats clasp_no_disambiguation after 2 contacts", "multi", fig, ok))
+    cfg = info.get("config", {})
+    minutes = info.get("seconds", 0) / 60
+    full = set(cfg.get("scenes", [])) >= FULL_SCENES and cfg.get("trials", 0) >= 5 and cfg.get("particles", 0) >= 100
+    what = "full configuration" if full else "not the full configuration (5 scenes, ≥ 5 trials, 100 particles)"
+    out.append(Check("the full run takes ≤ 60 minutes", "all", f"{minutes:.1f} min, {what}", full and minutes <= 60))
+    return out
+
+
+def _updates(path: Path) -> dict[tuple[str, str], list[float]]:
+    """(scene, variant) -> seconds of each update."""
+    out: dict[tuple[str, str], list[float]] = defaultdict(list)
+    if path.exists():
+        with path.open(newline="") as f:
+            for r in csv.DictReader(f):
+                out[(r["scene"], variant_of(r["method"], r["network"]))].append(float(r["seconds"]))
+    return out
+
+
+def _scene_tables(results: Results, scene: str, updates: dict) -> list[str]:
+    obs = results.observations(scene)
+    cols = [*obs, FINAL]
+    head = "| method | " + " | ".join(f"obs {k}" if k != FINAL else "final" for k in cols) + " |"
+    rule = "|---|" + "---:|" * len(cols)
+    contacts = "| *contacts* | " + " | ".join(results.contacts_label(scene, k) for k in cols) + " |"
+    lines = ["", "Mean Chamfer distance (cm, full resolution) of the valid particles, pooled over trials:", ""]
+    lines += [head, rule, contacts]
+    for v in results.variants(scene):
+        lines.append(f"| {VARIANTS[v].label} | " + " | ".join(_cm(_mean(results, scene, v, k)) for k in cols) + " |")
+    lines += ["", "Mean `chamfer_paper` (cm; the authors' pooled metric, about a third of the physical distance):", ""]
+    lines += [head, rule]
+    for v in results.variants(scene):
+        vals = [results.cell(scene, v, k).mean("chamfer_paper") if results.cell(scene, v, k) else None for k in cols]
+        lines.append(f"| {VARIANTS[v].label} | " + " | ".join(_cm(x) for x in vals) + " |")
+    lines += [
+        "",
+        f"Surviving (valid) particles, mean per trial out of {results.particles} (`(Ne)`: N valid particles that"
+        " decoded to nothing, left out of the means):",
+        "",
+    ]
+    lines += [head, rule]
+    for v in results.variants(scene):
+        cells = []
+        for k in cols:
+            c = results.cell(scene, v, k)
+            if not c:
+                cells.append("–")
+                continue
+            n = float(np.mean(list(c.valid.values()))) if c.valid else 0.0
+            cells.append(f"{n:.1f}" + (f" ({c.empties()}e)" if c.empties() else ""))
+        lines.append(f"| {VARIANTS[v].label} | " + " | ".join(cells) + " |")
+    lines += ["", "Update time (s per observation, mean / max over trials):", ""]
+    lines += ["| method | mean | max |", "|---|---:|---:|"]
+    for v in results.variants(scene):
+        sec = updates.get((scene, v), [])
+        if sec:
+            lines.append(f"| {VARIANTS[v].label} | {np.mean(sec):.2f} | {np.max(sec):.2f} |")
+    return lines
+
+
+def write_report(output: Path, prefix: str = "eval_") -> Path:
+    """Draw the PNGs (`{prefix}cd_{scene}.png`, `{prefix}likelihood_{scene}.png`) and RESULTS.md in `output`."""
+    from server.eval.plots import boxplot, likelihood_plot
+
+    info = json.loads((output / "run.json").read_text())
+    results = read_results(output / "results.csv")
+    updates = _updates(output / "updates.csv")
+    cfg = info["config"]
+    subtitle = f" ({len(next(iter(results.trials.values()), []))} trial(s), {cfg['particles']} particles)"
+    minutes = info.get("seconds", 0) / 60
+    done = f"{info.get('units_done', 0)} of {info.get('units', 0)} (scene, trial) units"
+    lines = [
+        "# CLASP evaluation results",
+        "",
+        "Reproduces the paper's §5 and appendix on this project's simulated scenes: each (scene, trial) is recorded "
+        "once by the simulated robot (IG strategy, a CLASP belief of "
+        f"{cfg['record_particles']} particles, seeded), then the same observation sequence is replayed into a fresh "
+        f"belief of {cfg['particles']} particles for every method and network.",
+        "",
+        f"- command: `{info.get('command', 'clasp eval')}`",
+        f"- commit: `{info['commit']}`",
+        f"- machine: {info['machine']}",
+        f"- started {info['started']}, {'finished ' + info['finished'] if 'finished' in info else 'NOT FINISHED'}; "
+        f"wall time {minutes:.1f} min; {done}",
+        f"- scenes {', '.join(cfg['scenes'])}; trials {cfg['trials']}; particles {cfg['particles']} (recording: "
+        f"{cfg['record_particles']}); up to {cfg['observations']} motions per trial; seeds {cfg['seed']}…"
+        f"{cfg['seed'] + cfg['trials'] - 1}; jobs {cfg['jobs']}",
+        "",
+        "Networks (`server/eval/config.py` SCENE_MODELS):",
+        "",
+        "| scene | PSSNet | VAE_GAN |",
+        "|---|---|---|",
+    ]
+    untrained = False
+    for scene, fams in info["networks"].items():
+        cells = []
+        for fam in ("pssnet", "vae_gan"):
+            r = fams.get(fam)
+            if r is None:
+                cells.append(f"missing (no `{SCENE_MODELS[scene][1 if fam == 'vae_gan' else 0]}` shipped)")
+            elif r["untrained"]:
+                untrained = True
+                cells.append(f"`{r['name']}` **untrained** (stand-in for `{r['wanted']}`)")
+            else:
+                cells.append(f"`{r['name']}`")
+        lines.append(f"| {scene} | {cells[0]} | {cells[1]} |")
+    if untrained:
+        lines += ["", "**Untrained networks were used: these numbers test the pipeline, not the method.**"]
+    lines += [
+        "",
+        "How to read: `chamfer` is the symmetric mean nearest-neighbour distance between occupied voxel centres in "
+        "world metres at full resolution (shown in cm); obs 0 is vision only; `final` is each trial's last "
+        "observation; statistics pool the valid particles of all trials (valid: surviving, and for soft rejection "
+        "not marked invalid). Boxes: mean (diamond), quartiles, whiskers without outliers; no box where no valid "
+        "particle is left. Likelihood: mean over particles of 1/CD, averaged over trials (0 with no particle).",
+        "",
+        "## Acceptance checks",
+        "",
+        "| criterion | scene | figure | verdict |",
+        "|---|---|---|---|",
+    ]
+    lines += [f"| {c.criterion} | {c.scene} | {c.figure} | {c.verdict} |" for c in checks(results, info)]
+    for scene in results.scenes():
+        box = boxplot(results, scene, output / f"{prefix}cd_{scene}.png", subtitle)
+        lik = likelihood_plot(results, scene, output / f"{prefix}likelihood_{scene}.png", subtitle)
+        lines += ["", f"## {scene}", "", f"![CD boxplots]({box.name})", "", f"![likelihood]({lik.name})"]
+        lines += _scene_tables(results, scene, updates)
+    path = output / "RESULTS.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path

@@ -1,0 +1,247 @@
+"""`clasp eval`: every (scene, trial) is recorded once and replayed for every variant; rows stream to CSV files
+as each trial finishes, so an interrupted run still leaves complete trials behind; plots and RESULTS.md are
+drawn from the CSVs at the end (or again later with `report_only`).
+
+Trials run trial-major (trial 0 of every scene, then trial 1, …), so a run cut short has the same trials for all
+scenes. With `jobs > 1` trials run in worker processes (spawned, one torch thread each: on a 2-core machine two
+single-threaded workers beat one two-threaded process on these small convolutions).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import platform
+import queue
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from server.eval.config import VARIANTS, EvalConfig
+from server.eval.networks import Resolved, resolve
+from server.eval.replay import COLUMNS, UPDATE_COLUMNS
+
+RESULTS, UPDATES, RUN_INFO = "results.csv", "updates.csv", "run.json"
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One (scene, trial): its seed and the network every variant runs on there (None: variant missing)."""
+
+    scene: str
+    trial: int
+    seed: int
+    record_model: str
+    networks: dict[str, str | None]  # variant -> network name
+
+
+def plan(config: EvalConfig, available: set[str] | None = None) -> tuple[list[Unit], dict[str, dict[str, Any]]]:
+    """The units to run, trial-major, and per scene what each family resolved to (for RESULTS.md)."""
+    resolved: dict[str, dict[str, Resolved | None]] = {}
+    for scene in config.scenes:
+        resolved[scene] = {fam: resolve(config, scene, fam, available) for fam in ("pssnet", "vae_gan")}
+        if resolved[scene]["pssnet"] is None:
+            wanted = config.model_for(scene, "pssnet")
+            raise ValueError(
+                f"scene {scene!r} needs the PSSNet {wanted!r}, which is not in server/weights "
+                "(train it, pass --model, or use --quick / --allow-untrained for the untrained tiny network)"
+            )
+    units = []
+    for trial in range(config.trials):
+        for scene in config.scenes:
+            nets = {v: resolved[scene][VARIANTS[v].family] for v in config.variants}
+            units.append(
+                Unit(
+                    scene,
+                    trial,
+                    config.seed + trial,
+                    resolved[scene]["pssnet"].name,
+                    {v: r.name if r else None for v, r in nets.items()},
+                )
+            )
+    info = {scene: {fam: (r.__dict__ if r else None) for fam, r in fams.items()} for scene, fams in resolved.items()}
+    return units, info
+
+
+def steps_per_unit(config: EvalConfig, unit: Unit) -> int:
+    """Progress ticks a unit makes at most: the recording's steps, then each variant's."""
+    variants = sum(1 for n in unit.networks.values() if n is not None)
+    return (config.observations + 1) * (1 + variants)
+
+
+def run_unit(
+    config: EvalConfig, unit: Unit, output: Path, tick: Callable[[int], None] | None = None
+) -> tuple[list[dict], list[dict], float]:
+    """Record one trial, then replay it for every variant; (rows, update rows, seconds)."""
+    from server.eval.networks import load
+    from server.eval.recording import record_trial
+    from server.eval.replay import Replayer, load_trial
+
+    t0 = time.perf_counter()
+    path = output / "records" / f"{unit.scene}_trial{unit.trial}.jsonl"
+    record_trial(unit.scene, unit.seed, unit.record_model, path, config.record_particles, config.observations, tick)
+    trial = load_trial(path, unit.scene, unit.trial)
+    if tick:  # a recording that stopped early (the strategy had nothing left) skips its remaining steps
+        tick(config.observations - len(trial.steps))
+    replayer = Replayer(trial, config.particles)
+    rows: list[dict] = []
+    updates: list[dict] = []
+    for variant, network in unit.networks.items():
+        if network is None:
+            continue
+        r, u = replayer.run(VARIANTS[variant].method, load(network), network, tick)
+        rows += r
+        updates += u
+        if tick:
+            tick(config.observations - len(trial.steps))
+    return rows, updates, time.perf_counter() - t0
+
+
+# --- worker processes ----------------------------------------------------------------------------------------------
+
+_TICKS: Any = None
+
+
+def _init_worker(ticks: Any) -> None:
+    global _TICKS
+    import torch
+
+    torch.set_num_threads(1)
+    _TICKS = ticks
+
+
+def _worker(config: EvalConfig, unit: Unit, output: Path) -> tuple[list[dict], list[dict], float]:
+    return run_unit(config, unit, output, lambda n: _TICKS.put(n) if n else None)
+
+
+# --- the run ---------------------------------------------------------------------------------------------------------
+
+
+def _write(path: Path, columns: tuple[str, ...], rows: list[dict], header: bool) -> None:
+    with path.open("a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=columns)
+        if header:
+            w.writeheader()
+        for r in rows:
+            w.writerow({k: _fmt(r[k]) for k in columns})
+
+
+def _fmt(value: Any) -> Any:
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return int(value)
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return value
+
+
+def machine() -> str:
+    """A line naming the CPU and core count (RESULTS.md)."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    system = f"{platform.system()} {platform.release()}"
+    return f"{cpu}, {os.cpu_count()} cores, {system}, Python {platform.python_version()}"
+
+
+def commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "describe", "--always", "--dirty"], capture_output=True, text=True, timeout=10, check=True
+        )
+        return out.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def evaluate(
+    config: EvalConfig,
+    output: Path,
+    echo: Callable[[str], None] = print,
+    progress: bool = True,
+    command: str = "clasp eval",
+) -> dict:
+    """Run everything, write results.csv, updates.csv, run.json, the PNGs and RESULTS.md into `output`."""
+    from tqdm import tqdm
+
+    from server.eval.report import write_report
+
+    output.mkdir(parents=True, exist_ok=True)
+    units, networks = plan(config)
+    for name in (RESULTS, UPDATES):
+        (output / name).unlink(missing_ok=True)
+    info: dict[str, Any] = {
+        "command": command,
+        "config": config.asdict(),
+        "networks": networks,
+        "commit": commit(),
+        "machine": machine(),
+        "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+        "units_done": 0,
+        "units": len(units),
+        "unit_seconds": [],
+    }
+    total = sum(steps_per_unit(config, u) for u in units)
+    echo(f"{len(units)} trials ({', '.join(config.scenes)} × {config.trials}), {len(config.variants)} methods, "
+         f"{config.particles} particles, {config.jobs} job(s); writing {output}")  # fmt: skip
+    t0 = time.perf_counter()
+    first = True
+
+    def done(unit: Unit, rows: list[dict], updates: list[dict], seconds: float) -> None:
+        nonlocal first
+        _write(output / RESULTS, COLUMNS, rows, first)
+        _write(output / UPDATES, UPDATE_COLUMNS, updates, first)
+        first = False
+        info["units_done"] += 1
+        info["unit_seconds"].append({"scene": unit.scene, "trial": unit.trial, "seconds": round(seconds, 1)})
+        info["seconds"] = round(time.perf_counter() - t0, 1)
+        (output / RUN_INFO).write_text(json.dumps(info, indent=2) + "\n")
+
+    with tqdm(total=total, desc="clasp eval", unit="step", file=sys.stderr, disable=not progress) as bar:
+        if config.jobs == 1:
+            import torch
+
+            torch.set_num_threads(1)  # as in the workers: several threads on small convolutions only contend
+            for unit in units:
+                bar.set_postfix_str(f"{unit.scene} trial {unit.trial}")
+                done(unit, *run_unit(config, unit, output, bar.update))
+        else:
+            _pool(config, units, output, bar, done)
+    info["seconds"] = round(time.perf_counter() - t0, 1)
+    info["finished"] = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
+    (output / RUN_INFO).write_text(json.dumps(info, indent=2) + "\n")
+    write_report(output)
+    echo(f"done in {info['seconds'] / 60:.1f} min: {output / RESULTS}, {output / 'RESULTS.md'}")
+    return info
+
+
+def _pool(config: EvalConfig, units: list[Unit], output: Path, bar: Any, done: Callable[..., None]) -> None:
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    with ctx.Manager() as manager:
+        ticks = manager.Queue()
+        with ProcessPoolExecutor(config.jobs, mp_context=ctx, initializer=_init_worker, initargs=(ticks,)) as pool:
+            pending = {pool.submit(_worker, config, u, output): u for u in units}
+            while pending:
+                finished, _ = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+                while True:
+                    try:
+                        bar.update(ticks.get_nowait())
+                    except queue.Empty:
+                        break
+                for f in finished:
+                    unit = pending.pop(f)
+                    done(unit, *f.result())

@@ -1,0 +1,227 @@
+"""`clasp eval`: the quick run end to end (outputs' shape), and the pieces it is built from on small inputs."""
+
+from __future__ import annotations
+
+import csv
+import struct
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from server.belief.metrics import chamfer_paper
+from server.eval.config import SCENE_MODELS, VAE_GAN_VARIANT, VARIANTS, EvalConfig, quick_config
+from server.eval.networks import resolve
+from server.eval.replay import COLUMNS, chamfer_paper_scene
+from server.eval.results import FINAL, read_results, variant_of
+from shared.geometry import Frame
+
+REPO = Path(__file__).resolve().parents[2]
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def png_size(path: Path) -> tuple[int, int]:
+    """(width, height) from the IHDR chunk; raises when the file is not a PNG."""
+    head = path.read_bytes()[:24]
+    assert head[:8] == PNG_MAGIC, f"{path} is not a PNG"
+    assert head[12:16] == b"IHDR"
+    return struct.unpack(">II", head[16:24])
+
+
+# --- the quick run, as CI runs it ---------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, float]:
+    out = tmp_path_factory.mktemp("eval") / "quick"
+    t0 = time.monotonic()
+    done = subprocess.run(
+        [sys.executable, "-m", "server.cli", "eval", "--quick", "--output", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO,
+    )
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return out, time.monotonic() - t0
+
+
+@pytest.mark.timeout(330)
+def test_quick_run_writes_every_output_in_its_shape(quick_run: tuple[Path, float]) -> None:
+    out, seconds = quick_run
+    quick = quick_config()
+    with (out / "results.csv").open(newline="") as f:
+        reader = csv.DictReader(f)
+        assert tuple(reader.fieldnames or ()) == COLUMNS
+        rows = list(reader)
+    per: dict[tuple[str, int], list[dict]] = defaultdict(list)
+    for r in rows:
+        per[(variant_of(r["method"], r["network"]), int(r["observation"]))].append(r)
+    variants = {v for v, _ in per}
+    assert variants == set(VARIANTS), "every method and CLASP over VAE_GAN"
+    observations = {k for _, k in per}
+    assert observations == set(range(len(observations))) and len(observations) >= 2
+    for (v, k), group in per.items():
+        assert len(group) == quick.particles, f"{v} obs {k}: one row per particle slot"
+        assert sorted(int(r["particle"]) for r in group) == list(range(quick.particles))
+        assert {r["scene"] for r in group} == {"deep_box"} and {r["trial"] for r in group} == {"0"}
+        assert len({r["contacts"] for r in group}) == 1
+        for r in group:
+            assert r["valid"] in ("0", "1")
+            assert (r["chamfer"] != "") == (r["valid"] == "1"), "distances exactly for the valid particles"
+            assert (r["chamfer_paper"] != "") == (r["valid"] == "1")
+    # the same recorded sequence for everyone: equal contact counts per observation, and the PSSNet variants'
+    # vision-only particles are the same draws (same seed), so their obs-0 distances agree
+    contacts = {v: [per[(v, k)][0]["contacts"] for k in sorted(observations)] for v in variants}
+    assert len({tuple(c) for c in contacts.values()}) == 1
+    obs0 = {v: [r["chamfer"] for r in per[(v, 0)]] for v in variants if VARIANTS[v].family == "pssnet"}
+    assert len({tuple(c) for c in obs0.values()}) == 1
+    assert (out / "records" / "deep_box_trial0.jsonl").stat().st_size > 0
+    with (out / "updates.csv").open(newline="") as f:
+        updates = list(csv.DictReader(f))
+    assert len(updates) == len(VARIANTS) * (len(observations) - 1)
+    for name in ("eval_cd_deep_box.png", "eval_likelihood_deep_box.png"):
+        w, h = png_size(out / name)
+        assert w > 300 and h > 200
+    md = (out / "RESULTS.md").read_text()
+    for heading in ("# CLASP evaluation results", "## Acceptance checks", "## deep_box"):
+        assert heading in md
+    assert "| method | obs 0 | obs 1 |" in md and "| final |" in md
+    for v in VARIANTS.values():
+        assert md.count(f"| {v.label} |") >= 3, f"{v.label}: CD, paper CD and survivor rows"
+    assert "- command: `clasp eval --quick" in md and "- commit: `" in md and "- machine: " in md
+    assert seconds < 180, f"the quick run took {seconds:.0f} s, CI allows 3 minutes"
+
+
+def test_report_only_redraws_from_the_csvs(quick_run: tuple[Path, float]) -> None:
+    out, _ = quick_run
+    (out / "RESULTS.md").unlink()
+    (out / "eval_cd_deep_box.png").unlink()
+    done = subprocess.run(
+        [sys.executable, "-m", "server.cli", "eval", "--report-only", "--output", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
+    )
+    assert done.returncode == 0, done.stderr
+    assert (out / "RESULTS.md").exists() and png_size(out / "eval_cd_deep_box.png")[0] > 0
+
+
+# --- pieces ---------------------------------------------------------------------------------------------------------
+
+
+def test_the_scene_table_covers_every_scene_and_variant_family() -> None:
+    from sim_driver.world import SCENES
+
+    assert set(SCENE_MODELS) == set(SCENES)
+    assert VARIANTS[VAE_GAN_VARIANT].method == "clasp" and VARIANTS[VAE_GAN_VARIANT].family == "vae_gan"
+
+
+def test_networks_resolve_shipped_then_fallback_else_missing() -> None:
+    full = EvalConfig()
+    assert resolve(full, "deep_box", "pssnet", {"aab"}).name == "aab"
+    assert resolve(full, "deep_box", "vae_gan", {"aab"}) is None, "no VAE_GAN shipped: the row is missing"
+    fallback = resolve(quick_config(), "deep_box", "vae_gan", set())
+    assert fallback is not None and fallback.untrained and fallback.wanted == "aab_vae_gan"
+    assert resolve(EvalConfig(pssnet_model="tiny"), "mug", "pssnet", set()).name == "tiny"
+
+
+def test_a_full_run_without_weights_refuses_instead_of_measuring_noise() -> None:
+    from server.eval.run import plan
+
+    with pytest.raises(ValueError, match="needs the PSSNet"):
+        plan(EvalConfig(scenes=("deep_box",)), available=set())
+
+
+def test_plan_is_trial_major() -> None:
+    from server.eval.run import plan
+
+    units, _ = plan(EvalConfig(scenes=("deep_box", "mug"), trials=2, pssnet_model="tiny"), available=set())
+    assert [(u.scene, u.trial, u.seed) for u in units] == [
+        ("deep_box", 0, 0),
+        ("mug", 0, 0),
+        ("deep_box", 1, 1),
+        ("mug", 1, 1),
+    ]
+    assert units[0].networks[VAE_GAN_VARIANT] is None
+
+
+def test_config_rejects_unknown_names() -> None:
+    with pytest.raises(ValueError, match="unknown scenes"):
+        EvalConfig(scenes=("kitchen",))
+    with pytest.raises(ValueError, match="unknown methods"):
+        EvalConfig(variants=("magic",))
+
+
+def test_scene_paper_chamfer_equals_the_authors_metric_for_one_object() -> None:
+    frame = Frame((0.1, -0.2, 0.3), 0.01, (16, 16, 16))
+    a = np.zeros((16, 16, 16), dtype=bool)
+    b = np.zeros_like(a)
+    a[2:7, 3:9, 4:8] = True
+    b[5:12, 3:9, 2:8] = True
+    assert chamfer_paper_scene([(a, frame)], [(b, frame)]) == pytest.approx(chamfer_paper(a, b, 0.01))
+
+
+def test_scene_paper_chamfer_keeps_objects_apart() -> None:
+    f1 = Frame((0.0, 0.0, 0.0), 0.01, (9, 9, 9))
+    f2 = Frame((0.30, 0.0, 0.0), 0.01, (9, 9, 9))
+    g = np.zeros((9, 9, 9), dtype=bool)
+    g[0:3, 0:3, 0:3] = True
+    same = chamfer_paper_scene([(g, f1), (g, f2)], [(g, f1), (g, f2)])
+    assert same == 0.0
+    # both objects predicted in the first frame: the second truth is 30 cm (10 pooled cells) away
+    moved = chamfer_paper_scene([(g, f1)], [(g, f1), (g, f2)])
+    assert moved == pytest.approx(0.5 * 10 * 0.01)
+
+
+def _csv(path: Path, rows: list[tuple]) -> None:
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(COLUMNS)
+        w.writerows(rows)
+
+
+def test_results_pool_valid_particles_and_keep_empties_out_of_means(tmp_path: Path) -> None:
+    p = tmp_path / "results.csv"
+    _csv(
+        p,
+        [
+            # scene, trial, method, network, observation, contacts, particle, chamfer, chamfer_paper, valid
+            ("deep_box", 0, "clasp", "aab", 0, 0, 0, 0.02, 0.01, 1),
+            ("deep_box", 0, "clasp", "aab", 0, 0, 1, "inf", "inf", 1),
+            ("deep_box", 0, "clasp", "aab", 1, 1, 0, 0.01, 0.005, 1),
+            ("deep_box", 0, "clasp", "aab", 1, 1, 1, "", "", 0),
+            ("deep_box", 1, "clasp", "aab", 0, 0, 0, 0.04, 0.02, 1),
+            ("deep_box", 1, "clasp", "aab", 0, 0, 1, 0.04, 0.02, 1),
+            ("deep_box", 0, "clasp", "aab_vae_gan", 0, 0, 0, 0.03, 0.01, 1),
+            ("deep_box", 0, "clasp", "aab_vae_gan", 0, 0, 1, "", "", 0),
+        ],
+    )
+    r = read_results(p)
+    assert r.particles == 2 and r.trials["deep_box"] == {0, 1}
+    assert r.variants("deep_box") == ["clasp", VAE_GAN_VARIANT]
+    c0 = r.cell("deep_box", "clasp", 0)
+    assert c0.mean() == pytest.approx((0.02 + 0.04 + 0.04) / 3) and c0.empties() == 1
+    assert c0.survivors() == 1.0
+    # likelihood: trial 0 = (1/0.02 + 0) / 2 valid, trial 1 = 1/0.04; averaged over trials
+    assert c0.likelihood() == pytest.approx(((50 + 0) / 2 + 25) / 2)
+    # final: trial 0 ends at obs 1, trial 1 at obs 0
+    fin = r.cell("deep_box", "clasp", FINAL)
+    assert sorted(fin.values()) == pytest.approx([0.01, 0.04, 0.04])
+    assert fin.survivors() == pytest.approx((0.5 + 1.0) / 2)
+    assert r.pooled("deep_box", "clasp", 1).values() == [0.01]
+    assert r.contacts_label("deep_box", FINAL) == "0–1"
+
+
+def test_eval_help_does_not_import_torch() -> None:
+    code = (
+        "import sys; from typer.testing import CliRunner; from server.cli import app; "
+        "r = CliRunner().invoke(app, ['eval', '--help']); assert r.exit_code == 0, r.output; "
+        "assert '--quick' in r.output; assert 'torch' not in sys.modules, 'torch was imported'"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60, cwd=REPO)
