@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pybullet as p
@@ -35,10 +36,15 @@ ROBOT_URDF = "kuka_iiwa/model.urdf"
 # through them (IK from beside the table had the forearm cross the objects)
 ROBOT_BASE = (0.95, -0.20, 0.0)
 MUG_URDF = "objects/mug.urdf"
+MUG_MESH = "objects/mug.obj"  # its visual mesh: hollow, unlike its convex collision hulls
 PROBE_RADIUS = 1e-3  # the probe is a sphere; distances are corrected by its radius
 # a voxel is true when its centre is inside the object or on its surface (within the probe's ~1 mm accuracy):
 # frames put the visible surface through voxel centres, and those voxels are the ones vision calls occupied
 TRUTH_TOLERANCE = 1e-3
+# voxels: mesh truth includes centres this close to the surface. A thin curved shell at 1 cm voxels cannot agree
+# with vision everywhere: at 0.3 it stays closed and holds ~90% of the seen voxels, while ~20 voxels at its
+# silhouette are also seen-through (free); 0.2 has no such conflict but drops a fifth of the seen surface.
+MESH_SURFACE_BAND = 0.3
 
 # cracker box (issue 6): 16 cm wide (y), 6 cm deep along the view (x), 21 cm tall
 CRACKER_HALF = (0.03, 0.08, 0.105)
@@ -66,6 +72,41 @@ class SceneObject:
     position: tuple[float, float, float]
     yaw: float
     parts: tuple[Part, ...] = field(default_factory=tuple)
+    mesh: str | None = None  # visual mesh (pybullet_data path) that defines the truth instead of the collision hulls
+
+
+def load_triangles(path: str) -> np.ndarray:
+    """(M, 3, 3) triangles of an OBJ file (polygons fanned), in the file's frame."""
+    vertices, faces = [], []
+    with open(path, encoding="utf-8") as f:
+        for line in f:
+            if line.startswith("v "):
+                vertices.append([float(v) for v in line.split()[1:4]])
+            elif line.startswith("f "):
+                idx = [int(t.split("/")[0]) - 1 for t in line.split()[1:]]
+                faces += [[idx[0], idx[k], idx[k + 1]] for k in range(1, len(idx) - 1)]
+    return np.asarray(vertices)[np.asarray(faces)]
+
+
+def inside_mesh(points: np.ndarray, triangles: np.ndarray, chunk: int = 256) -> np.ndarray:
+    """(N,) bool: ray-crossing parity along a generic direction (Möller–Trumbore), for a closed-ish mesh."""
+    d = np.array([1e-3 * np.pi, 1e-3 * np.e, 1.0])
+    d /= np.linalg.norm(d)
+    v0, e1, e2 = triangles[:, 0], triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]
+    h = np.cross(d, e2)
+    a = (e1 * h).sum(1)
+    ok = np.abs(a) > 1e-12
+    v0, e1, e2, h, inv = v0[ok], e1[ok], e2[ok], h[ok], 1.0 / a[ok]
+    out = np.zeros(len(points), dtype=bool)
+    for start in range(0, len(points), chunk):
+        s = np.asarray(points[start : start + chunk])[:, None, :] - v0[None]  # (n, M, 3)
+        u = inv * (s * h).sum(-1)
+        q = np.cross(s, e1)
+        v = inv * (q @ d)
+        t = inv * (q * e2).sum(-1)
+        hits = (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
+        out[start : start + chunk] = hits.sum(1) % 2 == 1
+    return out
 
 
 def _quat_yaw(yaw: float) -> tuple[float, float, float, float]:
@@ -100,6 +141,9 @@ class World:
             basePosition=(0.0, 0.0, -5.0),
             physicsClientId=self.cid,
         )
+        self._mesh_cid: int | None = None
+        self._mesh_probe = -1
+        self._mesh_bodies: dict[int, tuple[int, np.ndarray]] = {}
         rng = np.random.default_rng(self.seed)
         self.objects: list[SceneObject] = _BUILDERS[scene](self, rng)
 
@@ -108,6 +152,8 @@ class World:
         """Disconnect the PyBullet client; safe to call twice."""
         if not self._closed:
             p.disconnect(physicsClientId=self.cid)
+            if self._mesh_cid is not None:
+                p.disconnect(physicsClientId=self._mesh_cid)
             self._closed = True
 
     def __enter__(self) -> World:
@@ -225,10 +271,44 @@ class World:
             return grid
         axes = [np.arange(a, b + 1) for a, b in zip(ilo, ihi, strict=True)]
         idx = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-        inside = self.signed_distance(frame.to_world(idx), obj.body, max_distance=0.01) <= TRUTH_TOLERANCE
+        if obj.mesh is not None:
+            inside = self._mesh_truth(obj, frame.to_world(idx), frame.voxel_size)
+        else:
+            inside = self.signed_distance(frame.to_world(idx), obj.body, max_distance=0.01) <= TRUTH_TOLERANCE
         hit = idx[inside]
         grid[hit[:, 0], hit[:, 1], hit[:, 2]] = True
         return grid
+
+    def _mesh_truth(self, obj: SceneObject, points: np.ndarray, voxel_size: float) -> np.ndarray:
+        """Mesh objects: inside the visual mesh, or within `MESH_SURFACE_BAND` voxels of its surface (so thin walls
+        stay whole, as binvox's surface voxels do). PyBullet's collision for such a mesh is its convex hulls
+        (pybullet_data's mug: a solid cylinder), which would fill the cup; the surface distance is asked of a
+        concave triangle mesh in a private PyBullet client, the parity test is numpy."""
+        if self._mesh_cid is None:
+            self._mesh_cid = p.connect(p.DIRECT)
+            self._mesh_probe = p.createMultiBody(
+                0,
+                p.createCollisionShape(p.GEOM_SPHERE, radius=PROBE_RADIUS, physicsClientId=self._mesh_cid),
+                physicsClientId=self._mesh_cid,
+            )
+        cid = self._mesh_cid
+        if obj.body not in self._mesh_bodies:
+            shape = p.createCollisionShape(
+                p.GEOM_MESH, fileName=obj.mesh, flags=p.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=cid
+            )
+            body = p.createMultiBody(
+                0, shape, basePosition=obj.position, baseOrientation=_quat_yaw(obj.yaw), physicsClientId=cid
+            )
+            rot = np.asarray(p.getMatrixFromQuaternion(_quat_yaw(obj.yaw))).reshape(3, 3)
+            tri = load_triangles(obj.mesh) @ rot.T + np.asarray(obj.position)
+            self._mesh_bodies[obj.body] = (body, tri)
+        body, tri = self._mesh_bodies[obj.body]
+        band = MESH_SURFACE_BAND * voxel_size - PROBE_RADIUS
+        near = np.zeros(len(points), dtype=bool)
+        for i, q in enumerate(points):
+            p.resetBasePositionAndOrientation(self._mesh_probe, q.tolist(), (0, 0, 0, 1), physicsClientId=cid)
+            near[i] = bool(p.getClosestPoints(self._mesh_probe, body, band, physicsClientId=cid))
+        return near | inside_mesh(points, tri)
 
     def truth_points(self, obj: SceneObject, voxel_size: float = 0.01) -> np.ndarray:
         """(N, 3) world centres of a world-aligned lattice's voxels inside the object (frame-free ground truth)."""
@@ -301,7 +381,8 @@ def _pybullet_mug(world: World, rng: np.random.Generator, object_id: str) -> Sce
     yaw = -math.pi / 2 + float(rng.uniform(-0.2, 0.2))
     position = (x + 0.041, y, TABLE_TOP)
     body = p.loadURDF(MUG_URDF, position, _quat_yaw(yaw), useFixedBase=True, physicsClientId=world.cid)
-    return SceneObject(object_id, body, "pybullet_mug", position, yaw, (Part("mesh"),))
+    mesh = str(Path(pybullet_data.getDataPath()) / MUG_MESH)
+    return SceneObject(object_id, body, "pybullet_mug", position, yaw, (Part("mesh"),), mesh=mesh)
 
 
 _BUILDERS: dict[str, Callable[[World, np.random.Generator], list[SceneObject]]] = {

@@ -74,3 +74,18 @@ def test_below_the_table_top_is_known_free_only_when_asked(world: World) -> None
     assert table.known_free[:, :, below].all() and not plain.known_free[:, :, below].all()
     assert not (table.known_free & truth).any()
     assert np.array_equal(table.known_free[:, :, ~below], plain.known_free[:, :, ~below])
+
+
+def test_pybullet_mug_truth_is_a_hollow_cup_with_a_hidden_handle() -> None:
+    """Its collision hulls are a solid cylinder; the truth comes from the visual mesh, so the cup is empty."""
+    with World("pybullet_mug", seed=0) as w:
+        _, (view,) = see(w, None)
+        obj = w.objects[0]
+        truth = w.truth_grid(obj, view.frame)
+        axis = view.frame.to_index(np.asarray(obj.position) + np.array([0.0, 0.0, 0.06]))[0]
+        assert not truth[tuple(axis)]  # inside the cup
+        assert truth.sum() > 300
+        seen = view.known_occupied
+        assert (seen & truth).sum() >= 0.8 * seen.sum()
+        # the handle points away from the camera: true voxels lie well behind anything seen
+        assert np.argwhere(truth)[:, 0].max() >= np.argwhere(seen)[:, 0].max() + 3
