@@ -155,6 +155,28 @@ class Roadmap:
                     joined += 1
         return i
 
+    def component(self, start: int) -> set[int]:
+        """Nodes reachable from `start`."""
+        seen, stack = {start}, [start]
+        while stack:
+            for b in self.neighbours(stack.pop()):
+                if b not in seen:
+                    seen.add(b)
+                    stack.append(b)
+        return seen
+
+    def join(self, i: int, targets: set[int], tries: int = 6) -> bool:
+        """Join node i to the nearest of `targets` by a free edge of any length (the k-nearest joins are capped at
+        `max_edge`, which can leave home, whose joints are all zero, or a goal alone); True on success."""
+        order = sorted(targets - {i}, key=lambda j: float(np.abs(self.nodes[j] - self.nodes[i]).max()))
+        for j in order[:tries]:
+            wp = interpolate(self.nodes[j], self.nodes[i])
+            if self.obstacles.path_free(wp[1:-1]):
+                self.edges[(j, i)] = wp
+                self.edges[(i, j)] = wp[::-1]
+                return True
+        return False
+
     def neighbours(self, i: int) -> list[int]:
         return sorted(b for (a, b) in self.edges if a == i)
 
@@ -221,6 +243,11 @@ def build_roadmap(
         q = ik(world, robot, target, rest=rest)
         if q is not None:
             roadmap.add(q)
+    # one connected roadmap from home: join every other component to home's
+    for i in range(len(roadmap.nodes)):
+        main = roadmap.component(0)
+        if i not in main:
+            roadmap.join(i, main)
     return roadmap
 
 
@@ -404,7 +431,9 @@ class IGStrategy:
                     q = ik(ctx.world, ctx.robot, t.sample(self.rng), rest=roadmap.nodes[self.node])
                     if q is not None:
                         i = roadmap.add(q)
-                        if i is not None:
+                        if i is not None and (
+                            i in roadmap.component(self.node) or roadmap.join(i, roadmap.component(self.node))
+                        ):
                             goals.add(i)
         path = roadmap.shortest_path(self.node, goals - {self.node})
         if path is None:
@@ -434,7 +463,7 @@ class IGStrategy:
         return self.roadmap.nodes[self.node]
 
 
-def _thin(waypoints: np.ndarray, limit: int = 64) -> np.ndarray:
+def _thin(waypoints: np.ndarray, limit: int = 32) -> np.ndarray:
     """At most `limit` waypoints (the first contact index is what IG predicts; a coarser list keeps requests small)."""
     if len(waypoints) <= limit:
         return waypoints

@@ -49,6 +49,7 @@ from sim_driver.world import TABLE_TOP, World
 
 DEFAULT_MODELS = {"shallow_box": "aab", "deep_box": "aab", "mug": "mug", "pybullet_mug": "mug", "multi": "aab"}
 STRATEGIES = ("ig", "scripted")
+IG_BATCH_POINTS = 1_500_000  # points per information-gain request (12 bytes each, base64 adds a third)
 
 
 class BeliefAPI(Protocol):
@@ -278,14 +279,25 @@ class Simulation:
         return out
 
     def _information_gain(self, candidates: list[list[np.ndarray]]) -> list[float]:
-        req = InformationGainRequest(
-            candidates=[
-                Candidate(id=str(i), waypoints=[PointSet.from_array(w) for w in wps])
-                for i, wps in enumerate(candidates)
-            ]
-        )
-        gains = {c.id: c.information_gain for c in self.client.information_gain(self.scene_id, req).candidates}
+        """IG per candidate, asked in batches of at most IG_BATCH_POINTS points (a request body stays ~20 MB,
+        well under the server's 64 MiB limit, however many edges and overlapping frames there are)."""
+        gains: dict[str, float] = {}
+        batch: list[Candidate] = []
+        size = 0
+        for i, wps in enumerate(candidates):
+            n = sum(len(w) for w in wps)
+            if batch and size + n > IG_BATCH_POINTS:
+                gains.update(self._ask_gain(batch))
+                batch, size = [], 0
+            batch.append(Candidate(id=str(i), waypoints=[PointSet.from_array(w) for w in wps]))
+            size += n
+        if batch:
+            gains.update(self._ask_gain(batch))
         return [gains.get(str(i), 0.0) for i in range(len(candidates))]
+
+    def _ask_gain(self, batch: list[Candidate]) -> dict[str, float]:
+        answer = self.client.information_gain(self.scene_id, InformationGainRequest(candidates=batch))
+        return {c.id: c.information_gain for c in answer.candidates}
 
     def execute(self, motion: Motion) -> tuple[np.ndarray, Contact | None]:
         """Run the waypoints until the first contact; (executed waypoints, the contact or None)."""
