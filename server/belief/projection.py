@@ -139,7 +139,10 @@ class Problem:
             idx[q, : len(x)] = x
             valid[q, : len(x)] = True
         assigned = np.asarray(assigned, dtype=bool)
-        assigned = assigned.reshape(assigned.shape[0] if assigned.ndim else 0, c)
+        assigned = assigned.reshape(assigned.shape[0] if assigned.ndim else 0, c).copy()
+        # a CHS that later free space emptied (contradictory observations) can be explained by nothing: it no
+        # longer constrains, rather than failing every particle it was assigned to
+        assigned[:, ~valid.any(1)] = False
         return Problem(
             free_idx=torch.as_tensor(np.asarray(free_idx, dtype=np.int64), device=device),
             chs_idx=torch.as_tensor(idx, device=device),

@@ -295,3 +295,10 @@ def test_information_gain_over_particles() -> None:
     (ig, p, hist), (ig2, p2, hist2) = s.information_gain([[inside], [nowhere, nowhere]])
     assert (ig, p, hist) == (0.0, 1.0, [8, 0])
     assert (ig2, p2, hist2) == (0.0, 0.0, [0, 0, 8])
+
+
+def test_a_chs_emptied_by_later_free_space_stops_constraining() -> None:
+    s = scene()
+    s.update([FAR_FREE], [FAR_CONTACT])
+    r = s.update([FAR_CONTACT], [])  # the robot later swept right through where it had felt the contact
+    assert r.particles_after == 8 and not s.constraints("a").chs(0).any()
