@@ -100,15 +100,72 @@ def chamfer_paper_scene(parts: list[tuple[np.ndarray, Frame]], truth: list[tuple
     return chamfer(points(parts), points(truth)) * truth[0][1].voxel_size
 
 
-def _measure(belief: Any, trial: Trial, names: list[str]) -> dict[int, tuple[float, float]]:
-    """Engine row -> (chamfer, chamfer_paper) of every valid particle of `belief`."""
-    _, cds, _ = belief.likelihood(trial.truth_points())
-    truth = [trial.truth[oid] for oid in names]
-    frames = dict(zip(belief.object_ids, belief.frames, strict=True))
-    out = {}
-    for (row, grids), cd in zip(belief.samples(), cds, strict=True):
-        out[row] = (float(cd), chamfer_paper_scene([(grids[o], frames[o]) for o in names], truth))
-    return out
+class Measure:
+    """Distances of a belief's valid particles to the trial's truth, with the engine's own metrics.
+
+    The truth's distance transforms (`GridTarget`) are built once per trial, not once per query; and a particle
+    whose latents are unchanged since the last measurement of the same belief (a constraint it already met) keeps
+    its distances rather than being decoded again. Grids are the engine's: `decode > 0` (W > 0.5) for plain
+    particles, `SceneBelief.samples()` whenever any valid particle is direct-edited.
+    """
+
+    def __init__(self, trial: Trial, belief: Any) -> None:
+        from server.belief.metrics import GridTarget
+
+        self.names = [oid for oid in belief.object_ids if oid in trial.truth]
+        self.frames = dict(zip(belief.object_ids, belief.frames, strict=True))
+        self.truth = [trial.truth[oid] for oid in self.names]
+        self.targets = [GridTarget(g, f) for g, f in self.truth]
+        self._last: dict[int, tuple[bytes, float, float]] = {}  # row -> (latent key, chamfer, chamfer_paper)
+
+    def reset(self, belief: Any, measured: dict[int, tuple[float, float]] | None = None) -> None:
+        """Start on a new belief; `measured` (its current valid rows' distances) seeds the reuse."""
+        self._last = {}
+        if measured:
+            latents = belief.state_dict()["latents"]
+            self._last = {r: (latents[:, r].tobytes(), *d) for r, d in measured.items()}
+
+    def _distances(self, grids: dict[str, np.ndarray]) -> tuple[float, float]:
+        from server.belief.metrics import chamfer_scene
+
+        parts = [(grids[o], self.frames[o]) for o in self.names]
+        return float(chamfer_scene(parts, self.targets)), chamfer_paper_scene(parts, self.truth)
+
+    def __call__(self, belief: Any) -> dict[int, tuple[float, float]]:
+        """Engine row -> (chamfer, chamfer_paper) of every valid particle."""
+        st = belief.state_dict()
+        rows = np.flatnonzero(st["valid"])
+        if st["edited"][:, rows].any():
+            out = {row: self._distances(grids) for row, grids in belief.samples()}
+            self._last = {}
+            return out
+        keys = {int(r): st["latents"][:, r].tobytes() for r in rows}
+        out: dict[int, tuple[float, float]] = {}
+        todo = []
+        for r, key in keys.items():
+            last = self._last.get(r)
+            if last is not None and last[0] == key:
+                out[r] = last[1:]
+            else:
+                todo.append(r)
+        for grids_of_rows in self._decode(belief, st["latents"], todo):
+            for r, grids in grids_of_rows:
+                out[r] = self._distances(grids)
+        self._last = {r: (keys[r], *out[r]) for r in keys}
+        return out
+
+    def _decode(self, belief: Any, latents: np.ndarray, rows: list[int], chunk: int = 32):
+        """Yield lists of (row, {object id: bool grid}) for `rows`, `chunk` rows at a time (bounded memory)."""
+        import torch
+
+        for s in range(0, len(rows), chunk):
+            r = rows[s : s + chunk]
+            grids = {}
+            with torch.no_grad():
+                for j, oid in enumerate(belief.object_ids):
+                    z = torch.as_tensor(latents[j, r], device=belief.device)
+                    grids[oid] = (belief.model.decode(z) > 0).cpu().numpy()
+            yield [(row, {oid: g[b] for oid, g in grids.items()}) for b, row in enumerate(r)]
 
 
 def _rows(trial: Trial, method: str, network: str, obs: int, particles: int, measured: dict) -> list[dict]:
@@ -140,6 +197,7 @@ class Replayer:
         self.trial = trial
         self.particles = particles
         self._vision: dict[str, tuple[np.ndarray, dict]] = {}  # network -> (initial latents, measurement)
+        self._measure: Measure | None = None  # one per trial: the truth's distance transforms are shared
 
     def run(
         self, method: str, model: Any, network: str, tick: Callable[[int], None] | None = None
@@ -148,14 +206,18 @@ class Replayer:
         from server.belief import SceneBelief
 
         t = self.trial
-        names = [o.object_id for o in t.objects if o.object_id in t.truth]
         belief = SceneBelief(model, method, t.objects, self.particles, seed=t.seed)
+        if self._measure is None:
+            self._measure = Measure(t, belief)
+        measure = self._measure
         latents = belief.state_dict()["latents"]
         cached = self._vision.get(network)
         if cached is not None and np.array_equal(cached[0], latents):
             measured = cached[1]
+            measure.reset(belief, measured)
         else:
-            measured = _measure(belief, t, names)
+            measure.reset(belief)
+            measured = measure(belief)
             self._vision[network] = (latents, measured)
         rows = _rows(t, method, network, 0, self.particles, measured)
         updates = []
@@ -177,7 +239,7 @@ class Replayer:
                     "projections_failed": result.projections_failed,
                 }
             )
-            rows += _rows(t, method, network, k, self.particles, _measure(belief, t, names) if not result.empty else {})
+            rows += _rows(t, method, network, k, self.particles, measure(belief) if not result.empty else {})
             if tick:
                 tick(1)
         return rows, updates

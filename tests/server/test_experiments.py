@@ -8,10 +8,12 @@ import subprocess
 import sys
 import time
 from collections import defaultdict
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from server.belief.metrics import chamfer_paper
 from server.eval.config import SCENE_MODELS, VAE_GAN_VARIANT, VARIANTS, EvalConfig, quick_config
@@ -225,3 +227,77 @@ def test_eval_help_does_not_import_torch() -> None:
         "assert '--quick' in r.output; assert 'torch' not in sys.modules, 'torch was imported'"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60, cwd=REPO)
+
+
+class _BoxModel:
+    """A 16³ shape model whose latent (B, 6) moves the faces of one soft box: cheap, and never empty."""
+
+    def __init__(self) -> None:
+        from types import SimpleNamespace
+
+        self.config = SimpleNamespace(resolution=16, latent_size=6)
+        self.name, self.network, self.projection, self.metrics, self.voxel_size = "box", "pssnet", {}, {}, 0.01
+
+    def encode(self, occ: torch.Tensor, free: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return torch.zeros(occ.shape[0], 6), torch.full((occ.shape[0], 6), 2 * float(np.log(0.5)))
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        u = torch.arange(16, dtype=z.dtype) + 0.5
+        lo, hi = torch.tensor([4.0, 4, 4]) + 2 * z[:, :3], torch.tensor([8.0, 12, 12]) + 2 * z[:, 3:]
+        d = torch.minimum(u[None, None] - lo[:, :, None], hi[:, :, None] - u[None, None])  # (B, 3, R)
+        return 4 * torch.minimum(torch.minimum(d[:, 0, :, None, None], d[:, 1, None, :, None]), d[:, 2, None, None])
+
+
+@pytest.fixture
+def one_thread() -> Iterator[None]:
+    """One torch thread, as the eval runs: on a loaded 2-core machine two threads on tiny ops mostly wait."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_measure_reuses_only_unchanged_particles_and_matches_the_engine(one_thread: None) -> None:
+    """The replay's distances are the engine's (`SceneBelief.likelihood`, `chamfer_paper`), after reuse too, on a
+    two-object scene whose frames overlap."""
+    from server.belief import ObjectInput, SceneBelief
+    from server.eval.replay import Measure, Step, Trial
+
+    frames = [Frame((0.0, 0.0, 0.0), 0.01, (16, 16, 16)), Frame((0.05, 0.03, 0.0), 0.01, (16, 16, 16))]
+    empty = np.zeros((16, 16, 16), dtype=bool)
+    objects = [ObjectInput(oid, f, empty, empty) for oid, f in zip("ab", frames, strict=True)]
+    truth = {}
+    for oid, f in zip("ab", frames, strict=True):
+        g = empty.copy()
+        g[3:10, 5:11, 4:12] = True
+        truth[oid] = (g, f)
+    far = frames[0].to_world(np.argwhere(np.ones((16, 16, 16), dtype=bool)))
+    sweep = far[far[:, 0] > 0.125]  # x voxels 13.. of frame a: free in both frames
+    contact = frames[0].to_world(np.array([[7, 8, 8], [8, 8, 8]]))
+    trial = Trial("multi", 0, 3, objects, truth, [Step([sweep], [], None), Step([], [contact], None)])
+    for method in ("clasp", "direct_edit"):
+        belief = SceneBelief(_BoxModel(), method, objects, 12, seed=3)
+        measure = Measure(trial, belief)
+        measure.reset(belief)
+        computed: list[int] = []
+
+        def counted(grids: dict, inner=measure._distances, computed=computed) -> tuple[float, float]:
+            computed.append(1)
+            return inner(grids)
+
+        measure._distances = counted  # type: ignore[method-assign]
+        for k, step in enumerate([None, *trial.steps]):
+            if step is not None:
+                belief.update(step.free, step.contacts, step.true_contacts)
+            computed.clear()
+            got = measure(belief)
+            if method == "clasp" and k == 1:  # the sweep far behind the boxes moves almost no particle
+                assert len(got) > 0 and len(computed) < len(got), "unchanged particles are not measured again"
+            _, cds, _ = belief.likelihood(trial.truth_points())
+            samples = belief.samples()
+            assert sorted(got) == [row for row, _ in samples]
+            for (row, grids), cd in zip(samples, cds, strict=True):
+                assert got[row][0] == pytest.approx(cd, rel=1e-9)
+                paper = chamfer_paper_scene([(grids[o], f) for o, f in zip("ab", frames, strict=True)],
+                                            [truth["a"], truth["b"]])  # fmt: skip
+                assert got[row][1] == pytest.approx(paper, rel=1e-9)
