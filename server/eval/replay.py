@@ -100,6 +100,74 @@ def chamfer_paper_scene(parts: list[tuple[np.ndarray, Frame]], truth: list[tuple
     return chamfer(points(parts), points(truth)) * truth[0][1].voxel_size
 
 
+def _bbox_bound(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(N,) distance from each point to the box [lo, hi]: a lower bound on its distance to anything inside."""
+    return np.linalg.norm(np.maximum(np.maximum(lo - points, points - hi), 0.0), axis=1)
+
+
+def bounds(grid: np.ndarray, frame: Frame) -> tuple[np.ndarray, np.ndarray] | None:
+    """World (lo, hi) corners of the box spanned by a grid's occupied voxel centres; None when it is empty."""
+    idx = np.argwhere(grid)
+    return (frame.to_world(idx.min(0)), frame.to_world(idx.max(0))) if len(idx) else None
+
+
+def _directed(sources: list[tuple[np.ndarray, Frame]], targets: list[Any], boxes: list[Any] | None = None) -> float:
+    """Mean over all source points of the distance to the nearest occupied centre of any target.
+
+    The same minimum as `server.belief.metrics.chamfer_scene` takes, computed per source object: first against
+    the target in the source's own frame (a distance-transform gather for a `GridTarget`), then against the
+    other targets only for the points whose distance to that target's bounding box (`boxes`, computed when not
+    given) is below their best so far; a skipped point cannot get closer, so the result is exact.
+    """
+    from server.belief.metrics import GridTarget, nn_to_grid, occupied_points
+
+    def parts(t: Any) -> tuple[np.ndarray, Frame]:
+        return (t.grid, t.frame) if isinstance(t, GridTarget) else t
+
+    if boxes is None and len(targets) > 1:
+        boxes = [bounds(*parts(t)) for t in targets]
+    total, count = 0.0, 0
+    for grid, frame in sources:
+        q = occupied_points(grid, frame)
+        if not len(q):
+            continue
+        best = np.full(len(q), np.inf)
+        order = sorted(range(len(targets)), key=lambda i: parts(targets[i])[1] != frame)  # own frame first
+        for n, i in enumerate(order):
+            t = targets[i]
+            if n == 0:
+                todo = np.arange(len(q))
+            elif boxes[i] is None:
+                continue
+            else:
+                todo = np.flatnonzero(_bbox_bound(q, *boxes[i]) < best)
+            if not todo.size:
+                continue
+            d = t.nn(q[todo]) if isinstance(t, GridTarget) else nn_to_grid(q[todo], *t)
+            best[todo] = np.minimum(best[todo], d)
+        total += float(best.sum())
+        count += len(q)
+    return total / count if count else 0.0
+
+
+def chamfer_scene_pruned(
+    parts: list[tuple[np.ndarray, Frame]], truth: list[Any], truth_boxes: list[Any] | None = None
+) -> float:
+    """`server.belief.metrics.chamfer_scene` (same value, same empty-set rules), with the cross-frame nearest
+    neighbours of a multi-object scene pruned by bounding boxes (`_directed`): exact, and far cheaper when the
+    objects' frames overlap but their shapes are apart."""
+    from server.belief.metrics import GridTarget
+
+    grids = [(t.grid, t.frame) if isinstance(t, GridTarget) else t for t in truth]
+    na = sum(int(np.count_nonzero(g)) for g, _ in parts)
+    nb = sum(int(np.count_nonzero(g)) for g, _ in grids)
+    if na == 0 and nb == 0:
+        return 0.0
+    if na == 0 or nb == 0:
+        return float("inf")
+    return _directed(parts, truth, truth_boxes) + _directed(grids, parts)
+
+
 class Measure:
     """Distances of a belief's valid particles to the trial's truth, with the engine's own metrics.
 
@@ -116,6 +184,7 @@ class Measure:
         self.frames = dict(zip(belief.object_ids, belief.frames, strict=True))
         self.truth = [trial.truth[oid] for oid in self.names]
         self.targets = [GridTarget(g, f) for g, f in self.truth]
+        self.boxes = [bounds(g, f) for g, f in self.truth]
         self._last: dict[int, tuple[bytes, float, float]] = {}  # row -> (latent key, chamfer, chamfer_paper)
 
     def reset(self, belief: Any, measured: dict[int, tuple[float, float]] | None = None) -> None:
@@ -126,10 +195,8 @@ class Measure:
             self._last = {r: (latents[:, r].tobytes(), *d) for r, d in measured.items()}
 
     def _distances(self, grids: dict[str, np.ndarray]) -> tuple[float, float]:
-        from server.belief.metrics import chamfer_scene
-
         parts = [(grids[o], self.frames[o]) for o in self.names]
-        return float(chamfer_scene(parts, self.targets)), chamfer_paper_scene(parts, self.truth)
+        return chamfer_scene_pruned(parts, self.targets, self.boxes), chamfer_paper_scene(parts, self.truth)
 
     def __call__(self, belief: Any) -> dict[int, tuple[float, float]]:
         """Engine row -> (chamfer, chamfer_paper) of every valid particle."""

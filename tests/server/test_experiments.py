@@ -301,3 +301,22 @@ def test_measure_reuses_only_unchanged_particles_and_matches_the_engine(one_thre
                 paper = chamfer_paper_scene([(grids[o], f) for o, f in zip("ab", frames, strict=True)],
                                             [truth["a"], truth["b"]])  # fmt: skip
                 assert got[row][1] == pytest.approx(paper, rel=1e-9)
+
+
+def test_pruned_scene_chamfer_equals_the_engines(one_thread: None) -> None:
+    """Bounding-box pruning of cross-frame neighbours never changes the value (random blobs, empty parts)."""
+    from server.belief.metrics import GridTarget, chamfer_scene
+    from server.eval.replay import chamfer_scene_pruned
+
+    rng = np.random.default_rng(7)
+    frames = [Frame((0.0, 0.0, 0.0), 0.01, (16, 16, 16)), Frame((0.093, 0.021, -0.004), 0.01, (16, 16, 16))]
+    for case in range(12):
+        parts, truth = [], []
+        for f in frames:
+            for out in (parts, truth):
+                g = rng.random((16, 16, 16)) < (0.0 if case % 5 == 0 and out is parts else 0.02)
+                out.append((g, f))
+        targets = [GridTarget(g, f) for g, f in truth]
+        want = chamfer_scene(parts, targets)
+        got = chamfer_scene_pruned(parts, targets)
+        assert got == pytest.approx(want, rel=1e-12) or (np.isinf(want) and np.isinf(got))
