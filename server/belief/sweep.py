@@ -4,11 +4,11 @@ Every candidate runs the same CLASP update (one sweep behind the box, one contac
 same scenes and particles. Scenes are held out from the acceptance test: other depths, widths and offsets, with
 the paper's depth noise (seeds ≥ 100). Reported per candidate: the satisfied fraction (particles kept / drawn),
 Adam steps per projection, the mean Chamfer distance to the truth before and after, and seconds. The chosen
-candidate maximises the satisfied fraction times the relative CD reduction (a candidate that keeps few particles
-or does not improve the shape scores low either way); the whole table goes into the model JSON's "projection"
-entry under "sweep", so the choice can be re-checked.
+candidate maximises the satisfied fraction times the relative reduction of the scenes' summed mean CD (a
+candidate that keeps few particles or does not improve the shapes scores low either way); the whole table goes
+into the model JSON's "projection" entry under "sweep", so the choice can be re-checked.
 
-    python -m server.belief.sweep aab [--particles 10] [--write]
+    python -m server.belief.sweep aab [--particles 20] [--write]
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ HELD_OUT = [
 
 
 def evaluate(
-    model: object, settings: ProjectionSettings, particles: int = 10, seed: int = 0, scenes: list | None = None
+    model: object, settings: ProjectionSettings, particles: int = 20, seed: int = 0, scenes: list | None = None
 ) -> dict:
     """One candidate over every held-out scene: the means of the per-scene figures, and the figures."""
     rows = []
@@ -73,11 +73,15 @@ def evaluate(
             }
         )
     sat = float(np.mean([x["satisfied"] for x in rows]))
-    drops = [1 - x["cd_after_cm"] / x["cd_before_cm"] if x["cd_after_cm"] is not None else 0.0 for x in rows]
+    # pooled over scenes (a scene with no survivor keeps its CD): one scene whose prior was already good cannot
+    # dominate the way a mean of per-scene ratios lets it
+    before = sum(x["cd_before_cm"] for x in rows)
+    after = sum(x["cd_after_cm"] if x["cd_after_cm"] is not None else x["cd_before_cm"] for x in rows)
+    drop = 1 - after / before
     return {
         "satisfied": sat,
-        "cd_drop": float(np.mean(drops)),
-        "score": sat * max(0.0, float(np.mean(drops))),
+        "cd_drop": float(drop),
+        "score": sat * max(0.0, float(drop)),
         "steps_mean": float(np.mean([x["steps_mean"] for x in rows])),
         "seconds": float(np.sum([x["seconds"] for x in rows])),
         "scenes": rows,
@@ -86,7 +90,7 @@ def evaluate(
 
 def run(
     model: object,
-    particles: int = 10,
+    particles: int = 20,
     candidates: dict[str, ProjectionSettings] | None = None,
     scenes: list | None = None,
 ) -> dict:
@@ -104,7 +108,7 @@ def projection_entry(result: dict, particles: int) -> dict:
         **fields,
         "sweep": {
             "chosen": result["chosen"],
-            "rule": "max satisfied fraction × mean relative CD drop, one clasp update (sweep + back contact)",
+            "rule": "max satisfied fraction × (1 − Σ mean CD after / Σ mean CD before), one clasp update",
             "particles": particles,
             "scenes": [f"{d}x{w}x{h}@{o}/noise{n}" for d, w, h, o, n in HELD_OUT],
             "candidates": summary,
@@ -120,7 +124,7 @@ def main(argv: list[str] | None = None) -> None:
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("model")
-    p.add_argument("--particles", type=int, default=10)
+    p.add_argument("--particles", type=int, default=20)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--write", action="store_true", help="write the chosen settings into the model's JSON")
     args = p.parse_args(argv)
