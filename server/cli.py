@@ -287,6 +287,9 @@ def evaluate(
     record_particles: int | None = typer.Option(None, help="particles while recording (default 10; --quick 5)"),
     observations: int | None = typer.Option(None, help="robot motions per trial (default 5; --quick 3)"),
     seed: int = typer.Option(0, help="seed of trial 0"),
+    strategy: str = typer.Option(
+        "ig+sweeps", help="recording: ig+sweeps (IG, then scripted sweeps once IG is done) | ig | scripted"
+    ),
     jobs: int = typer.Option(1, help="worker processes, one trial each"),
     model: str | None = typer.Option(None, help="PSSNet for every scene instead of the per-scene table"),
     vae_gan_model: str | None = typer.Option(None, help="VAE_GAN for every scene instead of the table"),
@@ -326,7 +329,9 @@ def evaluate(
     }
     try:
         config = quick_config(**given) if quick else EvalConfig(**{k: v for k, v in given.items() if v is not None})
-        config = replace(config, seed=seed, jobs=jobs, allow_untrained=config.allow_untrained or allow_untrained)
+        config = replace(
+            config, seed=seed, jobs=jobs, strategy=strategy, allow_untrained=config.allow_untrained or allow_untrained
+        )
         evaluate(config, out, typer.echo, command=shlex.join(["clasp", *sys.argv[1:]]))
     except ValueError as exc:
         typer.echo(f"clasp eval: {exc}", err=True)

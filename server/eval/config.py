@@ -78,6 +78,7 @@ class EvalConfig:
     particles: int = 100  # per replayed belief (paper: 100)
     record_particles: int = 10  # of the CLASP belief the robot plans with while recording (authors: 10)
     observations: int = 5  # robot motions per trial after the vision-only step
+    strategy: str = "ig+sweeps"  # how the robot moves while recording (server.eval.recording.STRATEGIES)
     seed: int = 0  # trial t uses seed + t for the scene placement, camera noise, planner and belief draws
     jobs: int = 1  # worker processes, one (scene, trial) each
     pssnet_model: str | None = None  # override SCENE_MODELS' PSSNet for every scene
@@ -96,6 +97,8 @@ class EvalConfig:
         for name, value in (("trials", self.trials), ("particles", self.particles), ("jobs", self.jobs)):
             if value < 1:
                 raise ValueError(f"{name} must be at least 1, got {value}")
+        if self.strategy not in ("ig+sweeps", "ig", "scripted"):
+            raise ValueError(f"unknown strategy {self.strategy!r}; one of ig+sweeps, ig, scripted")
         if self.record_particles < 1 or self.observations < 0:
             raise ValueError("record_particles must be ≥ 1 and observations ≥ 0")
 

@@ -6,14 +6,43 @@ driver's JSONL record (`sim_driver.record`). Its belief is the real service faca
 in this process with an in-memory store: the object HTTP and Zenoh wrap, answering the same `BeliefAPI` calls
 (create, observe, samples, likelihood, information gain). Only the transport is left out, because it adds
 nothing to what is recorded and would cost a server process and its start-up per trial on a 2-core machine.
+
+Strategies: `ig` is the paper's loop, which ends the trial once the flange is in every sampled world's goal
+region; on the mug scenes that happens after one or two motions that never touch, leaving nothing for contact to
+show. `ig+sweeps` (the default) therefore follows IG until it declares the task done and then spends the
+remaining motion budget on the sim driver's scripted sweeps behind the visible face (each record says which
+motion was which, in its `motion` field); `scripted` is sweeps only.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from server.eval.networks import load
+
+STRATEGIES = ("ig+sweeps", "ig", "scripted")
+
+
+class IGThenSweeps:
+    """The sim driver's IG strategy until it has nothing left to do, then its scripted sweeps (see module doc)."""
+
+    def __init__(self, ig: Any) -> None:
+        self.ig = ig
+        self.sweeps = ig.fallback  # the IG strategy's own sweeps, so one it already fell back to is not repeated
+        self.active = ig
+
+    def next_motion(self, ctx: Any) -> Any:
+        if self.active is self.ig:
+            motion = self.ig.next_motion(ctx)
+            if motion is not None:
+                return motion
+            self.active = self.sweeps
+        return self.sweeps.next_motion(ctx)
+
+    def finished(self, motion: Any, reached: int, contact: bool) -> Any:
+        return self.active.finished(motion, reached, contact)
 
 
 def record_trial(
@@ -24,6 +53,7 @@ def record_trial(
     particles: int,
     observations: int,
     tick: Callable[[int], None] | None = None,
+    strategy: str = "ig+sweeps",
 ) -> Path:
     """Run the robot on `scene` with a CLASP belief over `model` and write the record to `path`; returns `path`.
 
@@ -42,15 +72,20 @@ def record_trial(
         method="clasp",
         num_particles=particles,
         max_observations=observations,
-        strategy="ig",
+        strategy="scripted" if strategy == "scripted" else "ig",
         noise=True,
     )
+    if strategy not in STRATEGIES:
+        raise ValueError(f"unknown recording strategy {strategy!r}; one of {', '.join(STRATEGIES)}")
     store = SceneStore(":memory:")
     try:
         service = BeliefService(Settings(models=[model]), {model: load(model)}, store)
         path.parent.mkdir(parents=True, exist_ok=True)
         with Recorder(path) as recorder, Simulation(config, service, recorder) as sim:
+            if strategy == "ig+sweeps":
+                sim.strategy = IGThenSweeps(sim.strategy)
             sim.start()
+            recorder.write("eval", strategy=strategy, record_particles=particles)
             if tick:
                 tick(1)
             while sim.step() is not None:

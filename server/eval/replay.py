@@ -13,7 +13,7 @@ particles bit for bit; those are measured once per trial (checked equal, not ass
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +47,7 @@ class Trial:
     objects: list[Any]  # server.belief.ObjectInput
     truth: dict[str, tuple[np.ndarray, Frame]]  # object id -> (bool grid, its frame)
     steps: list[Step]
+    motions: list[str] = field(default_factory=list)  # per observation: goal | information | sweep (+ "*" = contact)
 
     @property
     def contacts(self) -> list[int]:
@@ -81,7 +82,8 @@ def load_trial(path: Path, scene: str, trial: int) -> Trial:
         )
         for o in rec.observations
     ]
-    return Trial(scene, trial, int(rec.meta.get("seed", rec.create.seed or 0)), objects, truth, steps)
+    motions = [f"{i.get('motion', '?')}{'*' if i.get('contact') else ''}" for i in rec.observation_info]
+    return Trial(scene, trial, int(rec.meta.get("seed", rec.create.seed or 0)), objects, truth, steps, motions)
 
 
 def chamfer_paper_scene(parts: list[tuple[np.ndarray, Frame]], truth: list[tuple[np.ndarray, Frame]]) -> float:

@@ -117,7 +117,17 @@ def _updates(path: Path) -> dict[tuple[str, str], list[float]]:
     return out
 
 
-def _scene_tables(results: Results, scene: str, updates: dict) -> list[str]:
+def _trials(path: Path) -> dict[str, list[dict]]:
+    """scene -> its trials.csv rows, by trial."""
+    out: dict[str, list[dict]] = defaultdict(list)
+    if path.exists():
+        with path.open(newline="") as f:
+            for r in csv.DictReader(f):
+                out[r["scene"]].append(r)
+    return {k: sorted(v, key=lambda r: int(r["trial"])) for k, v in out.items()}
+
+
+def _scene_tables(results: Results, scene: str, updates: dict, trials: list[dict]) -> list[str]:
     obs = results.observations(scene)
     cols = [*obs, FINAL]
     head = "| method | " + " | ".join(f"obs {k}" if k != FINAL else "final" for k in cols) + " |"
@@ -149,6 +159,11 @@ def _scene_tables(results: Results, scene: str, updates: dict) -> list[str]:
             n = float(np.mean(list(c.valid.values()))) if c.valid else 0.0
             cells.append(f"{n:.1f}" + (f" ({c.empties()}e)" if c.empties() else ""))
         lines.append(f"| {VARIANTS[v].label} | " + " | ".join(cells) + " |")
+    if trials:
+        lines += ["", "Recorded trials (motions in order; `*` = the motion ended in a contact):", ""]
+        lines += ["| trial | seed | motions | contacts | seconds (record + replays) |", "|---:|---:|---|---:|---:|"]
+        for r in trials:
+            lines.append(f"| {r['trial']} | {r['seed']} | {r['motions']} | {r['contacts']} | {r['seconds']} |")
     lines += ["", "Update time (s per observation, mean / max over trials):", ""]
     lines += ["| method | mean | max |", "|---|---:|---:|"]
     for v in results.variants(scene):
@@ -165,6 +180,7 @@ def write_report(output: Path, prefix: str = "eval_") -> Path:
     info = json.loads((output / "run.json").read_text())
     results = read_results(output / "results.csv")
     updates = _updates(output / "updates.csv")
+    trials = _trials(output / "trials.csv")
     cfg = info["config"]
     subtitle = f" ({len(next(iter(results.trials.values()), []))} trial(s), {cfg['particles']} particles)"
     minutes = info.get("seconds", 0) / 60
@@ -184,7 +200,7 @@ def write_report(output: Path, prefix: str = "eval_") -> Path:
         f"wall time {minutes:.1f} min; {done}",
         f"- scenes {', '.join(cfg['scenes'])}; trials {cfg['trials']}; particles {cfg['particles']} (recording: "
         f"{cfg['record_particles']}); up to {cfg['observations']} motions per trial; seeds {cfg['seed']}…"
-        f"{cfg['seed'] + cfg['trials'] - 1}; jobs {cfg['jobs']}",
+        f"{cfg['seed'] + cfg['trials'] - 1}; recording strategy `{cfg.get('strategy', 'ig')}`; jobs {cfg['jobs']}",
         "",
         "Networks (`server/eval/config.py` SCENE_MODELS):",
         "",
@@ -224,7 +240,7 @@ def write_report(output: Path, prefix: str = "eval_") -> Path:
         box = boxplot(results, scene, output / f"{prefix}cd_{scene}.png", subtitle)
         lik = likelihood_plot(results, scene, output / f"{prefix}likelihood_{scene}.png", subtitle)
         lines += ["", f"## {scene}", "", f"![CD boxplots]({box.name})", "", f"![likelihood]({lik.name})"]
-        lines += _scene_tables(results, scene, updates)
+        lines += _scene_tables(results, scene, updates, trials.get(scene, []))
     path = output / "RESULTS.md"
     path.write_text("\n".join(lines) + "\n")
     return path

@@ -27,7 +27,8 @@ from server.eval.config import VARIANTS, EvalConfig
 from server.eval.networks import Resolved, resolve
 from server.eval.replay import COLUMNS, UPDATE_COLUMNS
 
-RESULTS, UPDATES, RUN_INFO = "results.csv", "updates.csv", "run.json"
+RESULTS, UPDATES, TRIALS, RUN_INFO = "results.csv", "updates.csv", "trials.csv", "run.json"
+TRIAL_COLUMNS = ("scene", "trial", "seed", "observations", "contacts", "motions", "seconds")
 
 
 @dataclass(frozen=True)
@@ -77,15 +78,24 @@ def steps_per_unit(config: EvalConfig, unit: Unit) -> int:
 
 def run_unit(
     config: EvalConfig, unit: Unit, output: Path, tick: Callable[[int], None] | None = None
-) -> tuple[list[dict], list[dict], float]:
-    """Record one trial, then replay it for every variant; (rows, update rows, seconds)."""
+) -> tuple[list[dict], list[dict], dict]:
+    """Record one trial, then replay it for every variant; (rows, update rows, the trial's summary row)."""
     from server.eval.networks import load
     from server.eval.recording import record_trial
     from server.eval.replay import Replayer, load_trial
 
     t0 = time.perf_counter()
     path = output / "records" / f"{unit.scene}_trial{unit.trial}.jsonl"
-    record_trial(unit.scene, unit.seed, unit.record_model, path, config.record_particles, config.observations, tick)
+    record_trial(
+        unit.scene,
+        unit.seed,
+        unit.record_model,
+        path,
+        config.record_particles,
+        config.observations,
+        tick,
+        config.strategy,
+    )
     trial = load_trial(path, unit.scene, unit.trial)
     if tick:  # a recording that stopped early (the strategy had nothing left) skips its remaining steps
         tick(config.observations - len(trial.steps))
@@ -100,7 +110,17 @@ def run_unit(
         updates += u
         if tick:
             tick(config.observations - len(trial.steps))
-    return rows, updates, time.perf_counter() - t0
+    seconds = time.perf_counter() - t0
+    summary = {
+        "scene": unit.scene,
+        "trial": unit.trial,
+        "seed": unit.seed,
+        "observations": len(trial.steps),
+        "contacts": trial.contacts[-1],
+        "motions": " ".join(trial.motions),
+        "seconds": round(seconds, 1),
+    }
+    return rows, updates, summary
 
 
 # --- worker processes ----------------------------------------------------------------------------------------------
@@ -116,7 +136,7 @@ def _init_worker(ticks: Any) -> None:
     _TICKS = ticks
 
 
-def _worker(config: EvalConfig, unit: Unit, output: Path) -> tuple[list[dict], list[dict], float]:
+def _worker(config: EvalConfig, unit: Unit, output: Path) -> tuple[list[dict], list[dict], dict]:
     return run_unit(config, unit, output, lambda n: _TICKS.put(n) if n else None)
 
 
@@ -140,6 +160,29 @@ def _fmt(value: Any) -> Any:
     if isinstance(value, float):
         return f"{value:.6g}"
     return value
+
+
+def model_facts(names: set[str]) -> dict[str, Any]:
+    """Per shipped network: what in its JSON can change the results (projection settings, training steps) and a
+    hash of its weights, so a run says exactly which files it measured."""
+    import hashlib
+
+    from server.models import WEIGHTS_DIR
+
+    out: dict[str, Any] = {}
+    for name in sorted(names):
+        sidecar, weights = WEIGHTS_DIR / f"{name}.json", WEIGHTS_DIR / f"{name}.safetensors"
+        if not sidecar.exists() or not weights.exists():
+            out[name] = {"untrained": True}
+            continue
+        doc = json.loads(sidecar.read_text())
+        out[name] = {
+            "steps": doc.get("steps"),
+            "train_minutes": doc.get("train_minutes"),
+            "projection": doc.get("projection", {}),
+            "sha256": hashlib.sha256(weights.read_bytes()).hexdigest()[:16],
+        }
+    return out
 
 
 def machine() -> str:
@@ -180,18 +223,18 @@ def evaluate(
 
     output.mkdir(parents=True, exist_ok=True)
     units, networks = plan(config)
-    for name in (RESULTS, UPDATES):
+    for name in (RESULTS, UPDATES, TRIALS):
         (output / name).unlink(missing_ok=True)
     info: dict[str, Any] = {
         "command": command,
         "config": config.asdict(),
         "networks": networks,
+        "models": model_facts({n for u in units for n in u.networks.values() if n}),
         "commit": commit(),
         "machine": machine(),
         "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
         "units_done": 0,
         "units": len(units),
-        "unit_seconds": [],
     }
     total = sum(steps_per_unit(config, u) for u in units)
     echo(f"{len(units)} trials ({', '.join(config.scenes)} × {config.trials}), {len(config.variants)} methods, "
@@ -199,13 +242,13 @@ def evaluate(
     t0 = time.perf_counter()
     first = True
 
-    def done(unit: Unit, rows: list[dict], updates: list[dict], seconds: float) -> None:
+    def done(unit: Unit, rows: list[dict], updates: list[dict], summary: dict) -> None:
         nonlocal first
         _write(output / RESULTS, COLUMNS, rows, first)
         _write(output / UPDATES, UPDATE_COLUMNS, updates, first)
+        _write(output / TRIALS, TRIAL_COLUMNS, [summary], first)
         first = False
         info["units_done"] += 1
-        info["unit_seconds"].append({"scene": unit.scene, "trial": unit.trial, "seconds": round(seconds, 1)})
         info["seconds"] = round(time.perf_counter() - t0, 1)
         (output / RUN_INFO).write_text(json.dumps(info, indent=2) + "\n")
 
