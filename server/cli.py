@@ -297,6 +297,9 @@ def evaluate(
     output: str = typer.Option("eval-output", help="directory for results.csv, the PNGs and RESULTS.md"),
     quick: bool = typer.Option(False, "--quick", help="deep_box, one trial, few particles, every method (CI)"),
     report_only: bool = typer.Option(False, help="only redraw the PNGs and RESULTS.md from OUTPUT's CSVs"),
+    merge: list[str] | None = typer.Option(
+        None, "--merge", help="with --report-only: first combine these runs (over different scenes) into OUTPUT"
+    ),
 ) -> None:
     """Reproduce the paper's evaluation: record each (scene, trial) with the simulated robot, replay the same
     observations for every method and network, write results.csv, boxplots, likelihood plots and RESULTS.md."""
@@ -307,7 +310,10 @@ def evaluate(
     out = Path(output)
     if report_only:
         from server.eval.report import write_report
+        from server.eval.run import merge_runs
 
+        if merge:
+            merge_runs([Path(m) for m in merge], out)
         typer.echo(f"wrote {write_report(out)}")
         return
     from dataclasses import replace

@@ -193,7 +193,12 @@ def write_report(output: Path, prefix: str = "eval_") -> Path:
         f"{cfg['record_particles']} particles, seeded), then the same observation sequence is replayed into a fresh "
         f"belief of {cfg['particles']} particles for every method and network.",
         "",
-        f"- command: `{info.get('command', 'clasp eval')}`",
+        *(
+            [f"- command: `{info.get('command', 'clasp eval')}`"]
+            if "parts" not in info
+            else ["- commands (one run per part, merged with `clasp eval --report-only --merge …`):"]
+            + [f"  - `{p['command']}` (started {p['started']}, {p['seconds'] / 60:.1f} min)" for p in info["parts"]]
+        ),
         f"- commit: `{info['commit']}`",
         f"- machine: {info['machine']}",
         f"- started {info['started']}, {'finished ' + info['finished'] if 'finished' in info else 'NOT FINISHED'}; "

@@ -288,3 +288,40 @@ def _pool(config: EvalConfig, units: list[Unit], output: Path, bar: Any, done: C
                 for f in finished:
                     unit = pending.pop(f)
                     done(unit, *f.result())
+
+
+def merge_runs(sources: list[Path], into: Path) -> dict:
+    """Combine runs over different scenes (each its own `clasp eval` output) into `into`: the CSVs concatenated,
+    run.json listing every command and summing the wall time, so one RESULTS.md covers them all."""
+    if not sources:
+        raise ValueError("nothing to merge")
+    into.mkdir(parents=True, exist_ok=True)
+    infos = [json.loads((s / RUN_INFO).read_text()) for s in sources]
+    scenes = [sc for i in infos for sc in i["config"]["scenes"]]
+    if len(set(scenes)) != len(scenes):
+        raise ValueError(f"the runs overlap in scenes: {scenes}")
+    for name in (RESULTS, UPDATES, TRIALS):
+        with (into / name).open("w", newline="") as out:
+            for k, s in enumerate(sources):
+                if not (s / name).exists():
+                    continue
+                lines = (s / name).read_text().splitlines(keepends=True)
+                out.writelines(lines if k == 0 else lines[1:])
+    merged = dict(infos[0])
+    merged["config"] = {**infos[0]["config"], "scenes": scenes}
+    merged["networks"] = {k: v for i in infos for k, v in i["networks"].items()}
+    merged["models"] = {k: v for i in infos for k, v in i.get("models", {}).items()}
+    merged["command"] = " ; ".join(i.get("command", "clasp eval") for i in infos)
+    merged["commit"] = ", ".join(dict.fromkeys(i["commit"] for i in infos))
+    merged["started"] = min(i["started"] for i in infos)
+    if all("finished" in i for i in infos):
+        merged["finished"] = max(i["finished"] for i in infos)
+    else:
+        merged.pop("finished", None)
+    merged["seconds"] = round(sum(i.get("seconds", 0) for i in infos), 1)
+    merged["units"] = sum(i.get("units", 0) for i in infos)
+    merged["units_done"] = sum(i.get("units_done", 0) for i in infos)
+    merged["parts"] = [{"command": i.get("command"), "seconds": i.get("seconds"), "jobs": i["config"]["jobs"],
+                        "started": i["started"]} for i in infos]  # fmt: skip
+    (into / RUN_INFO).write_text(json.dumps(merged, indent=2) + "\n")
+    return merged
