@@ -290,28 +290,69 @@ def _pool(config: EvalConfig, units: list[Unit], output: Path, bar: Any, done: C
                     done(unit, *f.result())
 
 
+def _inputs(record: Path) -> list[str]:
+    """The lines of a record that every replay is fed (creation and observations), for comparing recordings."""
+    keep = []
+    for line in record.read_text().splitlines():
+        kind = json.loads(line).get("kind")
+        if kind == "create":
+            keep.append(json.dumps(json.loads(line)["request"] | {"scene_id": None}, sort_keys=True))
+        elif kind == "observation":
+            keep.append(json.dumps(json.loads(line)["observation"], sort_keys=True))
+    return keep
+
+
 def merge_runs(sources: list[Path], into: Path) -> dict:
-    """Combine runs over different scenes (each its own `clasp eval` output) into `into`: the CSVs concatenated,
-    run.json listing every command and summing the wall time, so one RESULTS.md covers them all."""
+    """Combine runs into `into`: the CSVs concatenated, run.json listing every command and summing wall times,
+    so one RESULTS.md covers them all.
+
+    Runs may share a scene only with different variants (say, CLASP over VAE_GAN run later, once its weights
+    landed); their recordings of a shared (scene, trial) must then be the same observations, which is checked,
+    since the comparison between variants rests on it.
+    """
     if not sources:
         raise ValueError("nothing to merge")
     into.mkdir(parents=True, exist_ok=True)
     infos = [json.loads((s / RUN_INFO).read_text()) for s in sources]
-    scenes = [sc for i in infos for sc in i["config"]["scenes"]]
-    if len(set(scenes)) != len(scenes):
-        raise ValueError(f"the runs overlap in scenes: {scenes}")
+    seen: dict[tuple[str, str, str], Path] = {}
+    for s in sources:
+        with (s / RESULTS).open(newline="") as f:
+            keys = {(r["scene"], r["method"], r["network"]) for r in csv.DictReader(f)}
+        for k in keys:
+            if k in seen:
+                raise ValueError(f"the runs overlap: {k} is in both {seen[k]} and {s}")
+            seen[k] = s
+    records: dict[str, Path] = {}
+    for s in sources:
+        for rec in sorted((s / "records").glob("*.jsonl")) if (s / "records").exists() else []:
+            if rec.name in records and _inputs(rec) != _inputs(records[rec.name]):
+                raise ValueError(f"{rec} and {records[rec.name]} recorded different observations")
+            records.setdefault(rec.name, rec)
     for name in (RESULTS, UPDATES, TRIALS):
+        written: set[str] = set()
         with (into / name).open("w", newline="") as out:
-            for k, s in enumerate(sources):
+            for s in sources:
                 if not (s / name).exists():
                     continue
                 lines = (s / name).read_text().splitlines(keepends=True)
-                out.writelines(lines if k == 0 else lines[1:])
+                for k, line in enumerate(lines):
+                    if k == 0 and written:
+                        continue
+                    if name == TRIALS and line in written:
+                        continue  # the same (scene, trial) recorded again for the later variants
+                    out.write(line)
+                    written.add(line)
+    scenes = list(dict.fromkeys(sc for i in infos for sc in i["config"]["scenes"]))
     merged = dict(infos[0])
     merged["config"] = {**infos[0]["config"], "scenes": scenes}
-    merged["networks"] = {k: v for i in infos for k, v in i["networks"].items()}
+    merged["networks"] = {}
+    for i in infos:
+        for scene, fams in i["networks"].items():
+            slot = merged["networks"].setdefault(scene, {})
+            for fam, r in fams.items():
+                if r is not None or fam not in slot:
+                    slot[fam] = r
     merged["models"] = {k: v for i in infos for k, v in i.get("models", {}).items()}
-    merged["command"] = " ; ".join(i.get("command", "clasp eval") for i in infos)
     merged["commit"] = ", ".join(dict.fromkeys(i["commit"] for i in infos))
     merged["started"] = min(i["started"] for i in infos)
     if all("finished" in i for i in infos):

@@ -346,3 +346,20 @@ def test_runs_over_different_scenes_merge_into_one_report(tmp_path: Path) -> Non
     assert "| CLASP lowers the mean CD from obs 0 to the last | deep_box | 2.00 → 1.50 cm | met |" in md
     with pytest.raises(ValueError, match="overlap"):
         merge_runs([parts[0], parts[0]], tmp_path / "again")
+    # a later run of another variant on a scene already run merges in, if it replayed the same recordings
+    extra = tmp_path / "extra"
+    extra.mkdir()
+    _csv(extra / "results.csv", [("deep_box", 0, "clasp", "m_vae_gan", 0, 0, 0, 0.03, 0.01, 1)])
+    (extra / "run.json").write_text((parts[1] / "run.json").read_text())
+    for d, obs in ((parts[1], [1, 2]), (extra, [1, 3])):
+        (d / "records").mkdir()
+        lines = [{"kind": "create", "request": {"scene_id": str(d)}}] + [
+            {"kind": "observation", "observation": {"seq": k}} for k in obs
+        ]
+        (d / "records" / "deep_box_trial0.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    with pytest.raises(ValueError, match="different observations"):
+        merge_runs([parts[1], extra], tmp_path / "mixed")
+    same = (parts[1] / "records" / "deep_box_trial0.jsonl").read_text()
+    (extra / "records" / "deep_box_trial0.jsonl").write_text(same)
+    merge_runs([parts[1], extra], tmp_path / "mixed")
+    assert read_results(tmp_path / "mixed" / "results.csv").variants("deep_box") == ["clasp", VAE_GAN_VARIANT]
