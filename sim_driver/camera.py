@@ -19,8 +19,10 @@ from shared.geometry import (
     Camera,
     Frame,
     depth_noise,
+    first_hit_depth,
     frame_around,
     view_from_depth,
+    view_from_depth_map,
 )
 from sim_driver.world import OBJECT_SITE, TABLE_TOP, World
 
@@ -112,8 +114,15 @@ def object_views(
     image: Image,
     voxel_size: float = DEFAULT_VOXEL_SIZE,
     support_height: float | None = TABLE_TOP,
+    columns: bool = True,
 ) -> list[ObjectView]:
     """Per scene object: a 64³ frame around its visible pixels and (known_occupied, known_free) in it.
+
+    With `columns` (DESIGN §3: "a column that misses the object is all free") known_free also holds every voxel
+    in front of the first occupied voxel of its +x column, and whole columns with none. `view_from_depth` alone
+    keeps the perspective shadow behind the object unknown, which widens with depth (a 16 × 21 cm face leaves
+    ~25 × 33 cm unknown at the grid's back); the networks, trained on `view_along_x`, fill all of it (an early
+    aab checkpoint completed the 16 × 21 × 6 cm box as 29 × 26 × 26 voxels; with the column rule, 16 × 22 × 17).
 
     With `support_height` the voxels below the table top are known free too: the robot knows its table, and
     nothing of an object resting on it lies below it. Without that, the camera leaves everything under the
@@ -130,6 +139,8 @@ def object_views(
             raise ValueError(f"object {obj.object_id!r} is not visible from the camera")
         frame = frame_around(points, voxel_size)
         occ, free = view_from_depth(image.camera, image.depth, mask, frame)
+        if columns:
+            free |= view_from_depth_map(first_hit_depth(occ), frame.shape[0])[1]
         if support_height is not None:
             free |= below_support(frame, support_height) & ~occ
         views.append(ObjectView(obj.object_id, obj.body, frame, occ, free))
@@ -142,9 +153,10 @@ def see(
     noise_std_voxels: float = NOISE_STD_VOXELS,
     voxel_size: float = DEFAULT_VOXEL_SIZE,
     support_height: float | None = TABLE_TOP,
+    columns: bool = True,
 ) -> tuple[Image, list[ObjectView]]:
     """Render, add noise when `rng` is given, and convert: what the robot knows before it moves."""
     image = render(world)
     if rng is not None:
         image = add_noise(image, [o.body for o in world.objects], rng, noise_std_voxels, voxel_size)
-    return image, object_views(world, image, voxel_size, support_height)
+    return image, object_views(world, image, voxel_size, support_height, columns)

@@ -83,6 +83,7 @@ class SimConfig:
     gui: bool = False
     create_from: str = "grids"  # "grids": send each object's views; "depth": send the image, the server carves
     table_known: bool = True  # grids: voxels below the table top are known free (see camera.object_views)
+    columns_free: bool = True  # grids: DESIGN §3's column rule on top of the perspective carving (ditto)
 
     def model_name(self) -> str:
         return self.model or DEFAULT_MODELS[self.scene]
@@ -216,9 +217,16 @@ class Simulation:
     def start(self) -> Step:
         """See the scene, create it on the server, record the request and truth; step 0 (vision only)."""
         t0 = time.perf_counter()
-        support = TABLE_TOP if self.config.table_known and self.config.create_from == "grids" else None
+        grids = self.config.create_from == "grids"
+        support = TABLE_TOP if self.config.table_known and grids else None
         rng = self.rng if self.config.noise else None
-        image, self.views = see(self.world, rng, voxel_size=self.robot.voxel_size, support_height=support)
+        image, self.views = see(
+            self.world,
+            rng,
+            voxel_size=self.robot.voxel_size,
+            support_height=support,
+            columns=self.config.columns_free and grids,
+        )
         if self.config.create_from == "depth":
             request = depth_request(self.config, image, {o.object_id: o.body for o in self.world.objects})
             summary = self.client.create_scene(request)

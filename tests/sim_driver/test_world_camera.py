@@ -66,8 +66,8 @@ def test_below_the_table_top_is_known_free_only_when_asked(world: World) -> None
     from sim_driver.world import TABLE_TOP
 
     image = render(world)
-    (plain,) = object_views(world, image, support_height=None)
-    (table,) = object_views(world, image)
+    (plain,) = object_views(world, image, support_height=None, columns=False)
+    (table,) = object_views(world, image, columns=False)
     truth = world.truth_grid(world.objects[0], table.frame)
     z = table.frame.origin[2] + (np.arange(RESOLUTION) + 0.5) * table.frame.voxel_size
     below = z < TABLE_TOP - 0.005
@@ -89,3 +89,17 @@ def test_pybullet_mug_truth_is_a_hollow_cup_with_a_hidden_handle() -> None:
         assert (seen & truth).sum() >= 0.8 * seen.sum()
         # the handle points away from the camera: true voxels lie well behind anything seen
         assert np.argwhere(truth)[:, 0].max() >= np.argwhere(seen)[:, 0].max() + 3
+
+
+def test_column_rule_frees_the_perspective_shadow_beside_the_object(world: World) -> None:
+    """DESIGN §3: a column that misses the object is all free; only the object's own columns stay unknown."""
+    image = render(world)
+    (persp,) = object_views(world, image, columns=False)
+    (view,) = object_views(world, image)
+    truth = world.truth_grid(world.objects[0], view.frame)
+    hit = view.known_occupied.any(axis=0)  # (Y, Z) columns the camera saw the box in
+    assert view.known_free[:, ~hit].all()
+    assert not persp.known_free[:, ~hit].all()  # the widening shadow is unknown to the perspective carving alone
+    behind = np.argwhere(view.known_occupied)[:, 0].max() + 1
+    assert not view.known_free[behind:][:, hit & truth.any(axis=0)].any()  # the box's own columns stay unknown
+    assert (view.known_free & truth).sum() <= 0.05 * truth.sum()  # rim columns vision did not see as box
