@@ -225,6 +225,10 @@ def write_report(output: Path, prefix: str = "eval_") -> Path:
             else:
                 cells.append(f"`{r['name']}`")
         lines.append(f"| {scene} | {cells[0]} | {cells[1]} |")
+    if info.get("failed"):
+        lines.append("")
+    for f in info.get("failed", []):
+        lines.append(f"- **trial failed**: {f['scene']} trial {f['trial']}: `{f['error'].strip().splitlines()[-1]}`")
     if untrained:
         lines += ["", "**Untrained networks were used: these numbers test the pipeline, not the method.**"]
     lines += [

@@ -252,6 +252,15 @@ def evaluate(
         info["seconds"] = round(time.perf_counter() - t0, 1)
         (output / RUN_INFO).write_text(json.dumps(info, indent=2) + "\n")
 
+    def failed(unit: Unit, exc: BaseException) -> None:
+        """A trial that raised is reported and skipped: one bad trial must not lose an hour of the others."""
+        import traceback
+
+        text = "".join(traceback.format_exception(exc))
+        info.setdefault("failed", []).append({"scene": unit.scene, "trial": unit.trial, "error": text[-2000:]})
+        (output / RUN_INFO).write_text(json.dumps(info, indent=2) + "\n")
+        echo(f"{unit.scene} trial {unit.trial} failed: {exc!r} (see run.json)")
+
     with tqdm(total=total, desc="clasp eval", unit="step", file=sys.stderr, disable=not progress) as bar:
         if config.jobs == 1:
             import torch
@@ -259,9 +268,14 @@ def evaluate(
             torch.set_num_threads(1)  # as in the workers: several threads on small convolutions only contend
             for unit in units:
                 bar.set_postfix_str(f"{unit.scene} trial {unit.trial}")
-                done(unit, *run_unit(config, unit, output, bar.update))
+                try:
+                    result = run_unit(config, unit, output, bar.update)
+                except Exception as exc:
+                    failed(unit, exc)
+                    continue
+                done(unit, *result)
         else:
-            _pool(config, units, output, bar, done)
+            _pool(config, units, output, bar, done, failed)
     info["seconds"] = round(time.perf_counter() - t0, 1)
     info["finished"] = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
     (output / RUN_INFO).write_text(json.dumps(info, indent=2) + "\n")
@@ -270,7 +284,14 @@ def evaluate(
     return info
 
 
-def _pool(config: EvalConfig, units: list[Unit], output: Path, bar: Any, done: Callable[..., None]) -> None:
+def _pool(
+    config: EvalConfig,
+    units: list[Unit],
+    output: Path,
+    bar: Any,
+    done: Callable[..., None],
+    failed: Callable[[Unit, BaseException], None],
+) -> None:
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
@@ -287,7 +308,10 @@ def _pool(config: EvalConfig, units: list[Unit], output: Path, bar: Any, done: C
                         break
                 for f in finished:
                     unit = pending.pop(f)
-                    done(unit, *f.result())
+                    if f.exception() is not None:
+                        failed(unit, f.exception())
+                    else:
+                        done(unit, *f.result())
 
 
 def _inputs(record: Path) -> list[str]:

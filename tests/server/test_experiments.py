@@ -363,3 +363,21 @@ def test_runs_over_different_scenes_merge_into_one_report(tmp_path: Path) -> Non
     (extra / "records" / "deep_box_trial0.jsonl").write_text(same)
     merge_runs([parts[1], extra], tmp_path / "mixed")
     assert read_results(tmp_path / "mixed" / "results.csv").variants("deep_box") == ["clasp", VAE_GAN_VARIANT]
+
+
+def test_a_trial_that_raises_is_reported_and_the_others_still_run(tmp_path: Path, monkeypatch) -> None:
+    import server.eval.run as run
+
+    def fake(config: EvalConfig, unit, output: Path, tick=None) -> tuple[list[dict], list[dict], dict]:
+        if unit.trial == 0:
+            raise RuntimeError("IK exploded")
+        row = dict(zip(COLUMNS, (unit.scene, unit.trial, "clasp", "tiny", 0, 0, 0, 0.02, 0.01, True), strict=True))
+        return [row], [], {"scene": unit.scene, "trial": unit.trial, "seed": unit.seed, "observations": 0,
+                           "contacts": 0, "motions": "", "seconds": 0.0}  # fmt: skip
+
+    monkeypatch.setattr(run, "run_unit", fake)
+    config = EvalConfig(scenes=("deep_box",), variants=("clasp",), trials=2, pssnet_model="tiny")
+    info = run.evaluate(config, tmp_path, echo=lambda _: None, progress=False)
+    assert info["units_done"] == 1 and [f["trial"] for f in info["failed"]] == [0]
+    md = (tmp_path / "RESULTS.md").read_text()
+    assert "**trial failed**: deep_box trial 0: `RuntimeError: IK exploded`" in md
