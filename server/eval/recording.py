@@ -8,10 +8,12 @@ in this process with an in-memory store: the object HTTP and Zenoh wrap, answeri
 nothing to what is recorded and would cost a server process and its start-up per trial on a 2-core machine.
 
 Strategies: `ig` is the paper's loop, which ends the trial once the flange is in every sampled world's goal
-region; on the mug scenes that happens after one or two motions that never touch, leaving nothing for contact to
-show. `ig+sweeps` (the default) therefore follows IG until it declares the task done and then spends the
-remaining motion budget on the sim driver's scripted sweeps behind the visible face (each record says which
-motion was which, in its `motion` field); `scripted` is sweeps only.
+region; on the mug scenes that happens after one or two motions that never touch, and on `multi` it wanders
+without touching, leaving nothing for contact to show. `ig+sweeps` (the default) therefore follows IG until it
+declares the task done or has made `PATIENCE` motions in a row without a contact (the paper: "the first motion
+typically sweeps known free space ..., the second or third motion intentionally makes contact"), and then spends
+the rest of the motion budget on the sim driver's scripted sweeps behind the visible face. Each record says
+which motion was which (its `motion` field: goal / information from IG, sweep); `scripted` is sweeps only.
 """
 
 from __future__ import annotations
@@ -23,25 +25,30 @@ from typing import Any
 from server.eval.networks import load
 
 STRATEGIES = ("ig+sweeps", "ig", "scripted")
+PATIENCE = 2  # IG motions in a row without a contact before ig+sweeps turns to the sweeps
 
 
 class IGThenSweeps:
     """The sim driver's IG strategy until it has nothing left to do, then its scripted sweeps (see module doc)."""
 
-    def __init__(self, ig: Any) -> None:
+    def __init__(self, ig: Any, patience: int = PATIENCE) -> None:
         self.ig = ig
         self.sweeps = ig.fallback  # the IG strategy's own sweeps, so one it already fell back to is not repeated
         self.active = ig
+        self.patience = patience
+        self.dry = 0  # IG motions in a row without a contact
 
     def next_motion(self, ctx: Any) -> Any:
-        if self.active is self.ig:
+        if self.active is self.ig and self.dry < self.patience:
             motion = self.ig.next_motion(ctx)
             if motion is not None:
                 return motion
-            self.active = self.sweeps
+        self.active = self.sweeps
         return self.sweeps.next_motion(ctx)
 
     def finished(self, motion: Any, reached: int, contact: bool) -> Any:
+        if self.active is self.ig:
+            self.dry = 0 if contact else self.dry + 1
         return self.active.finished(motion, reached, contact)
 
 
