@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from server.eval.config import VAE_GAN_VARIANT, VARIANTS
+from server.eval.config import SCENE_MODELS, VAE_GAN_VARIANT, VARIANTS
 
 FINAL = "final"
 
@@ -78,7 +78,9 @@ class Results:
     particles: int
 
     def scenes(self) -> list[str]:
-        return list(self.cells)
+        """In the table's order (boxes, mugs, multi), whatever order the runs wrote them in."""
+        order = list(SCENE_MODELS)
+        return sorted(self.cells, key=lambda s: order.index(s) if s in order else len(order))
 
     def variants(self, scene: str) -> list[str]:
         present = self.cells[scene]
