@@ -12,7 +12,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Any
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import AliasChoices, Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from shared.limits import DEFAULT_MAX_BODY_BYTES, MAX_PARTICLES, MAX_SAMPLES
@@ -55,7 +55,20 @@ class Settings(BaseSettings):
     zenoh_connect: StrList = Field(default_factory=list, description="endpoints to connect to (e.g. a router)")
     zenoh_prefix: str = Field("clasp", min_length=1, description="first chunk of every key expression")
     zenoh_scouting: bool = Field(False, description="multicast scouting; off so tests and robots stay on loopback")
-    zenoh_config: Path | None = Field(None, description="a zenoh JSON5 config file applied before the flags")
+    zenoh_config: Path | None = Field(
+        None,
+        # "zenoh_config" is both the constructor name and, unprefixed, the env ZENOH_CONFIG of Zenoh's own tools
+        validation_alias=AliasChoices("zenoh_config", "CLASP_ZENOH_CONFIG"),
+        description="a zenoh JSON5 config file applied before the flags (env CLASP_ZENOH_CONFIG or ZENOH_CONFIG)",
+    )
+
+    # scale-out (server/peers.py)
+    public_url: str | None = Field(
+        None, description="this server's HTTP URL as other hosts reach it, listed by GET /v1/servers"
+    )
+    peer_timeout: float = Field(
+        2.0, gt=0, le=60, description="seconds a lookup of another server's scene may take before it is 503"
+    )
 
     log_level: str = Field("info", description="uvicorn and service log level")
 
