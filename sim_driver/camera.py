@@ -19,10 +19,8 @@ from shared.geometry import (
     Camera,
     Frame,
     depth_noise,
-    first_hit_depth,
     frame_around,
     view_from_depth,
-    view_from_depth_map,
 )
 from sim_driver.world import OBJECT_SITE, TABLE_TOP, World
 
@@ -118,11 +116,7 @@ def object_views(
 ) -> list[ObjectView]:
     """Per scene object: a 64³ frame around its visible pixels and (known_occupied, known_free) in it.
 
-    With `columns` (DESIGN §3: "a column that misses the object is all free") known_free also holds every voxel
-    in front of the first occupied voxel of its +x column, and whole columns with none. `view_from_depth` alone
-    keeps the perspective shadow behind the object unknown, which widens with depth (a 16 × 21 cm face leaves
-    ~25 × 33 cm unknown at the grid's back); the networks, trained on `view_along_x`, fill all of it (an early
-    aab checkpoint completed the 16 × 21 × 6 cm box as 29 × 26 × 26 voxels; with the column rule, 16 × 22 × 17).
+    `columns` is `shared.geometry.view_from_depth`'s column rule (DESIGN §3).
 
     With `support_height` the voxels below the table top are known free too: the robot knows its table, and
     nothing of an object resting on it lies below it. Without that, the camera leaves everything under the
@@ -138,9 +132,7 @@ def object_views(
         if len(points) == 0:
             raise ValueError(f"object {obj.object_id!r} is not visible from the camera")
         frame = frame_around(points, voxel_size)
-        occ, free = view_from_depth(image.camera, image.depth, mask, frame)
-        if columns:
-            free |= view_from_depth_map(first_hit_depth(occ), frame.shape[0])[1]
+        occ, free = view_from_depth(image.camera, image.depth, mask, frame, columns=columns)
         if support_height is not None:
             free |= below_support(frame, support_height) & ~occ
         views.append(ObjectView(obj.object_id, obj.body, frame, occ, free))
