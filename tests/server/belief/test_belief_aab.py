@@ -59,8 +59,8 @@ def test_deep_box_clasp_update(aab, scene) -> None:
 def test_deep_box_rejection_keeps_only_lucky_draws_after_two_contacts(aab, scene) -> None:
     """The engine issue asks that rejection keep no particle after two such contacts. On an axis-aligned box seen
     face-on, vision fixes everything but the depth, so both back-face contacts test the same thing: rejection
-    keeps exactly the prior draws whose depth was already right (measured on a training checkpoint: 0-3 of 20
-    depending on the seed, 4 of 50), and the second contact removes none of them. What holds, and is asserted:
+    keeps exactly the prior draws whose depth was already right (shipped aab, seed 0: 3 of 20; on training
+    checkpoints 0-3 of 20 by seed), and the second contact removes none of them. What holds, and is asserted:
     rejection never projects, keeps at most a fifth of the belief, and far fewer than CLASP."""
     b = belief(aab, scene, "rejection")
     latents = b._state.latents.copy()
