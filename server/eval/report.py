@@ -133,7 +133,12 @@ def _scene_tables(results: Results, scene: str, updates: dict, trials: list[dict
     head = "| method | " + " | ".join(f"obs {k}" if k != FINAL else "final" for k in cols) + " |"
     rule = "|---|" + "---:|" * len(cols)
     contacts = "| *contacts* | " + " | ".join(results.contacts_label(scene, k) for k in cols) + " |"
-    lines = ["", "Mean Chamfer distance (cm, full resolution) of the valid particles, pooled over trials:", ""]
+    counts = {v: results.trials_of(scene, v) for v in results.variants(scene)}
+    lines = []
+    if len(set(counts.values())) > 1:
+        lines += ["", "**Not every method has every trial:** " + ", ".join(
+            f"{VARIANTS[v].label} {n}" for v, n in counts.items()) + " trial(s)."]  # fmt: skip
+    lines += ["", "Mean Chamfer distance (cm, full resolution) of the valid particles, pooled over trials:", ""]
     lines += [head, rule, contacts]
     for v in results.variants(scene):
         lines.append(f"| {VARIANTS[v].label} | " + " | ".join(_cm(_mean(results, scene, v, k)) for k in cols) + " |")
@@ -182,7 +187,10 @@ def write_report(output: Path, prefix: str = "eval_") -> Path:
     updates = _updates(output / "updates.csv")
     trials = _trials(output / "trials.csv")
     cfg = info["config"]
-    subtitle = f" ({len(next(iter(results.trials.values()), []))} trial(s), {cfg['particles']} particles)"
+
+    def subtitle(scene: str) -> str:
+        return f" ({len(results.trials.get(scene, ()))} trial(s), {cfg['particles']} particles)"
+
     minutes = info.get("seconds", 0) / 60
     done = f"{info.get('units_done', 0)} of {info.get('units', 0)} (scene, trial) units"
     lines = [
@@ -246,8 +254,8 @@ def write_report(output: Path, prefix: str = "eval_") -> Path:
     ]
     lines += [f"| {c.criterion} | {c.scene} | {c.figure} | {c.verdict} |" for c in checks(results, info)]
     for scene in results.scenes():
-        box = boxplot(results, scene, output / f"{prefix}cd_{scene}.png", subtitle)
-        lik = likelihood_plot(results, scene, output / f"{prefix}likelihood_{scene}.png", subtitle)
+        box = boxplot(results, scene, output / f"{prefix}cd_{scene}.png", subtitle(scene))
+        lik = likelihood_plot(results, scene, output / f"{prefix}likelihood_{scene}.png", subtitle(scene))
         lines += ["", f"## {scene}", "", f"![CD boxplots]({box.name})", "", f"![likelihood]({lik.name})"]
         lines += _scene_tables(results, scene, updates, trials.get(scene, []))
     path = output / "RESULTS.md"

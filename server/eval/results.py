@@ -86,6 +86,11 @@ class Results:
         present = self.cells[scene]
         return [v for v in VARIANTS if v in present]
 
+    def trials_of(self, scene: str, variant: str) -> int:
+        """How many trials of `scene` a variant has rows for (a later run may have covered fewer)."""
+        c = self.cells[scene].get(variant, {}).get(0)
+        return len(c.slots) if c else 0
+
     def observations(self, scene: str) -> list[int]:
         return sorted({k for cells in self.cells[scene].values() for k in cells if k != FINAL})
 
