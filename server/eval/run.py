@@ -347,8 +347,12 @@ def merge_runs(sources: list[Path], into: Path) -> dict:
                 raise ValueError(f"the runs overlap: {k} is in both {seen[k]} and {s}")
             seen[k] = s
     records: dict[str, Path] = {}
-    for s in sources:
-        for rec in sorted((s / "records").glob("*.jsonl")) if (s / "records").exists() else []:
+    for s in sources:  # only finished trials: an interrupted run leaves a partial record behind
+        if not (s / TRIALS).exists():
+            continue
+        with (s / TRIALS).open(newline="") as f:
+            finished = [s / "records" / f"{r['scene']}_trial{r['trial']}.jsonl" for r in csv.DictReader(f)]
+        for rec in finished:
             if rec.name in records and _inputs(rec) != _inputs(records[rec.name]):
                 raise ValueError(f"{rec} and {records[rec.name]} recorded different observations")
             records.setdefault(rec.name, rec)
@@ -362,10 +366,11 @@ def merge_runs(sources: list[Path], into: Path) -> dict:
                 for k, line in enumerate(lines):
                     if k == 0 and written:
                         continue
-                    if name == TRIALS and line in written:
+                    key = ",".join(line.split(",")[:2]) if name == TRIALS and k > 0 else line
+                    if name == TRIALS and key in written:
                         continue  # the same (scene, trial) recorded again for the later variants
                     out.write(line)
-                    written.add(line)
+                    written.add(key)
     scenes = list(dict.fromkeys(sc for i in infos for sc in i["config"]["scenes"]))
     merged = dict(infos[0])
     merged["config"] = {**infos[0]["config"], "scenes": scenes}

@@ -360,6 +360,7 @@ def test_runs_over_different_scenes_merge_into_one_report(tmp_path: Path) -> Non
             {"kind": "observation", "observation": {"seq": k}} for k in obs
         ]
         (d / "records" / "deep_box_trial0.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+        (d / "trials.csv").write_text("scene,trial\ndeep_box,0\n")
     with pytest.raises(ValueError, match="different observations"):
         merge_runs([parts[1], extra], tmp_path / "mixed")
     same = (parts[1] / "records" / "deep_box_trial0.jsonl").read_text()
