@@ -210,11 +210,18 @@ def write_report(output: Path, prefix: str = "eval_") -> Path:
         f"- commit: `{info['commit']}`",
         f"- machine: {info['machine']}",
         f"- started {info['started']}, {'finished ' + info['finished'] if 'finished' in info else 'NOT FINISHED'}; "
-        f"wall time {minutes:.1f} min; {done}",
+        f"wall time {minutes:.1f} min"
+        + (
+            f" summed over the parts, {info['span_seconds'] / 60:.1f} min from first start to last finish"
+            if "span_seconds" in info
+            else ""
+        )
+        + f"; {done}",
         f"- scenes {', '.join(cfg['scenes'])}; trials {cfg['trials']}; particles {cfg['particles']} (recording: "
         f"{cfg['record_particles']}); up to {cfg['observations']} motions per trial; seeds {cfg['seed']}…"
         f"{cfg['seed'] + cfg['trials'] - 1}; recording strategy `{cfg.get('strategy', 'ig')}`; jobs {cfg['jobs']}",
         "",
+        *([f"**Note:** {info['note']}", ""] if info.get("note") else []),
         "Networks (`server/eval/config.py` SCENE_MODELS):",
         "",
         "| scene | PSSNet | VAE_GAN |",
