@@ -391,8 +391,11 @@ def merge_runs(sources: list[Path], into: Path) -> dict:
     merged["seconds"] = round(sum(i.get("seconds", 0) for i in infos), 1)
     if "finished" in merged:  # parts may overlap in time: the span from the first start to the last finish
         fmt = "%Y-%m-%d %H:%M:%S UTC"
-        span = time.mktime(time.strptime(merged["finished"], fmt)) - time.mktime(time.strptime(merged["started"], fmt))
-        merged["span_seconds"] = round(span, 1)
+        try:
+            end, start = time.strptime(merged["finished"], fmt), time.strptime(merged["started"], fmt)
+            merged["span_seconds"] = round(time.mktime(end) - time.mktime(start), 1)
+        except ValueError:
+            pass
     merged["units"] = sum(i.get("units", 0) for i in infos)
     merged["units_done"] = sum(i.get("units_done", 0) for i in infos)
     merged["parts"] = [{"command": i.get("command"), "seconds": i.get("seconds"), "jobs": i["config"]["jobs"],

@@ -337,13 +337,15 @@ def test_runs_over_different_scenes_merge_into_one_report(tmp_path: Path) -> Non
         _csv(d / "results.csv", [(scene, 0, "clasp", "m", obs, obs, 0, 0.02 - 0.005 * obs, 0.01, 1) for obs in (0, 1)])
         cfg = {**EvalConfig(scenes=(scene,), trials=1).asdict(), "scenes": [scene]}
         info = {"command": f"clasp eval --scenes {scene}", "config": cfg, "commit": "abc", "machine": "m",
-                "started": f"2026-01-01 00:0{k}:00 UTC", "finished": "x", "seconds": 60.0 * (k + 1), "units": 1,
+                "started": f"2026-01-01 00:0{k}:00 UTC", "finished": f"2026-01-01 00:0{k + 2}:00 UTC",
+                "seconds": 60.0 * (k + 1), "units": 1,
                 "units_done": 1, "networks": {scene: {"pssnet": {"name": "m", "wanted": "m", "untrained": False},
                                                       "vae_gan": None}}}  # fmt: skip
         (d / "run.json").write_text(json.dumps(info))
         parts.append(d)
     merged = merge_runs(parts, tmp_path / "all")
     assert merged["seconds"] == 180.0 and merged["config"]["scenes"] == ["mug", "deep_box"]
+    assert merged["span_seconds"] == 180.0
     md = write_report(tmp_path / "all").read_text()
     assert "## mug" in md and "## deep_box" in md and "`clasp eval --scenes mug` (started" in md
     assert "| CLASP lowers the mean CD from obs 0 to the last | deep_box | 2.00 → 1.50 cm | met |" in md
