@@ -30,7 +30,7 @@ import zenoh
 
 from client.base import Call, Calls, SampleFormat, TransportError, as_model, parse_error
 from shared import keys
-from shared.errors import ClaspError
+from shared.errors import ClaspError, SceneNotFound
 from shared.schemas import (
     InformationGainRequest,
     InformationGainResult,
@@ -216,22 +216,37 @@ class ZenohBeliefClient:
             return querier
 
     def _ask(self, key: str, call: Call[T]) -> T:
-        """One get on `key` once a queryable matches; the first reply is the answer (ok or err)."""
+        """One get on `key` once a queryable matches; the first success is the answer, else the most telling error.
+
+        With several servers on one network every one of them answers a scene's query, and those that do not hold
+        the scene say scene_not_found: that answer only counts once nobody did better (a success, or another
+        error from the server that holds the scene).
+        """
         querier = self._querier(key)
         if not _wait_until(lambda: querier.matching_status.matching, self._discovery):
             raise TransportError(f"{call.name}: no server answers {key} (waited {self._discovery:g} s)")
         started = time.monotonic()
         replies = querier.get(parameters=call.params or None, payload=call.body)
+        not_found: ClaspError | None = None
         for reply in replies:
             ok = reply.ok
             if ok is not None:
                 return call.parse(ok.payload.to_bytes())
             err = reply.err
             if err is not None:
-                raise parse_error(err.payload.to_bytes())
+                error = parse_error(err.payload.to_bytes())
+                if not isinstance(error, SceneNotFound):
+                    raise error
+                not_found = not_found or error
+        if not_found is not None:
+            raise not_found
         if time.monotonic() - started >= self._timeout * 0.9:
             raise TransportError(f"{call.name}: no answer from {key} in {self._timeout:g} s", code="timeout")
         raise TransportError(f"{call.name}: the server behind {key} went away before answering")
+
+    def request(self, key: str, call: Call[T]) -> T:
+        """`call` as a get on any key (for servers forwarding to each other on keys beyond DESIGN §4's)."""
+        return self._ask(key, call)
 
     def _scene_call(self, call: Call[T]) -> T:
         assert call.scene_id is not None and call.query is not None

@@ -70,7 +70,7 @@ def _bridge_class() -> type | None:
     return ZenohBridge
 
 
-def _start(settings: Settings, metrics: ServiceMetrics, stack: ExitStack) -> BeliefService:
+def _start(settings: Settings, metrics: ServiceMetrics, stack: ExitStack) -> Any:
     """Blocking startup, run on a worker thread; everything opened is registered on `stack` for shutdown."""
     if settings.torch_threads:
         import torch
@@ -80,6 +80,7 @@ def _start(settings: Settings, metrics: ServiceMetrics, stack: ExitStack) -> Bel
     store = stack.enter_context(SceneStore(settings.store_path))
     service = BeliefService(settings, models, store, metrics=metrics)
     stack.callback(service.close)
+    peers = None
     if settings.zenoh_enabled:
         bridge_cls = _bridge_class()
         if bridge_cls is not None:
@@ -88,7 +89,20 @@ def _start(settings: Settings, metrics: ServiceMetrics, stack: ExitStack) -> Bel
             stack.callback(bridge.close)
             if isinstance(getattr(bridge, "stats", None), dict):
                 metrics.watch_counters("clasp_zenoh", lambda: bridge.stats)
-    return service
+            if getattr(bridge, "session", None) is not None:
+                from server.peers import Peers
+
+                peers = Peers(service, bridge.session, settings)
+                stack.callback(peers.close)  # before the bridge closes the session they share
+                bridge.missing_scene = peers.missing_scene
+    return _federated(service, peers)
+
+
+def _federated(service: BeliefService, peers: Any) -> Any:
+    """What HTTP serves: the local service, asking the other servers on the Zenoh network for their scenes."""
+    from server.peers import FederatedService
+
+    return FederatedService(service, peers)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

@@ -53,6 +53,7 @@ from shared.schemas import (
     SceneCreate,
     SceneList,
     SceneSummary,
+    ServerList,
 )
 
 __all__ = ["install", "probes", "v1"]
@@ -93,7 +94,8 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
         404: "unknown scene (code `scene_not_found`)",
         413: "body above the byte limit (code `payload_too_large`)",
         422: "invalid input; `code` says what (invalid_json, invalid_grid, non_finite, too_large_request, …)",
-        503: "starting, stopping, or the scene is stored but its model is not loaded",
+        503: "starting, stopping, the scene's model is not loaded, or the server holding it is away "
+        "(code `scene_unavailable`)",
     }.items()
 }
 
@@ -148,8 +150,14 @@ def create_scene(req: SceneCreate, service: ServiceDep) -> SceneSummary:
 
 @v1.get("/scenes", response_model=SceneList, tags=["scenes"])
 def list_scenes(service: ServiceDep) -> SceneList:
-    """Every scene this server holds."""
+    """Every scene on the Zenoh network, each with its `owner` (the server holding it)."""
     return service.list_scenes()
+
+
+@v1.get("/servers", response_model=ServerList, tags=["servers"])
+def list_servers(service: ServiceDep) -> ServerList:
+    """The belief servers on the Zenoh network (liveliness tokens): zid, HTTP url, scenes held."""
+    return service.servers()
 
 
 @v1.get("/scenes/{scene_id}", response_model=SceneSummary, tags=["scenes"])

@@ -60,6 +60,8 @@ from shared.schemas import (
     SceneList,
     SceneObject,
     SceneSummary,
+    ServerInfo,
+    ServerList,
     VoxelGrid,
 )
 from shared.schemas import Samples as SamplesOut
@@ -112,6 +114,10 @@ class BeliefService:
         self._projecting = threading.BoundedSemaphore(settings.max_concurrent_updates)
         self._listeners: list[Listener] = []
         self._closed = False
+        # called with a new scene's id before its belief is built; server/peers.py raises SceneExists there when
+        # another server on the Zenoh network holds the id, so two servers never own one scene
+        self.create_guard: Callable[[str], None] | None = None
+        self.owner: str | None = None  # this server's Zenoh id, once peers.py knows it: each summary's `owner`
         self._restore()
 
     # lifecycle ---------------------------------------------------------------------------------------------------
@@ -178,6 +184,8 @@ class BeliefService:
         request = req.model_copy(update={"scene_id": scene_id, "seed": seed})
         with self._lock:  # fail fast before the encoder runs; checked again when the scene is inserted
             self._check_free(scene_id)
+        if self.create_guard is not None:
+            self.create_guard(scene_id)
         objects = self._object_inputs(request, model)
         engine = _engine()
         projection = self._projection(model, request.projection)
@@ -218,6 +226,17 @@ class BeliefService:
 
     def get_scene(self, scene_id: str) -> SceneSummary:
         return self._summary(self._scene(scene_id))
+
+    def scene_ids(self) -> list[str]:
+        """The ids held here, without building summaries (server/peers.py polls it)."""
+        with self._lock:
+            return list(self._scenes)
+
+    def servers(self) -> ServerList:
+        """This server alone; server/peers.py lists every server on the Zenoh network instead."""
+        with self._lock:
+            count = len(self._scenes)
+        return ServerList(servers=[ServerInfo(http_url=self._settings.public_url, scenes=count, local=True)])
 
     def delete_scene(self, scene_id: str) -> None:
         """Forget a scene everywhere; waits for an update in flight on it so the store never sees it half-gone."""
@@ -437,6 +456,7 @@ class BeliefService:
                 objects=[SceneObject.from_frame(oid, fr) for oid, fr in scene.frames],
                 projection=_projection_settings(belief),
                 created_at=scene.created_at,
+                owner=self.owner,
             )
 
     def _object_inputs(self, req: SceneCreate, model: Any) -> list[Any]:

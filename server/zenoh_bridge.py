@@ -35,6 +35,7 @@ from shared.errors import (
     ClaspError,
     InvalidInput,
     PayloadTooLarge,
+    SceneNotFound,
     Unavailable,
     error_from_body,
     from_validation_error,
@@ -159,6 +160,9 @@ class ZenohBridge:
         self._pending = 0
         self._local = threading.local()
         self._listening = False
+        # set by server/peers.py: for a scene not held here, the error to answer with, or None when another
+        # server holds it and answers (then this one stays silent)
+        self.missing_scene: Callable[[str], ClaspError | None] | None = None
         self.stats: dict[str, int] = dict.fromkeys(
             (
                 "observations_received",
@@ -179,6 +183,11 @@ class ZenohBridge:
     def zid(self) -> str | None:
         """This server's Zenoh session id, the last chunk of its liveliness token."""
         return str(self._session.zid()) if self._session is not None else None
+
+    @property
+    def session(self) -> zenoh.Session | None:
+        """The open session (None before start and after close), shared with server/peers.py."""
+        return self._session
 
     def start(self) -> None:
         """Open the session and declare the subscriber, queryables and liveliness token."""
@@ -204,8 +213,10 @@ class ZenohBridge:
         self._declared.append(session.declare_subscriber(keys.all_observations_key(p), self._on_observation))
         for name in keys.QUERY_NAMES:
             self._declared.append(session.declare_queryable(keys.all_queries_key(name, p), self._on_query))
-        self._declared.append(session.declare_queryable(keys.all_creates_key(p), self._on_query))
-        self._declared.append(session.declare_queryable(keys.create_any_key(p), self._on_query))
+        # creations are "complete": a client's BEST_MATCHING get then reaches exactly one server, never several
+        # (each would create the scene); the id's uniqueness across servers is checked by server/peers.py
+        self._declared.append(session.declare_queryable(keys.all_creates_key(p), self._on_query, complete=True))
+        self._declared.append(session.declare_queryable(keys.create_any_key(p), self._on_query, complete=True))
         if not self._listening:  # the facade has no remove_listener: register once, gate on _session
             self._service.add_listener(self._on_update)
             self._listening = True
@@ -310,7 +321,9 @@ class ZenohBridge:
             result = self._service.observe(scene_id, obs)
         except Exception as exc:  # a bad observation must never take the subscriber down
             self._count("observations_rejected")
-            log.warning("observation %s/%s rejected: %s", scene_id, obs.seq, error_from_body(_error_body(exc)))
+            # with several servers every one hears every scene's observations; only the owner applies them
+            level = logging.DEBUG if isinstance(exc, SceneNotFound) and self.missing_scene else logging.WARNING
+            log.log(level, "observation %s/%s rejected: %s", scene_id, obs.seq, error_from_body(_error_body(exc)))
             return
         self._count("observations_applied")
         if getattr(self._local, "published", None) != (result.scene_id, result.seq):
@@ -354,6 +367,11 @@ class ZenohBridge:
             try:
                 reply_key, body = self._dispatch(query)
             except Exception as exc:  # translated into the wire error body, the one boundary
+                if isinstance(exc, SceneNotFound) and self.missing_scene is not None:
+                    instead = self.missing_scene(keys.parse_query_key(key, self._prefix)[0])
+                    if instead is None:  # another server holds the scene and answers; a not-found from us is noise
+                        return
+                    exc = instead
                 self._count("query_errors")
                 try:
                     query.reply_err(json.dumps(_error_body(exc)))

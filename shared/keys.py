@@ -8,6 +8,9 @@ With the default prefix ``clasp``::
     clasp/scenes/{scene_id}/create            queryable: create the scene with that id
     clasp/create                              queryable: create a scene whose id the server picks (or the body names)
     clasp/servers/{zid}                       liveliness token of each running server
+    clasp/servers/{zid}/info                  queryable: that server's http url and scenes (server/peers.py)
+    clasp/owners/{scene_id}/{zid}             liveliness token: server zid owns the scene (one owner per id)
+    clasp/scenes/{scene_id}/{observe|delete}  queryables between servers: apply an observation, delete a scene
 
 The prefix may have several chunks (``lab1/clasp``). Scene ids are restricted to ``[A-Za-z0-9_.-]{1,64}``
 so that an id is always exactly one key chunk and can never smuggle in a wildcard (``*``, ``**``), a separator
@@ -24,12 +27,16 @@ from shared.limits import MAX_ID_LENGTH
 
 __all__ = [
     "DEFAULT_PREFIX",
+    "PEER_QUERY_NAMES",
     "QUERY_NAMES",
     "SCENE_ID_PATTERN",
     "all_beliefs_key",
     "all_creates_key",
     "all_observations_key",
+    "all_owners_key",
+    "all_peer_queries_key",
     "all_queries_key",
+    "all_server_infos_key",
     "all_servers_key",
     "belief_key",
     "create_any_key",
@@ -38,10 +45,14 @@ __all__ = [
     "observations_key",
     "parse_belief_key",
     "parse_observations_key",
+    "parse_owner_key",
     "parse_query_key",
     "parse_scene_key",
     "parse_server_token_key",
+    "peer_query_key",
     "query_key",
+    "scene_owner_key",
+    "server_info_key",
     "server_token_key",
     "validate_prefix",
     "validate_scene_id",
@@ -49,6 +60,8 @@ __all__ = [
 
 DEFAULT_PREFIX = "clasp"
 QUERY_NAMES = ("samples", "occupancy", "likelihood", "information_gain", "info")
+# what one server asks another for a scene it does not hold (HTTP's observe and delete have no robot-facing form)
+PEER_QUERY_NAMES = ("observe", "delete")
 SCENE_ID_PATTERN = rf"^[A-Za-z0-9_.-]{{1,{MAX_ID_LENGTH}}}$"
 _SCENE_ID = re.compile(SCENE_ID_PATTERN)
 # one key chunk that is not a wildcard and carries none of Zenoh's reserved characters
@@ -194,3 +207,51 @@ def parse_server_token_key(key: str, prefix: str = DEFAULT_PREFIX) -> str:
     if not rest or not _CHUNK.match(rest):
         raise InvalidInput(f"not a server token key under {prefix!r}: {key!r}", code="invalid_request")
     return rest
+
+
+def peer_query_key(scene_id: str, name: str, prefix: str = DEFAULT_PREFIX) -> str:
+    """The server-to-server queryable `name` (one of PEER_QUERY_NAMES) of one scene."""
+    if name not in PEER_QUERY_NAMES:
+        raise InvalidInput(f"unknown peer query {name!r}; one of {', '.join(PEER_QUERY_NAMES)}", code="invalid_request")
+    return f"{validate_prefix(prefix)}/scenes/{validate_scene_id(scene_id)}/{name}"
+
+
+def all_peer_queries_key(name: str, prefix: str = DEFAULT_PREFIX) -> str:
+    """What every server declares to answer peer query `name` for the scenes it holds."""
+    if name not in PEER_QUERY_NAMES:
+        raise InvalidInput(f"unknown peer query {name!r}; one of {', '.join(PEER_QUERY_NAMES)}", code="invalid_request")
+    return f"{validate_prefix(prefix)}/scenes/*/{name}"
+
+
+def server_info_key(zid: str, prefix: str = DEFAULT_PREFIX) -> str:
+    """The queryable where a server answers with its http url and scenes."""
+    return f"{server_token_key(zid, prefix)}/info"
+
+
+def all_server_infos_key(prefix: str = DEFAULT_PREFIX) -> str:
+    """A get on every server's info queryable at once."""
+    return f"{validate_prefix(prefix)}/servers/*/info"
+
+
+def scene_owner_key(scene_id: str, zid: str, prefix: str = DEFAULT_PREFIX) -> str:
+    """The liveliness token server `zid` holds for as long as it owns the scene."""
+    zid = str(zid)
+    if not _CHUNK.match(zid):
+        raise InvalidInput(f"invalid server id {zid!r}", code="invalid_request")
+    return f"{validate_prefix(prefix)}/owners/{validate_scene_id(scene_id)}/{zid}"
+
+
+def all_owners_key(prefix: str = DEFAULT_PREFIX, scene_id: str | None = None) -> str:
+    """The owner tokens of every scene, or of one scene (`scene_id`)."""
+    scene = "*" if scene_id is None else validate_scene_id(scene_id)
+    return f"{validate_prefix(prefix)}/owners/{scene}/*"
+
+
+def parse_owner_key(key: str, prefix: str = DEFAULT_PREFIX) -> tuple[str, str]:
+    """(scene_id, zid) of an owner token key."""
+    head = f"{validate_prefix(prefix)}/owners/"
+    key = str(key)
+    parts = key[len(head) :].split("/") if key.startswith(head) else []
+    if len(parts) != 2 or not _SCENE_ID.match(parts[0]) or not _CHUNK.match(parts[1]):
+        raise InvalidInput(f"not an owner token key under {prefix!r}: {key!r}", code="invalid_request")
+    return parts[0], parts[1]

@@ -82,6 +82,9 @@ __all__ = [
     "SceneObject",
     "SceneSummary",
     "Segmentation",
+    "ServerInfo",
+    "ServerList",
+    "ServerScenes",
     "VoxelGrid",
 ]
 
@@ -605,9 +608,30 @@ class SceneSummary(BaseModel):
     objects: list[SceneObject]
     projection: dict[str, Any] = Field(default_factory=dict)
     created_at: datetime | None = None
+    owner: str | None = Field(None, description="Zenoh id of the server holding the scene (None: Zenoh is off)")
 
 
 class SceneList(BaseModel):
+    scenes: list[SceneSummary]
+
+
+class ServerInfo(BaseModel):
+    """One belief server on the Zenoh network (``GET /v1/servers``); `local` marks the one that answered."""
+
+    zid: str | None = None
+    http_url: str | None = None
+    scenes: int = 0
+    local: bool = False
+
+
+class ServerList(BaseModel):
+    servers: list[ServerInfo]
+
+
+class ServerScenes(BaseModel):
+    """The ``clasp/servers/{zid}/info`` answer: who the server is and the scenes it holds."""
+
+    server: ServerInfo
     scenes: list[SceneSummary]
 
 

@@ -1,0 +1,170 @@
+"""Three `clasp serve` processes on one Zenoh network (peer to peer on loopback): scale-out as DESIGN §4 extends it.
+
+30 scenes are created through random servers; each is owned by exactly the server that received it, listed by
+every server with that owner, readable and updatable through every server's HTTP and over Zenoh. A kill -9 of
+one server turns its scenes into 503 scene_unavailable through the others within 2 s; restarted on its state
+directory it takes them back with every acknowledged observation.
+"""
+
+from __future__ import annotations
+
+import random
+import time
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import httpx
+import pytest
+
+from client import ZenohBeliefClient
+from client.fake_driver import BoxWorld
+
+from .procs import Proc, free_port, start_serve, wait_ready
+
+N_SERVERS, N_SCENES = 3, 30
+FAST = {"particles": 2, "method": "clasp_accept_failed", "projection": {"max_steps": 2}}
+
+
+@pytest.fixture
+def cluster(tmp_path: Path) -> Iterator[list[Proc]]:
+    zports = [free_port() for _ in range(N_SERVERS)]
+    endpoints = [f"tcp/127.0.0.1:{z}" for z in zports]
+    procs = [
+        start_serve(tmp_path / f"s{i}", tmp_path / f"s{i}.log", zport=zports[i], connect=endpoints[:i], wait=False)
+        for i in range(N_SERVERS)
+    ]
+    try:
+        for proc in procs:
+            wait_ready(proc)
+        yield procs
+    finally:
+        for proc in procs:
+            proc.stop()
+
+
+def _zid(http: httpx.Client, proc: Proc) -> str:
+    return next(s["zid"] for s in http.get(f"{proc.http_url}/v1/servers").json()["servers"] if s["local"])
+
+
+def _wait(predicate, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, f"not within {timeout:g} s: {what}"
+        time.sleep(0.05)
+
+
+@pytest.mark.timeout(300)
+def test_three_servers_share_scenes_and_survive_a_kill(cluster: list[Proc], tmp_path: Path) -> None:
+    urls = [p.http_url for p in cluster]
+    rng = random.Random(0)
+    with httpx.Client(timeout=60.0) as http:
+        zids = [_zid(http, p) for p in cluster]
+
+        def everyone_sees_everyone() -> bool:
+            return all(len(http.get(f"{u}/v1/servers").json()["servers"]) == N_SERVERS for u in urls)
+
+        _wait(everyone_sees_everyone, 20, "every server lists the 3")
+
+        worlds = {f"m{i:02d}": BoxWorld.random(seed=i) for i in range(N_SCENES)}
+        home: dict[str, int] = {}
+        for sid, world in worlds.items():
+            via = rng.randrange(N_SERVERS)
+            created = http.post(f"{urls[via]}/v1/scenes", json=world.create_body(sid, seed=1, **FAST))
+            assert created.status_code == 201, created.text
+            assert created.json()["owner"] == zids[via]
+            home[sid] = via
+        # the same id again through another server is refused: one owner per scene
+        sid0 = "m00"
+        again = http.post(f"{urls[(home[sid0] + 1) % 3]}/v1/scenes", json=worlds[sid0].create_body(sid0, **FAST))
+        assert again.status_code == 409 and again.json()["code"] == "scene_exists"
+
+        owners = {sid: zids[i] for sid, i in home.items()}
+        for url in urls:
+            listed = {s["scene_id"]: s["owner"] for s in http.get(f"{url}/v1/scenes").json()["scenes"]}
+            assert listed == owners
+        servers = http.get(f"{urls[0]}/v1/servers").json()["servers"]
+        assert sorted(s["zid"] for s in servers) == sorted(zids)
+        assert {s["zid"]: s["scenes"] for s in servers} == {z: list(owners.values()).count(z) for z in zids}
+        assert all(s["http_url"] in urls for s in servers)
+
+        # one observation through each server's HTTP, per scene (seq 1, 2, 3), remote ones forwarded over Zenoh
+        scripts = {sid: w.script(4, contact_every=0) for sid, w in worlds.items()}
+
+        def update(sid: str) -> list[int]:
+            seqs = []
+            for k in range(N_SERVERS):
+                res = http.post(f"{urls[(home[sid] + k) % 3]}/v1/scenes/{sid}/observations", json=scripts[sid][k])
+                assert res.status_code == 200, res.text
+                seqs.append(res.json()["seq"])
+            return seqs
+
+        with ThreadPoolExecutor(4) as pool:
+            acked = dict(zip(worlds, pool.map(update, worlds), strict=True))
+        assert all(seqs == [1, 2, 3] for seqs in acked.values())
+        for sid in worlds:
+            for url in urls:
+                got = http.get(f"{url}/v1/scenes/{sid}")
+                assert got.status_code == 200 and got.json()["observations"] == 3 and got.json()["owner"] == owners[sid]
+            samples = http.get(f"{urls[(home[sid] + 1) % 3]}/v1/scenes/{sid}/samples", params={"n": 1})
+            assert samples.status_code == 200 and samples.json()["scene_id"] == sid
+
+        # over Zenoh, connected to one server only: reads and an update (seq 4) of every scene
+        with ZenohBeliefClient(connect=[cluster[0].zenoh_endpoint], timeout=60.0) as zc:
+            _wait(lambda: sorted(zc.servers()) == sorted(zids), 10, "the Zenoh client sees the 3 servers")
+            for sid in worlds:
+                assert zc.get_scene(sid).observations == 3
+                assert zc.observe(sid, scripts[sid][3]).seq == 4
+                acked[sid].append(4)
+                assert zc.samples(sid, 1).scene_id == sid
+
+        # kill -9 the server owning the most scenes: through the others, its scenes are 503 within 2 s
+        victim = max(range(N_SERVERS), key=lambda i: list(home.values()).count(i))
+        lost = [sid for sid, i in home.items() if i == victim]
+        others = [u for i, u in enumerate(urls) if i != victim]
+        cluster[victim].kill9()
+        killed = time.monotonic()
+
+        def all_unavailable() -> bool:
+            for url in others:
+                for sid in lost:
+                    r = http.get(f"{url}/v1/scenes/{sid}", timeout=2.0)
+                    if r.status_code != 503 or r.json()["code"] != "scene_unavailable":
+                        return False
+            return True
+
+        _wait(all_unavailable, 2.0, "the killed server's scenes answer 503 scene_unavailable")
+        assert time.monotonic() - killed <= 2.5
+        kept = next(sid for sid, i in home.items() if i != victim)
+        assert http.get(f"{others[0]}/v1/scenes/{kept}").status_code == 200
+        refused = http.post(f"{others[0]}/v1/scenes", json=worlds[lost[0]].create_body(lost[0], **FAST))
+        assert refused.status_code == 409  # its ids stay taken while it is away
+
+        # restarted on its state directory, it takes them back with every acknowledged observation
+        old = cluster[victim]
+        port = int(old.http_url.rsplit(":", 1)[1])
+        peers = [p.zenoh_endpoint for i, p in enumerate(cluster) if i != victim]
+        cluster[victim] = start_serve(old.state_dir, tmp_path / "restarted.log", port=port, connect=peers)
+
+        def back() -> bool:
+            for url in others:
+                for sid in lost:
+                    r = http.get(f"{url}/v1/scenes/{sid}", timeout=5.0)
+                    if r.status_code != 200 or r.json()["observations"] != len(acked[sid]):
+                        return False
+            return True
+
+        _wait(back, 20.0, "the restarted server's scenes are back through the others")
+
+        # a scene deleted through a server that does not hold it is gone everywhere: 404, not 503
+        assert (
+            http.delete(
+                f"{others[0] if home[kept] != urls.index(others[0]) else others[1]}/v1/scenes/{kept}"
+            ).status_code
+            == 204
+        )
+
+        def gone() -> bool:
+            return all(http.get(f"{u}/v1/scenes/{kept}").status_code == 404 for u in urls)
+
+        _wait(gone, 3.0, "a deleted scene is 404 through every server")
