@@ -19,6 +19,7 @@ import pytest
 
 from client import ZenohBeliefClient
 from client.fake_driver import BoxWorld
+from shared.errors import Unavailable
 
 from .procs import Proc, free_port, start_serve, wait_ready
 
@@ -135,6 +136,11 @@ def test_three_servers_share_scenes_and_survive_a_kill(cluster: list[Proc], tmp_
 
         _wait(all_unavailable, 2.0, "the killed server's scenes answer 503 scene_unavailable")
         assert time.monotonic() - killed <= 2.5
+        survivor = next(p for i, p in enumerate(cluster) if i != victim)
+        with ZenohBeliefClient(connect=[survivor.zenoh_endpoint], timeout=10.0) as zc:
+            with pytest.raises(Unavailable) as away:  # robots over Zenoh hear the same, from the servers left
+                zc.get_scene(lost[0])
+            assert away.value.code == "scene_unavailable"
         kept = next(sid for sid, i in home.items() if i != victim)
         assert http.get(f"{others[0]}/v1/scenes/{kept}").status_code == 200
         refused = http.post(f"{others[0]}/v1/scenes", json=worlds[lost[0]].create_body(lost[0], **FAST))
@@ -168,3 +174,9 @@ def test_three_servers_share_scenes_and_survive_a_kill(cluster: list[Proc], tmp_
             return all(http.get(f"{u}/v1/scenes/{kept}").status_code == 404 for u in urls)
 
         _wait(gone, 3.0, "a deleted scene is 404 through every server")
+
+        # a graceful stop is an absence too, not a deletion: its scenes answer 503 through the others
+        cluster[victim].stop()
+        _wait(all_unavailable, 5.0, "a stopped server's scenes answer 503 scene_unavailable")
+        time.sleep(1.0)  # past the grace in which a vanished owner token might still be read as a deletion
+        assert all_unavailable()

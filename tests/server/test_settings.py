@@ -52,3 +52,15 @@ def test_get_settings_is_cached() -> None:
     get_settings.cache_clear()
     assert get_settings() is get_settings()
     get_settings.cache_clear()
+
+
+@pytest.mark.parametrize("variable", ["CLASP_ZENOH_CONFIG", "ZENOH_CONFIG"])
+def test_zenoh_config_from_either_variable(monkeypatch: pytest.MonkeyPatch, variable: str) -> None:
+    """ZENOH_CONFIG is what Zenoh's own tools read; a compose file may set either."""
+    monkeypatch.delenv("CLASP_ZENOH_CONFIG", raising=False)
+    monkeypatch.delenv("ZENOH_CONFIG", raising=False)
+    monkeypatch.setenv(variable, "/etc/zenoh.json5")
+    settings = Settings()
+    assert str(settings.zenoh_config) == "/etc/zenoh.json5"
+    assert "zenoh_config" in settings.model_fields_set  # so the file is applied and flags override it
+    assert str(Settings(zenoh_config="/x.json5").zenoh_config) == "/x.json5"

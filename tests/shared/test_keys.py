@@ -109,3 +109,24 @@ def test_parse_wrong_kind() -> None:
         keys.parse_server_token_key("clasp/servers/")
     with pytest.raises(InvalidInput):
         keys.server_token_key("a/b")
+
+
+def test_scale_out_keys() -> None:
+    """The keys servers use among themselves (server/peers.py) parse back and stay out of the robots' ones."""
+    assert keys.scene_owner_key("s1", "abc") == "clasp/owners/s1/abc"
+    assert keys.all_owners_key() == "clasp/owners/*/*"
+    assert keys.all_owners_key(scene_id="s1") == "clasp/owners/s1/*"
+    assert keys.parse_owner_key("lab/clasp/owners/s1/abc", prefix="lab/clasp") == ("s1", "abc")
+    assert keys.server_info_key("abc") == "clasp/servers/abc/info"
+    assert keys.all_server_infos_key() == "clasp/servers/*/info"
+    for name in keys.PEER_QUERY_NAMES:
+        assert keys.peer_query_key("s1", name) == f"clasp/scenes/s1/{name}"
+        assert keys.all_peer_queries_key(name) == f"clasp/scenes/*/{name}"
+    assert not set(keys.PEER_QUERY_NAMES) & set(keys.QUERY_NAMES)
+    for bad in ("clasp/owners/s1", "clasp/owners/*/abc", "clasp/owners/s1/a/b", "other/owners/s1/abc"):
+        with pytest.raises(InvalidInput):
+            keys.parse_owner_key(bad)
+    with pytest.raises(InvalidInput):
+        keys.peer_query_key("s1", "samples")
+    with pytest.raises(InvalidInput):
+        keys.scene_owner_key("s1", "a*")
