@@ -192,6 +192,9 @@ def sim(
     zenoh_connect: list[str] | None = typer.Option(
         None, "--zenoh-connect", help="Zenoh endpoint of the server, repeatable [default tcp/127.0.0.1:7447]"
     ),
+    zenoh_config: str | None = typer.Option(
+        None, "--zenoh-config", envvar="ZENOH_CONFIG", help="Zenoh JSON5 config file (TLS, auth); --zenoh-connect wins"
+    ),
     server: str | None = typer.Option(None, "--server", help="use HTTP at this URL instead of Zenoh"),
     max_observations: int = typer.Option(5, help="motions (observations) after the vision-only step"),
     record: str | None = typer.Option(None, help="write the run as JSONL here (for exact replay)"),
@@ -234,7 +237,7 @@ def sim(
         from client import ZenohBeliefClient
 
         connect = zenoh_connect or ["tcp/127.0.0.1:7447"]
-        with ZenohBeliefClient(connect=connect, timeout=300.0) as client:
+        with ZenohBeliefClient(connect=connect, timeout=300.0, config_file=zenoh_config) as client:
             if not client.servers(wait=True):
                 typer.echo(f"no CLASP server visible over Zenoh at {', '.join(connect)}", err=True)
                 raise typer.Exit(1)
