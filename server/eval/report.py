@@ -100,9 +100,11 @@ def checks(results: Results, info: dict) -> list[Check]:
         fig = f"CLASP {_cm(a)} vs no disambiguation {_cm(b)} cm" if reached else "no trial reached 2"
         out.append(Check("disambiguation beats clasp_no_disambiguation after 2 contacts", "multi", fig, ok))
     cfg = info.get("config", {})
-    minutes = info.get("seconds", 0) / 60
+    minutes = info.get("span_seconds", info.get("seconds", 0)) / 60  # merged parts: first start to last finish
     full = set(cfg.get("scenes", [])) >= FULL_SCENES and cfg.get("trials", 0) >= 5 and cfg.get("particles", 0) >= 100
     what = "full configuration" if full else "not the full configuration (5 scenes, ≥ 5 trials, 100 particles)"
+    if "span_seconds" in info:
+        what += f"; parts overlapped, their wall times sum to {info['seconds'] / 60:.1f} min"
     out.append(Check("the full run takes ≤ 60 minutes", "all", f"{minutes:.1f} min, {what}", full and minutes <= 60))
     return out
 
