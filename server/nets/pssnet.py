@@ -39,6 +39,8 @@ class PSSNetConfig:
     box_render: bool = True  # feed the rendered soft box to each decoder stage
     box_tau: float = 0.5  # render edge softness in voxels: sharp enough for 1-voxel IoU, soft enough for gradients
     pos_weight: float = 3.0  # BCE weight on occupied voxels: measured here to lift recall and IoU for thin boxes
+    surface_weight: float = 1.0  # extra BCE weight on the truth's visible surface (first hits along +x): under 2-voxel
+    # depth noise the seen face's x is uncertain, and losing it costs the belief its one certain evidence
     kl_weight: float = 1.0  # ELBO weight on the feature KL (reconstruction is a sum over voxels)
     free_bits: float = 0.0  # KL floor per feature dim (nats); 0 is the plain ELBO
     box_weight: float = 1.0  # weight of the Gaussian NLL of the true box
@@ -68,7 +70,7 @@ CONFIGS: dict[str, PSSNetConfig] = {
     # trains in seconds: for tests only
     "tiny": PSSNetConfig(width=2, encoder_kernel=2, stem_stride=2, decoder_min_channels=2),
     # the shipped CPU models: trains to useful accuracy in about an hour on one core
-    "cpu": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0),
+    "cpu": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, surface_weight=4.0),
     # the authors' width (64-128-256-512 encoder, k=2): about 22.5M parameters, for GPUs
     "paper": PSSNetConfig(width=64, encoder_kernel=2, coord_channels=False, box_render=False, pos_weight=1.0),
 }
@@ -262,6 +264,9 @@ class PSSNet(nn.Module):
         logits = self.decode(z)
         pw = torch.tensor(c.pos_weight, device=logits.device)
         bce = F.binary_cross_entropy_with_logits(logits, target.float(), pos_weight=pw, reduction="none")
+        if c.surface_weight != 1.0:
+            seen = (torch.cumsum(target.int(), dim=1) == 1) & target.bool()  # (B, R, R, R) first hits along +x
+            bce = bce * (1 + (c.surface_weight - 1) * seen)
         losses["recon"] = bce.flatten(1).sum(1).mean()
         losses["kl"] = kl
         total = losses["recon"] + c.kl_weight * kl
