@@ -10,15 +10,10 @@ log (demo) and, with `--record` (demo: always, as `DIR/run.jsonl`), the JSONL re
 
 from __future__ import annotations
 
-import contextlib
 import os
 import signal
-import socket
-import subprocess
-import sys
-import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -91,78 +86,27 @@ def run_sim(
     return steps
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-@contextlib.contextmanager
-def server_process(
-    log_path: Path, models: list[str] | None = None, ready_timeout: float = 600.0, echo: Callable[[str], None] = print
-) -> Iterator[tuple[str, str]]:
-    """A `clasp serve` subprocess on free ports with a temporary state dir, loading `models` (default: every
-    shipped one); yields (http url, zenoh endpoint)."""
-    from client import BeliefClient
-
-    http_port, zenoh_port = free_port(), free_port()
-    endpoint = f"tcp/127.0.0.1:{zenoh_port}"
-    url = f"http://127.0.0.1:{http_port}"
-    with tempfile.TemporaryDirectory(prefix="clasp-demo-") as state, log_path.open("w") as log:
-        cmd = [
-            sys.executable,
-            "-m",
-            "server.cli",
-            "serve",
-            "--state-dir",
-            state,
-            "--port",
-            str(http_port),
-            "--zenoh-listen",
-            endpoint,
-            *[a for m in models or [] for a in ("--models", m)],
-        ]
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
-        try:
-            echo(f"starting the server (log: {log_path}) …")
-            t0 = time.monotonic()
-            with BeliefClient(url, timeout=5.0) as http:
-                while True:
-                    if proc.poll() is not None:
-                        raise RuntimeError(f"the server exited with {proc.returncode}; see {log_path}")
-                    try:
-                        http.readyz()
-                        break
-                    except Exception:  # not up yet (connection refused, 503 while models load)
-                        if time.monotonic() - t0 > ready_timeout:
-                            raise RuntimeError(f"the server was not ready in {ready_timeout:.0f} s") from None
-                        time.sleep(0.5)
-                echo(
-                    f"server ready in {time.monotonic() - t0:.1f} s; models: "
-                    + ", ".join(m.name for m in http.models())
-                )
-            yield url, endpoint
-        finally:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-                try:
-                    proc.wait(timeout=20)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
-
-
 def demo(config: SimConfig, output: Path, echo: Callable[[str], None] = print) -> list[Step]:
     """Server subprocess + simulated robot over Zenoh; the outputs go to `output`."""
     from client import BeliefClient, ZenohBeliefClient
+    from client.local_server import ServerProcess
 
     output.mkdir(parents=True, exist_ok=True)
-    with server_process(output / "server.log", [config.model_name()], echo=echo) as (url, endpoint):
-        with BeliefClient(url) as http:
+    log_path = output / "server.log"
+    log_path.unlink(missing_ok=True)  # the log is appended to; this one is of this run only
+    # the user's own environment (CLASP_DEVICE, …) applies; SIGINT is how a user would stop it by hand
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    server = ServerProcess.serve(
+        "--models", config.model_name(), log_path=log_path, env=env, ready_timeout=600.0, stop_signal=signal.SIGINT
+    )
+    echo(f"starting the server (log: {log_path}) …")
+    started = time.monotonic()
+    with server:
+        with BeliefClient(server.http_url) as http:
             names = {m.name for m in http.models()}
+        echo(f"server ready in {time.monotonic() - started:.1f} s; models: {', '.join(sorted(names))}")
         if config.model_name() not in names:
             raise RuntimeError(f"model {config.model_name()!r} is not loaded (have: {', '.join(sorted(names))})")
-        with ZenohBeliefClient(connect=[endpoint], timeout=300.0) as zc:
+        with ZenohBeliefClient(connect=[server.zenoh_endpoint], timeout=300.0) as zc:
             zc.servers(wait=True)
             return run_sim(config, zc, output, output / "run.jsonl", echo)

@@ -7,7 +7,6 @@ one process in well under a second.
 
 from __future__ import annotations
 
-import socket
 import threading
 from collections.abc import Callable, Iterator
 from typing import Literal
@@ -15,6 +14,7 @@ from typing import Literal
 import numpy as np
 import pytest
 
+from client.local_server import free_port
 from shared.errors import InvalidInput, SceneExists, SceneNotFound, SeqConflict
 from shared.geometry import Frame
 from shared.schemas import (
@@ -167,13 +167,6 @@ class FakeService:
             for c in req.candidates
         ]
         return InformationGainResult(scene_id=scene_id, belief_version=s["version"], candidates=gains)
-
-
-def free_port() -> int:
-    """A loopback TCP port nobody listens on right now (the OS picks it)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def view_create(scene_id: str | None = "s1", particles: int = 3) -> dict:

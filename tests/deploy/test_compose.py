@@ -22,18 +22,9 @@ import httpx
 import pytest
 import zenoh
 
-from .procs import (
-    COMPOSE_FILE,
-    ROOT,
-    Proc,
-    clasp_command,
-    clean_env,
-    free_port,
-    load_compose,
-    service_env,
-    spawn,
-    wait_ready,
-)
+from client.local_server import ServerProcess, free_port, log_tail
+
+from .procs import COMPOSE_FILE, ROOT, clasp_command, clean_env, load_compose, service_env
 
 # what a user would put in .env for a quick run: the untrained tiny network, a few particles, one motion
 QUICK_ENV = {
@@ -100,7 +91,7 @@ def _localize(value: str, router: str, http_port: int, zenoh_port: int, state_di
     )
 
 
-def _start_service(name: str, compose: dict[str, Any], router: str, tmp: Path) -> Proc:
+def _start_service(name: str, compose: dict[str, Any], router: str, tmp: Path) -> ServerProcess:
     service = compose["services"][name]
     port, zport = free_port(), free_port()
     state = tmp / f"{name}-state"
@@ -108,22 +99,21 @@ def _start_service(name: str, compose: dict[str, Any], router: str, tmp: Path) -
     env["CLASP_PUBLIC_URL"] = f"http://127.0.0.1:{port}"
     env["CLASP_LOG_LEVEL"] = "warning"
     cmd = [_localize(a, router, port, zport, state) for a in clasp_command(service)]
-    proc = Proc(spawn(cmd, clean_env(env), tmp / f"{name}.log"), tmp / f"{name}.log", f"http://127.0.0.1:{port}")
-    proc.state_dir = state
-    return proc
+    return ServerProcess(
+        cmd, http_url=f"http://127.0.0.1:{port}", log_path=tmp / f"{name}.log", env=clean_env(env), cwd=ROOT
+    ).start()
 
 
 @pytest.mark.timeout(400)
 def test_compose_processes_run_as_subprocesses(router: str, tmp_path: Path) -> None:
     compose = load_compose(QUICK_ENV)
     servers = [_start_service(name, compose, router, tmp_path) for name in ("server", "server-2")]
-    sim: Proc | None = None
+    healthcheck = compose["services"]["server"]["healthcheck"]["test"][1:]
     try:
         for proc in servers:
-            wait_ready(proc)
+            proc.wait_ready()
             # the healthcheck the compose file declares, run as is against this server's port
-            port = proc.http_url.rsplit(":", 1)[1]
-            probe = [a.replace("8000", port) for a in compose["services"]["server"]["healthcheck"]["test"][1:]]
+            probe = [a.replace("8000", str(proc.port)) for a in healthcheck]
             probe[0] = sys.executable if probe[0] == "python" else probe[0]
             assert subprocess.run(probe, timeout=30).returncode == 0
         # both servers meet through the router
@@ -138,15 +128,14 @@ def test_compose_processes_run_as_subprocesses(router: str, tmp_path: Path) -> N
         sim_service = compose["services"]["sim"]
         cmd = [_localize(a, router, 0, 0, tmp_path / "sim") for a in clasp_command(sim_service)]
         cmd = [a.replace("/home/clasp/out", str(tmp_path / "sim-out")) for a in cmd]
-        sim = Proc(spawn(cmd, clean_env(service_env(sim_service)), tmp_path / "sim.log"), tmp_path / "sim.log")
-        sim.process.wait(timeout=300)
-        assert sim.process.returncode == 0, sim.log_tail()
+        sim_env = clean_env(service_env(sim_service))
+        with (tmp_path / "sim.log").open("ab") as log:  # the robot is no server: it runs to its end
+            sim = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=sim_env, cwd=ROOT, timeout=300)
+        assert sim.returncode == 0, log_tail(tmp_path / "sim.log")
         # the robot created its scene over Zenoh on exactly one server; both list it with that owner
         scenes = [httpx.get(f"{p.http_url}/v1/scenes", timeout=10).json()["scenes"] for p in servers]
         assert len(scenes[0]) == 1 and scenes[0] == scenes[1]
         assert scenes[0][0]["observations"] == 1
     finally:
-        if sim is not None:
-            sim.stop()
         for proc in servers:
             proc.stop()

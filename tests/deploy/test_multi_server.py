@@ -19,16 +19,17 @@ import pytest
 
 from client import ZenohBeliefClient
 from client.fake_driver import BoxWorld
+from client.local_server import ServerProcess, free_port
 from shared.errors import Unavailable
 
-from .procs import Proc, free_port, start_serve, wait_ready
+from .procs import start_serve
 
 N_SERVERS, N_SCENES = 3, 30
 FAST = {"particles": 2, "method": "clasp_accept_failed", "projection": {"max_steps": 2}}
 
 
 @pytest.fixture
-def cluster(tmp_path: Path) -> Iterator[list[Proc]]:
+def cluster(tmp_path: Path) -> Iterator[list[ServerProcess]]:
     zports = [free_port() for _ in range(N_SERVERS)]
     endpoints = [f"tcp/127.0.0.1:{z}" for z in zports]
     procs = [
@@ -37,14 +38,14 @@ def cluster(tmp_path: Path) -> Iterator[list[Proc]]:
     ]
     try:
         for proc in procs:
-            wait_ready(proc)
+            proc.wait_ready()
         yield procs
     finally:
         for proc in procs:
             proc.stop()
 
 
-def _zid(http: httpx.Client, proc: Proc) -> str:
+def _zid(http: httpx.Client, proc: ServerProcess) -> str:
     return next(s["zid"] for s in http.get(f"{proc.http_url}/v1/servers").json()["servers"] if s["local"])
 
 
@@ -56,7 +57,7 @@ def _wait(predicate, timeout: float, what: str) -> None:
 
 
 @pytest.mark.timeout(300)
-def test_three_servers_share_scenes_and_survive_a_kill(cluster: list[Proc], tmp_path: Path) -> None:
+def test_three_servers_share_scenes_and_survive_a_kill(cluster: list[ServerProcess], tmp_path: Path) -> None:
     urls = [p.http_url for p in cluster]
     rng = random.Random(0)
     with httpx.Client(timeout=60.0) as http:
@@ -148,9 +149,8 @@ def test_three_servers_share_scenes_and_survive_a_kill(cluster: list[Proc], tmp_
 
         # restarted on its state directory, it takes them back with every acknowledged observation
         old = cluster[victim]
-        port = int(old.http_url.rsplit(":", 1)[1])
         peers = [p.zenoh_endpoint for i, p in enumerate(cluster) if i != victim]
-        cluster[victim] = start_serve(old.state_dir, tmp_path / "restarted.log", port=port, connect=peers)
+        cluster[victim] = start_serve(old.state_dir, tmp_path / "restarted.log", port=old.port, connect=peers)
 
         def back() -> bool:
             for url in others:

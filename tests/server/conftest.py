@@ -6,12 +6,6 @@ its own state directory, so tests on a busy 2-core machine stay bounded and neve
 
 from __future__ import annotations
 
-import os
-import signal
-import socket
-import subprocess
-import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from types import SimpleNamespace
@@ -21,74 +15,40 @@ import httpx
 import numpy as np
 import pytest
 
+from client.local_server import ServerProcess, isolated_env
 from shared.geometry import view_along_x
 from shared.schemas import VoxelGrid
 
 REPO = Path(__file__).resolve().parents[2]
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+class HttpServer(ServerProcess):
+    """A server with raw httpx clients that carry its API token (or another one, or none)."""
 
-
-class ServerProcess:
-    """One server process; `start()` waits until /readyz answers, `kill()` is SIGKILL (no shutdown hooks)."""
-
-    def __init__(self, state_dir: Path, token: str | None = None, **env: str) -> None:
-        self.state_dir = state_dir
-        self.token = token
-        self.env = env
-        self.port = 0
-        self.proc: subprocess.Popen[bytes] | None = None
-        self.log = state_dir / "server.log"
-
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    def start(self, timeout: float = 90.0) -> ServerProcess:
-        self.port = free_port()
-        env = {**os.environ, "CLASP_TORCH_THREADS": "1", "OMP_NUM_THREADS": "1", **self.env}
-        env.pop("CLASP_API_TOKEN", None)
-        if self.token:
-            env["CLASP_API_TOKEN"] = self.token
-        cmd = [sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port)]
-        cmd += ["--state-dir", str(self.state_dir), "--models", "tiny", "--no-zenoh", "--log-level", "warning"]
-        self.state_dir.mkdir(parents=True, exist_ok=True)
-        with open(self.log, "ab") as log:
-            self.proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited with {self.proc.returncode}:\n{self.log.read_text()[-4000:]}")
-            try:
-                if httpx.get(f"{self.url}/readyz", timeout=1.0).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
-        self.stop()
-        raise RuntimeError(f"server not ready in {timeout}s:\n{self.log.read_text()[-4000:]}")
+    token: str | None = None
 
     def client(self, token: str | None = "default", timeout: float = 120.0) -> httpx.Client:
         tok = self.token if token == "default" else token
         headers = {"Authorization": f"Bearer {tok}"} if tok else {}
-        return httpx.Client(base_url=self.url, headers=headers, timeout=timeout)
+        return httpx.Client(base_url=self.http_url, headers=headers, timeout=timeout)
 
-    def kill(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            os.kill(self.proc.pid, signal.SIGKILL)
-            self.proc.wait(10)
 
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.kill()
+def tiny_server(state_dir: Path, token: str | None = None, **env: str) -> HttpServer:
+    """The tiny network, Zenoh off, one thread; `env` adds CLASP_* settings, `token` turns auth on."""
+    settings = {"CLASP_TORCH_THREADS": "1", "OMP_NUM_THREADS": "1", **env}
+    if token:
+        settings["CLASP_API_TOKEN"] = token
+    server = HttpServer.serve(
+        *["--models", "tiny", "--log-level", "warning"],
+        state_dir=state_dir,
+        log_path=state_dir / "server.log",
+        zenoh=False,
+        env=isolated_env(settings),
+        cwd=REPO,
+        ready_timeout=90.0,
+    )
+    server.token = token
+    return server
 
 
 TOKEN = "t0ken-for-tests"
@@ -96,27 +56,25 @@ BODY_LIMIT = 2 * 1024 * 1024
 
 
 @pytest.fixture(scope="module")
-def http_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
+def http_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[HttpServer]:
     """One server per test module, with auth on and a 2 MiB body limit (so 413 is cheap to provoke)."""
-    server = ServerProcess(tmp_path_factory.mktemp("http"), token=TOKEN, CLASP_MAX_BODY_BYTES=str(BODY_LIMIT))
-    server.start()
-    yield server
-    server.stop()
+    with tiny_server(tmp_path_factory.mktemp("http"), token=TOKEN, CLASP_MAX_BODY_BYTES=str(BODY_LIMIT)) as server:
+        yield server
 
 
 @pytest.fixture
 def launch(tmp_path: Path) -> Iterator[Any]:
     """A factory of servers that are all stopped at the end of the test."""
-    started: list[ServerProcess] = []
+    started: list[HttpServer] = []
 
-    def make(state_dir: Path | None = None, **kw: Any) -> ServerProcess:
-        server = ServerProcess(state_dir or tmp_path / "state", **kw)
+    def make(state_dir: Path | None = None, **kw: Any) -> HttpServer:
+        server = tiny_server(state_dir or tmp_path / "state", **kw)
         started.append(server)
-        return server.start()
+        return server.start().wait_ready()
 
     yield make
     for server in started:
-        server.stop()
+        server.close()
 
 
 # request bodies ---------------------------------------------------------------------------------------------------

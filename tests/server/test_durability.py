@@ -41,7 +41,7 @@ def test_kill9_after_k_acknowledged_observations(launch: Any, tmp_path: Path, bo
         before = _state(api, "dur")
     assert before["summary"]["observations"] == K and before["summary"]["belief_version"] == K
     assert before["grid"]["samples"], "the test needs particles to compare"
-    server.kill()
+    server.kill9()
 
     again = launch(state_dir)
     with again.client() as api:
@@ -61,9 +61,9 @@ def test_kill9_after_k_acknowledged_observations(launch: Any, tmp_path: Path, bo
         nxt = api.post("/v1/scenes/dur/observations", json=bodies.noop(K + 1))
         assert nxt.status_code == 200 and nxt.json()["belief_version"] == K + 1
     again.stop()  # a graceful stop (SIGTERM: lifespan shutdown closes bridge and store) exits cleanly too
-    log = again.log.read_text()
+    log = again.log_path.read_text()
     # uvicorn re-raises the signal it handled after its graceful shutdown, so -SIGTERM is the clean exit
-    assert again.proc is not None and again.proc.returncode in (0, -signal.SIGTERM), log[-2000:]
+    assert again.process is not None and again.process.returncode in (0, -signal.SIGTERM), log[-2000:]
     assert "Traceback" not in log and "ERROR" not in log, log[-2000:]
     with launch(state_dir).client() as api:
         assert api.get("/v1/scenes/dur").json()["observations"] == K + 1
@@ -89,7 +89,7 @@ def test_kill9_during_an_update_keeps_the_last_acknowledged_state(launch: Any, t
     t = threading.Thread(target=slow_update)
     t.start()
     time.sleep(0.4)
-    server.kill()
+    server.kill9()
     t.join(30)
     acknowledged = "response" in outcome and outcome["response"].status_code == 200
 

@@ -478,7 +478,7 @@ def test_schemathesis_finds_no_5xx_and_no_schema_violation(http_server: Any, bod
     cmd = [
         str(Path(sys.executable).parent / "schemathesis"),
         "run",
-        f"{http_server.url}/openapi.json",
+        f"{http_server.http_url}/openapi.json",
         "--checks",
         "not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance",
         "--phases",
