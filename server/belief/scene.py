@@ -19,17 +19,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from server.belief.chamfer_batch import chamfer_batch
 from server.belief.constraints import ObjectConstraints, pack, points_to_mask, unpack
 from server.belief.info_gain import information_gain
 from server.belief.methods import get_method, update
-from server.belief.metrics import (
-    GridTarget,
-    chamfer_scene,
-    nn_distances,
-    nn_to_grid,
-    occupied_points,
-    points_on_lattice,
-)
+from server.belief.metrics import points_on_lattice
 from server.belief.projection import ProjectionSettings, settings_for_model
 from server.belief.state import BeliefState, Context
 from shared.geometry import Frame
@@ -382,19 +376,14 @@ class SceneBelief:
             if not np.all(np.isfinite(p)):
                 raise ValueError(f"truth for {oid!r} contains NaN or infinite coordinates")
         index = {oid: j for j, oid in enumerate(self.object_ids)}
-        lattice = {oid: points_on_lattice(pts[oid], self.frames[index[oid]]) for oid in names}
-        targets = {o: GridTarget(g, self.frames[index[o]]) for o, g in lattice.items() if g is not None}
-        truth_all = np.concatenate([pts[o] for o in names]) if names else np.zeros((0, 3))
         rows, _ = self._decoded()
-        grids = {oid: self._grids(index[oid]) for oid in names}
-        cds = []
-        for p in range(rows.size):
-            parts = [(grids[oid][p].reshape(self.frames[index[oid]].shape), self.frames[index[oid]]) for oid in names]
-            if all(lattice[o] is not None for o in names):
-                cd = chamfer_scene(parts, [targets[o] for o in names])
-            else:
-                cd = _chamfer_points_to_parts(truth_all, parts)
-            cds.append(cd)
+        frames = [self.frames[index[o]] for o in names]
+        parts = [
+            (torch.as_tensor(self._grids(index[o]), device=self.device).reshape(rows.size, *f.shape), f)
+            for o, f in zip(names, frames, strict=True)
+        ]
+        lattice = [(pts[o], points_on_lattice(pts[o], f)) for o, f in zip(names, frames, strict=True)]
+        cds = list(chamfer_batch(parts, lattice)) if rows.size else []
         if not cds:
             return 0.0, [], float("inf")
         inv = [0.0 if not np.isfinite(c) else 1.0 / max(c, 1e-12) for c in cds]
@@ -429,14 +418,3 @@ class SceneBelief:
     def voxelize(self, object_id: str, points: np.ndarray) -> np.ndarray:
         """World points -> bool grid of one object's frame (the mapping every observation goes through)."""
         return points_to_mask(self.frames[self.object_ids.index(object_id)], points)
-
-
-def _chamfer_points_to_parts(truth: np.ndarray, parts: list[tuple[np.ndarray, Frame]]) -> float:
-    """Scene Chamfer when the truth points are not voxel centres of the object frames (exact, slower)."""
-    mine = np.concatenate([occupied_points(g, f) for g, f in parts]) if parts else np.zeros((0, 3))
-    if len(mine) == 0 and len(truth) == 0:
-        return 0.0
-    if len(mine) == 0 or len(truth) == 0:
-        return float("inf")
-    to_mine = np.min(np.stack([nn_to_grid(truth, g, f) for g, f in parts]), axis=0)
-    return float(nn_distances(mine, truth).mean() + to_mine.mean())
