@@ -3,8 +3,9 @@
 Requests are the same `client.base.Call`s the HTTP client sends; here a Call becomes a ``get`` on the scene's
 queryable (selector parameters + JSON payload) and the reply (``ok`` or ``err`` with the same error body as HTTP)
 is read by the same parsers. Observations go the robot's way: `publish_observation` puts them on
-``clasp/scenes/{id}/observations`` and the result arrives on ``clasp/scenes/{id}/belief``; `observe` does both and
-waits, so it returns what ``POST …/observations`` returns.
+``clasp/scenes/{id}/observations``; the result arrives on ``clasp/scenes/{id}/belief``, or, when the server
+rejects the observation, its error body on ``clasp/scenes/{id}/errors``. `observe` publishes and waits, so it
+returns what ``POST …/observations`` returns and raises what it raises.
 
 Zenoh declarations propagate asynchronously, so an empty answer right after connecting does not mean nobody is
 there: every request first waits (up to `discovery_timeout`) until a matching queryable or subscriber is known,
@@ -27,10 +28,11 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import zenoh
+from pydantic import BaseModel
 
 from client.base import Call, Calls, SampleFormat, TransportError, as_model, parse_error
 from shared import keys
-from shared.errors import ClaspError, SceneNotFound
+from shared.errors import ClaspError, SceneNotFound, error_from_body
 from shared.schemas import (
     InformationGainRequest,
     InformationGainResult,
@@ -38,6 +40,7 @@ from shared.schemas import (
     LikelihoodResult,
     ModelInfo,
     Observation,
+    ObservationError,
     ObservationResult,
     Occupancy,
     Samples,
@@ -50,10 +53,11 @@ __all__ = ["BeliefSubscription", "NotSupported", "ZenohBeliefClient", "client_co
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
+M = TypeVar("M", bound=BaseModel)
 
 DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
 _POLL = 0.02  # seconds between matching checks while waiting for declarations to arrive
-_KEEP_RESULTS = 1024  # belief publications remembered per scene for wait_for_belief
+_KEEP_RESULTS = 1024  # belief publications (and, apart, rejections) remembered per scene for wait_for_belief
 _MAX_DECLARED = 256  # queriers, and separately publishers, kept declared for reuse
 
 
@@ -103,29 +107,56 @@ def _evict(entities: OrderedDict[str, Any]) -> None:
             log.debug("undeclare failed", exc_info=True)
 
 
+def _remember(seen: OrderedDict[int, T], seq: int, item: T) -> None:
+    seen[seq] = item
+    seen.move_to_end(seq)
+    while len(seen) > _KEEP_RESULTS:
+        seen.popitem(last=False)
+
+
 class _BeliefLog:
-    """The belief publications of one scene seen so far (bounded), so a waiter can find its seq at any time."""
+    """The belief publications and rejections of one scene seen so far (bounded), so a waiter finds its seq."""
 
     def __init__(self) -> None:
         self.cond = threading.Condition()
         self.by_seq: OrderedDict[int, ObservationResult] = OrderedDict()
+        self.rejected: OrderedDict[int, ObservationError] = OrderedDict()
 
     def add(self, result: ObservationResult) -> None:
         with self.cond:
-            self.by_seq[result.seq] = result
-            self.by_seq.move_to_end(result.seq)
-            while len(self.by_seq) > _KEEP_RESULTS:
-                self.by_seq.popitem(last=False)
+            _remember(self.by_seq, result.seq, result)
             self.cond.notify_all()
 
-    def wait(self, seq: int, timeout: float) -> ObservationResult | None:
+    def reject(self, error: ObservationError) -> None:
+        if error.seq is None:  # nobody's to wait for: the payload carried no seq
+            return
         with self.cond:
-            self.cond.wait_for(lambda: seq in self.by_seq, timeout=timeout)
-            return self.by_seq.get(seq)
+            _remember(self.rejected, error.seq, error)
+            self.cond.notify_all()
+
+    def sent(self, seq: int) -> None:
+        """A new attempt at `seq`: an earlier rejection of it no longer answers for it."""
+        with self.cond:
+            self.rejected.pop(seq, None)
+
+    def wait(self, seq: int, timeout: float, *, exists: bool = False) -> ObservationResult | ObservationError | None:
+        """The result of `seq`, else its rejection, once either is here; with `exists` (the scene is known to be
+        held somewhere) a scene_not_found is no answer: it came from a server that has not yet seen the owner."""
+
+        def answer() -> ObservationResult | ObservationError | None:
+            result = self.by_seq.get(seq)
+            if result is not None:
+                return result
+            error = self.rejected.get(seq)
+            return None if error is None or (exists and error.code == SceneNotFound.code) else error
+
+        with self.cond:
+            self.cond.wait_for(lambda: answer() is not None, timeout=timeout)
+            return answer()
 
 
 class BeliefSubscription:
-    """A live subscription to one scene's belief publications; `close()` (or ``with``) ends it."""
+    """A live subscription to one scene's belief (or errors) publications; `close()` (or ``with``) ends it."""
 
     def __init__(self, subscriber: zenoh.Subscriber[Any]) -> None:
         self._subscriber = subscriber
@@ -176,7 +207,7 @@ class ZenohBeliefClient:
         self._queriers: OrderedDict[str, zenoh.Querier] = OrderedDict()
         self._publishers: OrderedDict[str, zenoh.Publisher] = OrderedDict()
         self._logs: dict[str, _BeliefLog] = {}
-        self._watchers: dict[str, zenoh.Subscriber[Any]] = {}
+        self._watchers: dict[str, list[zenoh.Subscriber[Any]]] = {}  # scene -> its belief and errors subscribers
 
     @property
     def session(self) -> zenoh.Session:
@@ -190,7 +221,8 @@ class ZenohBeliefClient:
 
     def close(self) -> None:
         with self._lock:
-            entities = [*self._watchers.values(), *self._queriers.values(), *self._publishers.values()]
+            watchers = [sub for subs in self._watchers.values() for sub in subs]
+            entities = [*watchers, *self._queriers.values(), *self._publishers.values()]
             self._watchers.clear()
             self._queriers.clear()
             self._publishers.clear()
@@ -286,8 +318,9 @@ class ZenohBeliefClient:
     def observe(self, scene_id: str, obs: Observation | Mapping[str, Any]) -> ObservationResult:
         """Publish and wait for the belief publication of this seq: what POST …/observations returns over HTTP.
 
-        A rejected observation publishes nothing, so over Zenoh it surfaces as a timeout, not as its error code
-        (except an unknown scene, which is checked for after the timeout and raised as SceneNotFound).
+        A rejected observation raises the server's error (SeqConflict, InvalidInput, SceneNotFound, …), read from
+        its errors publication. When neither comes in `timeout` (the put was lost, or the server predates the
+        errors key) an unknown scene is still told apart from a timeout by asking for the scene.
         """
         model = as_model(Observation, obs)
         self.publish_observation(scene_id, model)
@@ -326,11 +359,15 @@ class ZenohBeliefClient:
     def publish_observation(self, scene_id: str, obs: Observation | Mapping[str, Any]) -> None:
         """Put one observation once a server's subscriber matches (so it is not dropped on the floor).
 
-        The scene's belief publications are watched from here on, so `wait_for_belief` finds this seq's result
-        even if it arrives before the caller starts waiting.
+        The scene's belief and errors publications are watched from here on, so `wait_for_belief` finds this seq's
+        result (or rejection) even if it arrives before the caller starts waiting.
         """
         model = as_model(Observation, obs)
         self.watch(scene_id)
+        with self._lock:
+            belief_log = self._logs.get(scene_id)
+        if belief_log is not None:
+            belief_log.sent(model.seq)
         key = keys.observations_key(scene_id, self._prefix)
         with self._lock:
             publisher = self._publishers.get(key)
@@ -345,57 +382,77 @@ class ZenohBeliefClient:
 
     def subscribe_belief(self, scene_id: str, callback: Callable[[ObservationResult], Any]) -> BeliefSubscription:
         """Call `callback` (on a Zenoh thread: keep it short) with every belief publication of the scene."""
-        key = keys.belief_key(scene_id, self._prefix)
+        return self._subscribe(keys.belief_key(scene_id, self._prefix), ObservationResult, callback)
 
+    def subscribe_errors(self, scene_id: str, callback: Callable[[ObservationError], Any]) -> BeliefSubscription:
+        """Call `callback` (on a Zenoh thread) with every rejection of an observation of the scene, anyone's.
+
+        `shared.errors.error_from_body(error.model_dump())` is the exception HTTP would have raised.
+        """
+        return self._subscribe(keys.errors_key(scene_id, self._prefix), ObservationError, callback)
+
+    def _subscribe(self, key: str, model: type[M], callback: Callable[[M], Any]) -> BeliefSubscription:
         def on_sample(sample: zenoh.Sample) -> None:
             try:
-                result = ObservationResult.model_validate_json(sample.payload.to_bytes())
+                item = model.model_validate_json(sample.payload.to_bytes())
             except ValueError:
-                log.warning("undecodable belief publication on %s", key)
+                log.warning("undecodable publication on %s", key)
                 return
             try:
-                callback(result)
+                callback(item)
             except Exception:  # a user callback must not break Zenoh's delivery thread
-                log.exception("belief callback failed")
+                log.exception("callback on %s failed", key)
 
         return BeliefSubscription(self._session.declare_subscriber(key, on_sample))
 
     def watch(self, scene_id: str) -> None:
-        """Start remembering the scene's belief publications (idempotent); wait_for_belief reads them."""
+        """Start remembering the scene's beliefs and rejections (idempotent); wait_for_belief reads them."""
         with self._lock:
             if scene_id in self._watchers:
                 return
             belief_log = self._logs.setdefault(scene_id, _BeliefLog())
-        subscription = self.subscribe_belief(scene_id, belief_log.add)
+        subscriptions = [
+            self.subscribe_belief(scene_id, belief_log.add),
+            self.subscribe_errors(scene_id, belief_log.reject),
+        ]
         with self._lock:
             if scene_id in self._watchers:
-                subscription.close()
+                for subscription in subscriptions:
+                    subscription.close()
                 return
-            self._watchers[scene_id] = subscription._subscriber
+            self._watchers[scene_id] = [s._subscriber for s in subscriptions]
 
     def unwatch(self, scene_id: str) -> None:
-        """Stop remembering the scene's belief publications (and forget those remembered)."""
+        """Stop remembering the scene's beliefs and rejections (and forget those remembered)."""
         with self._lock:
-            subscriber = self._watchers.pop(scene_id, None)
+            subscribers = self._watchers.pop(scene_id, [])
             self._logs.pop(scene_id, None)
-        if subscriber is not None:
+        for subscriber in subscribers:
             BeliefSubscription(subscriber).close()
 
     def wait_for_belief(self, scene_id: str, seq: int, timeout: float = 30.0) -> ObservationResult:
         """The belief publication of `seq`, waiting up to `timeout` seconds (watching the scene from now on).
 
-        Raises TransportError("timeout") when it does not come: the observation was rejected (bad input, stale
-        seq, unknown scene: the server logs and counts it) or never arrived.
+        Raises the server's error when it rejected the observation (its errors publication), and
+        TransportError("timeout") when neither comes: the observation never arrived, or its rejection was lost.
+        A scene_not_found is checked with a scene query first, which prefers the owner's answer: with several
+        servers, one that has not yet seen a new scene's owner token rejects what the owner goes on to apply.
         """
         self.watch(scene_id)
         with self._lock:
             belief_log = self._logs.get(scene_id)
         if belief_log is None:  # unwatch() ran meanwhile
             raise TransportError(f"stopped watching {scene_id} while waiting for seq {seq}")
-        result = belief_log.wait(seq, timeout)
-        if result is None:
+        deadline = time.monotonic() + timeout
+        answer = belief_log.wait(seq, timeout)
+        if isinstance(answer, ObservationError) and answer.code == SceneNotFound.code:
+            self.get_scene(scene_id)  # raises SceneNotFound where no server holds it
+            answer = belief_log.wait(seq, max(deadline - time.monotonic(), 0.0), exists=True)
+        if answer is None:
             raise TransportError(f"no belief publication of {scene_id} seq {seq} in {timeout:g} s", code="timeout")
-        return result
+        if isinstance(answer, ObservationError):
+            raise error_from_body(answer.model_dump())
+        return answer
 
     @contextmanager
     def beliefs(self, scene_id: str) -> Iterator[list[ObservationResult]]:

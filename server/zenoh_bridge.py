@@ -6,6 +6,10 @@ What it declares, with the default prefix ``clasp`` (keys come from `shared.keys
   ``POST /v1/scenes/{id}/observations`` would apply it. A payload that does not decode is logged and counted,
   never raised into Zenoh's threads;
 - a listener on the service, so every applied update (from HTTP too) is published on ``clasp/scenes/{id}/belief``;
+- for every observation it rejects (does not decode, too large, stale seq, unknown scene, invalid points …), a
+  `shared.schemas.ObservationError` on ``clasp/scenes/{id}/errors``: the error body HTTP answers the same
+  observation with, plus its scene and seq, since a put has no reply that could carry it. With several servers
+  one that does not hold the scene stays silent while a live server does (that one's answer is the one);
 - queryables ``clasp/scenes/*/{samples|occupancy|likelihood|information_gain|info}``, ``clasp/scenes/*/create`` and
   ``clasp/create`` answering with the same JSON as HTTP; errors go through ``reply_err`` with the same error body;
 - a liveliness token ``clasp/servers/{zid}`` for as long as the bridge runs.
@@ -21,6 +25,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import threading
 from collections import deque
 from collections.abc import Callable
@@ -44,6 +49,7 @@ from shared.schemas import (
     InformationGainRequest,
     LikelihoodRequest,
     Observation,
+    ObservationError,
     ObservationResult,
     SamplesQuery,
     SceneCreate,
@@ -59,6 +65,8 @@ log = logging.getLogger(__name__)
 M = TypeVar("M", bound=BaseModel)
 
 _MAX_PENDING_OBSERVATIONS = 10_000  # across all scenes; beyond it a robot is flooding us and we drop (and count)
+# the seq of a payload too large to parse, read where every client here writes it: first (pydantic's field order)
+_LEADING_SEQ = re.compile(rb'\A\s*\{\s*"seq"\s*:\s*(\d{1,18})\s*[,}]')
 
 
 def zenoh_config(settings: Settings) -> zenoh.Config:
@@ -173,6 +181,7 @@ class ZenohBridge:
                 "queries",
                 "query_errors",
                 "beliefs_published",
+                "errors_published",
             ),
             0,
         )
@@ -309,12 +318,20 @@ class ZenohBridge:
         if len(payload) > self._max_payload:
             self._count("decode_errors")
             log.warning("observation for %s: %d bytes is above the limit", scene_id, len(payload))
+            limit = self._max_payload
+            too_large = PayloadTooLarge(
+                f"observation of {len(payload)} bytes above the {limit}-byte limit", {"limit": limit}
+            )
+            match = _LEADING_SEQ.match(payload[:64])
+            self._reject(scene_id, int(match.group(1)) if match else None, too_large)
             return
         try:
             obs = _parse(Observation, payload)
         except (ClaspError, ValidationError) as exc:
             self._count("decode_errors")
-            log.warning("observation for %s does not decode: %s", scene_id, error_from_body(_error_body(exc)))
+            error = error_from_body(_error_body(exc))
+            log.warning("observation for %s does not decode: %s", scene_id, error)
+            self._reject(scene_id, _seq_of(payload), error)
             return
         self._local.published = None
         try:
@@ -323,13 +340,38 @@ class ZenohBridge:
             self._count("observations_rejected")
             # with several servers every one hears every scene's observations; only the owner applies them
             level = logging.DEBUG if isinstance(exc, SceneNotFound) and self.missing_scene else logging.WARNING
-            log.log(level, "observation %s/%s rejected: %s", scene_id, obs.seq, error_from_body(_error_body(exc)))
+            error = error_from_body(_error_body(exc))
+            log.log(level, "observation %s/%s rejected: %s", scene_id, obs.seq, error)
+            self._reject(scene_id, obs.seq, error)
             return
         self._count("observations_applied")
         if getattr(self._local, "published", None) != (result.scene_id, result.seq):
             # a repeated delivery of an applied seq: the service answered from its stored result without telling
             # its listeners; publish it again so a robot that missed the first publication still learns it
             self._publish(result)
+
+    def _reject(self, scene_id: str, seq: int | None, error: ClaspError) -> None:
+        """Publish why an observation was rejected, unless another live server holds the scene (it answers).
+
+        A scene nobody holds is answered by every server that heard the put; the copies are the same body, so a
+        waiting robot takes the first.
+        """
+        if self.missing_scene is not None:
+            instead = self.missing_scene(scene_id)
+            if instead is None:
+                return
+            if isinstance(error, SceneNotFound):
+                error = instead  # e.g. scene_unavailable: its server is away, not gone
+        session = self._session
+        if session is None:
+            return
+        body = ObservationError.model_validate({**error.to_body(), "scene_id": scene_id, "seq": seq})
+        try:
+            session.put(keys.errors_key(scene_id, self._prefix), _dump(body))
+        except Exception:  # a closed session or transient failure: the robot's wait times out as before
+            log.warning("could not publish the rejection of %s/%s", scene_id, seq, exc_info=True)
+            return
+        self._count("errors_published")
 
     def _on_update(self, result: ObservationResult) -> None:
         """Service listener (any thread, either transport): publish every applied update.
@@ -421,6 +463,16 @@ class ZenohBridge:
             req = _parse(InformationGainRequest, payload)
             return reply_key, _dump(service.information_gain(scene_id, req))
         raise InvalidInput(f"unknown query {name!r}", code="invalid_request")
+
+
+def _seq_of(payload: bytes) -> int | None:
+    """The top-level integer `seq` of a payload that is JSON but not a valid Observation, else None."""
+    try:
+        data = json.loads(payload)
+    except ValueError:
+        return None
+    seq = data.get("seq") if isinstance(data, dict) else None
+    return seq if isinstance(seq, int) and not isinstance(seq, bool) else None
 
 
 def _samples_query(parameters: zenoh.Parameters, payload: bytes) -> SamplesQuery:

@@ -4,6 +4,7 @@ With the default prefix ``clasp``::
 
     clasp/scenes/{scene_id}/observations      robots put observation JSON; the server subscribes to scenes/*/...
     clasp/scenes/{scene_id}/belief            the server puts each update result
+    clasp/scenes/{scene_id}/errors            the server puts the error body of each observation it rejects
     clasp/scenes/{scene_id}/{query}           queryables: samples | occupancy | likelihood | information_gain | info
     clasp/scenes/{scene_id}/create            queryable: create the scene with that id
     clasp/create                              queryable: create a scene whose id the server picks (or the body names)
@@ -32,6 +33,7 @@ __all__ = [
     "SCENE_ID_PATTERN",
     "all_beliefs_key",
     "all_creates_key",
+    "all_errors_key",
     "all_observations_key",
     "all_owners_key",
     "all_peer_queries_key",
@@ -41,9 +43,11 @@ __all__ = [
     "belief_key",
     "create_any_key",
     "create_key",
+    "errors_key",
     "new_scene_id",
     "observations_key",
     "parse_belief_key",
+    "parse_errors_key",
     "parse_observations_key",
     "parse_owner_key",
     "parse_query_key",
@@ -69,8 +73,9 @@ _CHUNK = re.compile(r"^[^/*$#?]+$")
 
 _OBSERVATIONS = "observations"
 _BELIEF = "belief"
+_ERRORS = "errors"
 _CREATE = "create"
-_SCENE_SUFFIXES = (_OBSERVATIONS, _BELIEF, _CREATE, *QUERY_NAMES)
+_SCENE_SUFFIXES = (_OBSERVATIONS, _BELIEF, _ERRORS, _CREATE, *QUERY_NAMES)
 
 
 def validate_scene_id(scene_id: str) -> str:
@@ -118,6 +123,16 @@ def all_beliefs_key(prefix: str = DEFAULT_PREFIX) -> str:
     return f"{validate_prefix(prefix)}/scenes/*/{_BELIEF}"
 
 
+def errors_key(scene_id: str, prefix: str = DEFAULT_PREFIX) -> str:
+    """Where the server publishes why it rejected an observation of one scene (a put has no reply to carry it)."""
+    return _scene(scene_id, _ERRORS, prefix)
+
+
+def all_errors_key(prefix: str = DEFAULT_PREFIX) -> str:
+    """A subscription to the rejected observations of every scene (dashboards, tests)."""
+    return f"{validate_prefix(prefix)}/scenes/*/{_ERRORS}"
+
+
 def query_key(scene_id: str, name: str, prefix: str = DEFAULT_PREFIX) -> str:
     """The queryable `name` (one of QUERY_NAMES) of one scene."""
     if name not in QUERY_NAMES:
@@ -161,7 +176,7 @@ def all_servers_key(prefix: str = DEFAULT_PREFIX) -> str:
 
 
 def parse_scene_key(key: str, prefix: str = DEFAULT_PREFIX) -> tuple[str, str]:
-    """A concrete per-scene key -> (scene_id, suffix), the suffix being observations, belief, create or a query.
+    """A concrete per-scene key -> (scene_id, suffix): observations, belief, errors, create or a query.
 
     Raises InvalidInput("invalid_request") for anything else, so a handler can answer with reply_err.
     """
@@ -189,6 +204,11 @@ def parse_observations_key(key: str, prefix: str = DEFAULT_PREFIX) -> str:
 def parse_belief_key(key: str, prefix: str = DEFAULT_PREFIX) -> str:
     """The scene id of a belief key."""
     return _parse_suffix(key, _BELIEF, prefix)
+
+
+def parse_errors_key(key: str, prefix: str = DEFAULT_PREFIX) -> str:
+    """The scene id of an errors key."""
+    return _parse_suffix(key, _ERRORS, prefix)
 
 
 def parse_query_key(key: str, prefix: str = DEFAULT_PREFIX) -> tuple[str, str]:

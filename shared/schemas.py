@@ -68,6 +68,7 @@ __all__ = [
     "ModelList",
     "ObjectView",
     "Observation",
+    "ObservationError",
     "ObservationResult",
     "Occupancy",
     "OccupancyObject",
@@ -687,6 +688,18 @@ class ObservationResult(BaseModel):
     assignments: list[list[str | None]] = Field(default_factory=list)
     empty: bool = False
     seconds: float
+
+
+class ObservationError(ErrorBody):
+    """Each publication on ``clasp/scenes/{id}/errors``: why the server rejected an observation put over Zenoh.
+
+    A put has no reply, so without this a robot could only time out. ``code``, ``message`` and ``detail`` are the
+    error body ``POST /v1/scenes/{id}/observations`` answers the same observation with; `seq` says which
+    observation it was, and is null when the payload carried no readable seq (not JSON, say).
+    """
+
+    scene_id: str
+    seq: int | None = None
 
 
 # ---------------------------------------------------------------------------------------------- queries

@@ -9,10 +9,11 @@ import pytest
 import zenoh
 
 from client import NotSupported, TransportError, ZenohBeliefClient
+from client.local_server import free_port
 from client.zenoh_client import client_config
 from shared import keys
-from shared.errors import InvalidInput, SceneExists, SceneNotFound
-from shared.schemas import Observation, SceneCreate
+from shared.errors import InvalidInput, SceneExists, SceneNotFound, SeqConflict, Unavailable
+from shared.schemas import Observation, ObservationError, SceneCreate
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -125,9 +126,8 @@ def test_bad_observations_are_counted_and_never_stop_the_subscriber(zc, bridge, 
     zc.session.put(keys.observations_key("s1"), json.dumps({"seq": -1}))
     zc.publish_observation("s1", _obs(2))  # stale: rejected by the service
     zc.publish_observation("nope", _obs(1))  # unknown scene
-    with pytest.raises(TransportError) as timeout:
-        zc.wait_for_belief("s1", 2, timeout=0.3)
-    assert timeout.value.code == "timeout"
+    with pytest.raises(SeqConflict):
+        zc.wait_for_belief("s1", 2, timeout=10)
     assert zc.observe("s1", _obs(4)).belief_version == 2
     deadline = time.monotonic() + 5  # the unknown scene's observation drains on another pool thread
     while bridge.stats["observations_rejected"] < 2 and time.monotonic() < deadline:
@@ -247,3 +247,110 @@ def test_declared_entities_stay_bounded(zc, make_create, monkeypatch):
     assert zc.get_scene("b0").belief_version == 1  # an evicted querier is simply declared again
     zc.unwatch("b0")
     assert "b0" not in zc._watchers
+
+
+def _wait_for(items: list, n: int) -> list:
+    deadline = time.monotonic() + 10
+    while len(items) < n and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return items
+
+
+def test_rejections_are_published_with_the_error_body_and_the_seq(fake_service, zenoh_endpoint, make_create):
+    from server.settings import Settings
+    from server.zenoh_bridge import ZenohBridge
+
+    fake_service.create_scene(SceneCreate.model_validate(make_create("s1")))
+    settings = Settings(zenoh_listen=[zenoh_endpoint], max_body_bytes=2048)
+    with (
+        ZenohBridge(fake_service, settings, workers=1) as bridge,
+        ZenohBeliefClient(connect=[zenoh_endpoint], timeout=10.0) as zc,
+    ):
+        seen: list[ObservationError] = []
+        zc.subscribe_errors("s1", seen.append)
+        time.sleep(0.3)  # a new subscriber reaches the bridge asynchronously
+        assert zc.observe("s1", _obs(3)).belief_version == 1
+        key = keys.observations_key("s1")
+        cases = [
+            (json.dumps(_obs(2)).encode(), 2, "stale_seq"),
+            (json.dumps({"seq": 4, "free": [], "contacts": [{"points": []}]}).encode(), 4, "invalid_points"),
+            (b"\xff not json", None, "invalid_json"),
+            (json.dumps({"seq": -1}).encode(), -1, "invalid_request"),
+            (json.dumps({**_obs(5), "free": [{"points": [[0.0, 0.0, 0.0]] * 200}]}).encode(), 5, "payload_too_large"),
+        ]
+        for payload, seq, code in cases:
+            zc.session.put(key, payload)
+            error = _wait_for(seen, 1).pop()
+            assert (error.scene_id, error.seq, error.code) == ("s1", seq, code), error
+            assert error.message
+        assert fake_service.get_scene("s1").belief_version == 1  # nothing rejected was applied
+        assert bridge.stats["errors_published"] == len(cases)
+
+
+def test_observe_raises_what_the_service_raised(zc, fake_service, make_create):
+    zc.create_scene(make_create("s1"))
+    zc.observe("s1", _obs(3))
+    with pytest.raises(SeqConflict) as stale:
+        zc.observe("s1", _obs(2))
+    assert stale.value.code == "stale_seq"
+    with pytest.raises(InvalidInput) as empty:
+        zc.observe("s1", {"seq": 4, "contacts": [{"points": []}]})
+    assert empty.value.code == "invalid_points"
+    # a rejection answers for its attempt only: the same seq sent again, valid this time, is applied
+    assert zc.observe("s1", _obs(4)).belief_version == 2
+
+
+@pytest.fixture
+def peer(bridge, fake_service, zenoh_endpoint):
+    """A second server's bridge on the same Zenoh network, over an empty service of its own."""
+    from server.settings import Settings
+    from server.zenoh_bridge import ZenohBridge
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = Settings(zenoh_listen=[endpoint], zenoh_connect=[zenoh_endpoint])
+    empty = type(fake_service)()
+    empty.release.set()  # its "slow" scenes (it holds none) must not hold up its rejections
+    with ZenohBridge(empty, settings, workers=1) as running:
+        yield running, endpoint
+
+
+def test_a_server_that_does_not_hold_the_scene_stays_silent(bridge, peer, fake_service, zenoh_endpoint, make_create):
+    other, endpoint = peer
+    other.missing_scene = lambda _scene_id: None  # it sees the first server's owner token: that one answers
+    fake_service.create_scene(SceneCreate.model_validate(make_create("s1")))
+    with ZenohBeliefClient(connect=[zenoh_endpoint, endpoint], timeout=10.0) as zc:
+        assert zc.observe("s1", _obs(3)).belief_version == 1
+        with pytest.raises(SeqConflict):
+            zc.observe("s1", _obs(2))
+    assert bridge.stats["errors_published"] == 1
+    assert other.stats["observations_rejected"] == 2 and other.stats["errors_published"] == 0
+
+
+def test_a_not_found_from_a_server_behind_on_owners_does_not_hide_the_belief(
+    bridge, peer, fake_service, zenoh_endpoint, make_create
+):
+    other, endpoint = peer
+    # it has not yet seen the owner token of a brand-new scene, so it rejects what the owner goes on to apply
+    other.missing_scene = lambda scene_id: SceneNotFound(f"no scene {scene_id!r}")
+    fake_service.create_scene(SceneCreate.model_validate(make_create("slow1")))  # held until released
+    with ZenohBeliefClient(connect=[zenoh_endpoint, endpoint], timeout=10.0) as zc:
+        # the owner finishes only once the stale not-found is out, so the client must get past it
+        zc.subscribe_errors("slow1", lambda _error: fake_service.release.set())
+        time.sleep(0.3)  # a new subscriber reaches the bridges asynchronously
+        try:
+            result = zc.observe("slow1", _obs(1))
+        finally:
+            fake_service.release.set()
+    assert result.belief_version == 1 and other.stats["errors_published"] == 1
+
+
+def test_scenes_of_a_server_that_went_away_are_unavailable_at_once(bridge, peer, zenoh_endpoint):
+    other, endpoint = peer
+    away = lambda scene_id: Unavailable(f"{scene_id}: its server is away", code="scene_unavailable")  # noqa: E731
+    bridge.missing_scene = other.missing_scene = away
+    with (
+        ZenohBeliefClient(connect=[zenoh_endpoint, endpoint], timeout=10.0) as zc,
+        pytest.raises(Unavailable) as unavailable,
+    ):
+        zc.observe("lost", _obs(1))
+    assert unavailable.value.code == "scene_unavailable"

@@ -13,7 +13,7 @@ import zenoh
 
 from client.fake_driver import BoxWorld, FakeDriver
 from shared import keys
-from shared.errors import SceneNotFound
+from shared.errors import SceneNotFound, SeqConflict
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -201,6 +201,45 @@ def test_a_zenoh_observation_changes_the_scene_exactly_as_http_does(server, zc, 
         _, ja = hget(server, "GET", f"/v1/scenes/{a}{suffix}", params=params)
         _, jb = hget(server, "GET", f"/v1/scenes/{b}{suffix}", params=params)
         assert strip(ja, VOLATILE | {"scene_id"}) == strip(jb, VOLATILE | {"scene_id"}), suffix
+
+
+def test_a_rejected_zenoh_observation_publishes_the_http_error_body(server, zc, http, scene_id, make_body):
+    world = BoxWorld.random(seed=4)
+    sid = scene_id("rej")
+    http.create_scene(make_body(world, sid))
+    applied = http.observe(sid, world.script(1, contact_every=0)[0])
+    published: list[dict[str, Any]] = []
+    errors = zc.session.declare_subscriber(
+        keys.all_errors_key(), lambda sample: published.append(json.loads(sample.payload.to_bytes()))
+    )
+    try:
+        time.sleep(0.3)  # the new subscriber reaches the server before anything is rejected
+        cases = [  # (scene, payload, the seq the publication names)
+            (sid, b'{"seq": 0, "free": [], "contacts": []}', 0),  # stale: seq 1 is applied
+            (sid, b'{"seq": 7, "free": [{"points": [[0.1, 0.2]]}], "contacts": []}', 7),  # not N x 3
+            (sid, b'{"seq": 8, "free": [], "surprise": 1}', 8),  # an unknown field
+            (sid, b"{not json", None),
+            ("no-such-scene", b'{"seq": 1, "free": [], "contacts": []}', 1),
+        ]
+        for target, payload, seq in cases:
+            h_ok, h_body = hget(server, "POST", f"/v1/scenes/{target}/observations", body=payload)
+            assert not h_ok
+            zc.session.put(keys.observations_key(target), payload)
+            deadline = time.monotonic() + 30
+            while not published and time.monotonic() < deadline:
+                time.sleep(0.02)
+            assert published, f"no error publication for {payload!r}"
+            assert published.pop(0) == {**h_body, "scene_id": target, "seq": seq}
+            assert not published
+        # the client raises what HTTP raises, without waiting for a timeout
+        with pytest.raises(SeqConflict) as stale:
+            zc.observe(sid, {"seq": 0})
+        assert stale.value.code == "stale_seq" and stale.value.detail == {"seq": 0, "last_seq": applied.seq}
+        with pytest.raises(SceneNotFound):
+            zc.observe("no-such-scene", {"seq": 1})
+    finally:
+        errors.undeclare()
+    assert http.get_scene(sid).observations == 1  # nothing rejected was applied
 
 
 def test_updates_from_http_are_published_and_repeats_are_idempotent(server, zc, http, scene_id, make_body):

@@ -19,6 +19,8 @@ def test_documented_keys() -> None:
     assert keys.all_observations_key() == "clasp/scenes/*/observations"
     assert keys.belief_key("s1") == "clasp/scenes/s1/belief"
     assert keys.all_beliefs_key() == "clasp/scenes/*/belief"
+    assert keys.errors_key("s1") == "clasp/scenes/s1/errors"
+    assert keys.all_errors_key() == "clasp/scenes/*/errors"
     assert keys.create_key("s1") == "clasp/scenes/s1/create"
     assert keys.all_creates_key() == "clasp/scenes/*/create"
     assert keys.create_any_key() == "clasp/create"
@@ -35,6 +37,8 @@ def test_documented_keys() -> None:
 def test_keys_parse_back(scene_id: str, prefix: str) -> None:
     assert keys.parse_observations_key(keys.observations_key(scene_id, prefix), prefix) == scene_id
     assert keys.parse_belief_key(keys.belief_key(scene_id, prefix), prefix) == scene_id
+    assert keys.parse_errors_key(keys.errors_key(scene_id, prefix), prefix) == scene_id
+    assert keys.parse_scene_key(keys.errors_key(scene_id, prefix), prefix) == (scene_id, "errors")
     for name in keys.QUERY_NAMES:
         assert keys.parse_query_key(keys.query_key(scene_id, name, prefix), prefix) == (scene_id, name)
     assert keys.parse_query_key(keys.create_key(scene_id, prefix), prefix) == (scene_id, "create")
