@@ -17,7 +17,7 @@ from fastapi import FastAPI
 
 from server.http import install
 from server.metrics import ServiceMetrics
-from server.service import BeliefService
+from server.service import BeliefService, Facade
 from server.settings import Settings, get_settings
 from server.store import SceneStore
 from shared.errors import InvalidInput
@@ -70,7 +70,7 @@ def _bridge_class() -> type | None:
     return ZenohBridge
 
 
-def _start(settings: Settings, metrics: ServiceMetrics, stack: ExitStack) -> Any:
+def _start(settings: Settings, metrics: ServiceMetrics, stack: ExitStack) -> Facade:
     """Blocking startup, run on a worker thread; everything opened is registered on `stack` for shutdown."""
     if settings.torch_threads:
         import torch
@@ -98,7 +98,7 @@ def _start(settings: Settings, metrics: ServiceMetrics, stack: ExitStack) -> Any
     return _federated(service, peers)
 
 
-def _federated(service: BeliefService, peers: Any) -> Any:
+def _federated(service: BeliefService, peers: Any) -> Facade:
     """What HTTP serves: the local service, asking the other servers on the Zenoh network for their scenes."""
     from server.peers import FederatedService
 

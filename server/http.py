@@ -1,4 +1,4 @@
-"""The HTTP adapter (DESIGN §4): thin routes over `BeliefService`, the error boundary, auth, body limit, metrics.
+"""The HTTP adapter (DESIGN §4): thin routes over the service `Facade`, the error boundary, auth, body limit, metrics.
 
 Routes parse the wire schemas, call one facade method and return a ``response_model``; updates and queries are
 plain ``def`` routes, which FastAPI runs on its worker threads, so the event loop (and with it /healthz, /metrics
@@ -27,7 +27,7 @@ from starlette.routing import BaseRoute, Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server.metrics import CONTENT_TYPE_LATEST, ServiceMetrics
-from server.service import BeliefService
+from server.service import Facade
 from server.settings import Settings
 from shared.errors import (
     ClaspError,
@@ -64,9 +64,9 @@ log = logging.getLogger(__name__)
 # dependencies ---------------------------------------------------------------------------------------------------
 
 
-def get_service(request: Request) -> BeliefService:
+def get_service(request: Request) -> Facade:
     """The app's service, or 503 while it is starting or stopping."""
-    service: BeliefService | None = getattr(request.app.state, "service", None)
+    service: Facade | None = getattr(request.app.state, "service", None)
     if service is None or not service.ready():
         raise Unavailable("the server is starting or stopping; retry shortly")
     return service
@@ -83,7 +83,7 @@ def bearer(credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_
     """Documents the bearer scheme in OpenAPI; the `_Gate` middleware enforces it before the body is read."""
 
 
-ServiceDep = Annotated[BeliefService, Depends(get_service)]
+ServiceDep = Annotated[Facade, Depends(get_service)]
 MetricsDep = Annotated[ServiceMetrics, Depends(get_metrics)]
 SceneId = Annotated[str, Path(pattern=SCENE_ID_PATTERN, description="scene id, `[A-Za-z0-9_.-]{1,64}`")]
 

@@ -26,7 +26,7 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 import zenoh
 from pydantic import ValidationError
@@ -387,8 +387,12 @@ class FederatedService:
         self._calls = Calls()
 
     def __getattr__(self, name: str) -> Any:
-        """Anything not scene-routed (ready, close, add_listener, …) is the local service's."""
+        """Anything else not scene-routed (close, add_listener, …) is the local service's."""
         return getattr(self.local, name)
+
+    def ready(self) -> bool:
+        """Spelled out (not left to __getattr__) so the class visibly satisfies `server.service.Facade`."""
+        return self.local.ready()
 
     def _route(self, scene_id: str, here: Callable[[], T], there: Callable[[ZenohBeliefClient], T]) -> T:
         try:
@@ -443,7 +447,7 @@ class FederatedService:
 
         return self._route(scene_id, lambda: self.local.observe(scene_id, obs), there)
 
-    def samples(self, scene_id: str, n: int, format: Any = "grid") -> Samples:
+    def samples(self, scene_id: str, n: int, format: Literal["grid", "points"] = "grid") -> Samples:
         return self._route(
             scene_id, lambda: self.local.samples(scene_id, n, format), lambda c: c.samples(scene_id, n, format)
         )

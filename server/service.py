@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
@@ -66,11 +66,29 @@ from shared.schemas import (
 )
 from shared.schemas import Samples as SamplesOut
 
-__all__ = ["BeliefService", "Listener"]
+__all__ = ["BeliefService", "Facade", "Listener"]
 
 log = logging.getLogger(__name__)
 
 Listener = Callable[[ObservationResult], None]
+
+
+class Facade(Protocol):
+    """What HTTP serves: a `BeliefService` alone, or server/peers.py's `FederatedService`, which answers the same
+    calls for scenes held by other servers too. Routes may call only these, so both stay interchangeable."""
+
+    def ready(self) -> bool: ...
+    def models(self) -> list[ModelInfo]: ...
+    def create_scene(self, req: SceneCreate) -> SceneSummary: ...
+    def list_scenes(self) -> SceneList: ...
+    def get_scene(self, scene_id: str) -> SceneSummary: ...
+    def servers(self) -> ServerList: ...
+    def delete_scene(self, scene_id: str) -> None: ...
+    def observe(self, scene_id: str, obs: Observation) -> ObservationResult: ...
+    def samples(self, scene_id: str, n: int, format: Literal["grid", "points"] = "grid") -> SamplesOut: ...
+    def occupancy(self, scene_id: str) -> Occupancy: ...
+    def likelihood(self, scene_id: str, req: LikelihoodRequest) -> LikelihoodResult: ...
+    def information_gain(self, scene_id: str, req: InformationGainRequest) -> InformationGainResult: ...
 
 
 @dataclass

@@ -445,3 +445,22 @@ def test_concurrent_projections_are_bounded(make) -> None:
     for t in threads:
         t.join(5)
     assert FakeBelief.most_running == 2 and all(svc.get_scene(n).observations == 1 for n in "abcd")
+
+
+def test_both_services_spell_out_every_facade_method() -> None:
+    """HTTP holds either one; a method reached only through FederatedService.__getattr__ would hide a gap."""
+    import inspect
+
+    from server.peers import FederatedService
+    from server.service import Facade
+
+    names = [n for n in vars(Facade) if not n.startswith("_")]
+    assert {"ready", "observe", "samples"} <= set(names)
+    for cls in (BeliefService, FederatedService):
+        for name in names:
+            assert name in vars(cls), f"{cls.__name__}.{name}"
+            want = inspect.signature(getattr(Facade, name)).parameters
+            got = inspect.signature(getattr(cls, name)).parameters
+            assert [(p.name, p.default) for p in got.values()] == [(p.name, p.default) for p in want.values()], (
+                f"{cls.__name__}.{name}"
+            )
