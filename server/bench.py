@@ -4,6 +4,11 @@ The standard update (engine issue): the deep box of `server.belief.scenarios`, 1
 one sweep behind the box and one contact at its true back face, method `clasp`, the model's shipped projection
 settings. Both backends start from the same seed, hence the same particles. Agreement is the fraction of
 particles on which they agree: both drop it, or both keep it with Chamfer distances to the truth within 5%.
+
+Beside the ratio it reports how close the fast path comes to the hardware: the FLOPs the batched update executed
+(matmuls and convolutions, forward and backward, counted by `torch.utils.flop_counter` in a second, untimed run of
+the same update; elementwise and gather ops are not counted) over its time, as a fraction of the sgemm rate
+measured in the same process with the same threads (`peak_sgemm`). A memory-bound update reads low here by nature.
 """
 
 from __future__ import annotations
@@ -12,9 +17,12 @@ import time
 from dataclasses import dataclass
 
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils.flop_counter import flop_registry
 
 from server.belief import ObjectInput, SceneBelief, settings_for_model
-from server.belief.scenarios import deep_box
+from server.belief.scenarios import DeepBox, deep_box
+from server.models import resolve_device
 
 
 @dataclass
@@ -26,21 +34,36 @@ class BackendRun:
     steps_mean: float
 
 
-def _load(model_name: str, device: str):
+def load_bench_model(model_name: str, device: str):
     """The named shipped model; without its weights, an untrained tiny PSSNet (the bench still runs, labelled)."""
     from server.models import ModelFileError, build_untrained, load_model
 
     try:
         return load_model(model_name, device=device), model_name
     except ModelFileError:
-        return build_untrained("pssnet", "tiny"), f"untrained tiny pssnet ({model_name!r} weights not found)"
+        label = f"untrained tiny pssnet ({model_name!r} weights not found)"
+        return build_untrained("pssnet", "tiny", device=device), label
+
+
+def standard_belief(model, particles: int, seed: int, device: str, objects: int = 1, **overrides) -> SceneBelief:
+    """The standard update's initial belief: the deep box (scaled to the model's resolution), `objects` copies of
+    it in one frame (so every object's grid holds the contact and projection runs once per object)."""
+    scene = scenario_for(model)
+    objs = [ObjectInput(f"box{k}" if objects > 1 else "box", scene.frame, scene.known_occupied, scene.known_free)
+            for k in range(objects)]  # fmt: skip
+    settings = settings_for_model(model, **overrides)
+    return SceneBelief(model, "clasp", objs, num_particles=particles, seed=seed, settings=settings, device=device)
+
+
+def scenario_for(model) -> DeepBox:
+    """The deep box at the model's resolution: the standard 32×20×20 box at 64³, half its size (12×10×10) at 32³."""
+    r = int(getattr(model, "resolution", 64))
+    return deep_box() if r == 64 else deep_box(depth=r * 3 // 8, width=r * 5 // 16, height=r * 5 // 16, resolution=r)
 
 
 def run_backend(model, backend: str, particles: int, seed: int, device: str, **overrides) -> BackendRun:
-    scene = deep_box()
-    obj = ObjectInput("box", scene.frame, scene.known_occupied, scene.known_free)
-    settings = settings_for_model(model, backend=backend, **overrides)
-    belief = SceneBelief(model, "clasp", [obj], num_particles=particles, seed=seed, settings=settings, device=device)
+    scene = scenario_for(model)
+    belief = standard_belief(model, particles, seed, device, backend=backend, **overrides)
     t0 = time.perf_counter()
     result = belief.update([scene.sweep], [scene.contacts[0]])
     seconds = time.perf_counter() - t0
@@ -71,9 +94,12 @@ def projection_bench(
     """
     if threads > 0:
         torch.set_num_threads(threads)
-    model, label = _load(model_name, device)
+    device = str(resolve_device(device))
+    model, label = load_bench_model(model_name, device)
     runs = {b: run_backend(model, b, particles, seed, device) for b in ("reference", "batched")}
     ref, bat = runs["reference"], runs["batched"]
+    flops = update_flops(model, "batched", particles, seed, device)
+    peak = peak_sgemm(device)
     return {
         "model": label,
         "particles": particles,
@@ -91,7 +117,57 @@ def projection_bench(
         "mean_cd_batched": _mean(bat.kept.values()),
         "steps_mean_reference": ref.steps_mean,
         "steps_mean_batched": bat.steps_mean,
+        "batched_flops": flops,
+        "batched_flops_per_s": flops / bat.seconds if bat.seconds > 0 else None,
+        "peak_sgemm_flops_per_s": peak,
+        "fraction_of_peak": flops / bat.seconds / peak if bat.seconds > 0 and peak > 0 else None,
     }
+
+
+def update_flops(model, backend: str, particles: int, seed: int, device: str) -> int:
+    """FLOPs (matmul and convolution, forward and backward) of one standard update, counted in an untimed run."""
+    scene = scenario_for(model)
+    belief = standard_belief(model, particles, seed, device, backend=backend)
+    with _FlopCount() as counter:
+        belief.update([scene.sweep], [scene.contacts[0]])
+    return counter.total
+
+
+class _FlopCount(TorchDispatchMode):
+    """Sums `torch.utils.flop_counter`'s formulas over every op dispatched. Not FlopCounterMode itself: its module
+    tracker breaks `torch.autograd.grad` on a leaf, which the batched projection calls."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.total = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        out = func(*args, **kwargs)
+        formula = flop_registry.get(func._overloadpacket)
+        if formula is not None:
+            self.total += int(formula(*args, **kwargs, out_val=out))
+        return out
+
+
+def peak_sgemm(device: str, n: int = 2048, repeats: int = 3) -> float:
+    """FLOP/s of the best of `repeats` (n × n) float32 matmuls on `device` with the current threads: this machine's
+    attainable peak, measured rather than taken from a datasheet (a shared CPU's peak is what it gives now)."""
+    a = torch.randn(n, n, device=device)
+    b = torch.randn(n, n, device=device)
+    best = float("inf")
+    for _ in range(repeats + 1):  # the first warms up
+        _sync(device)
+        t0 = time.perf_counter()
+        a @ b
+        _sync(device)
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n**3 / best
+
+
+def _sync(device: str) -> None:
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
 
 
 def _mean(values) -> float | None:
@@ -111,4 +187,10 @@ def format_projection(r: dict) -> str:
         cd_text = f"{100 * cd:13.3f}" if cd is not None else f"{'-':>13}"
         lines.append(f"{b:<10} {r[f'{b}_s']:9.3f} {r[f'kept_{b}']:5d} {cd_text} {r[f'steps_mean_{b}']:6.1f}")
     lines.append(f"ratio (reference / batched): {r['ratio']}x   agreement: {r['agreement']:.3f}")
+    if r.get("fraction_of_peak") is not None:
+        lines.append(
+            f"batched: {r['batched_flops'] / 1e9:.2f} GFLOP (matmul + conv) at {r['batched_flops_per_s'] / 1e9:.2f} "
+            f"GFLOP/s = {100 * r['fraction_of_peak']:.2f}% of this machine's sgemm "
+            f"({r['peak_sgemm_flops_per_s'] / 1e9:.1f} GFLOP/s, same threads)"
+        )
     return "\n".join(lines)

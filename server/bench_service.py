@@ -42,13 +42,14 @@ def _free_port() -> int:
 class _Server:
     """A `clasp serve` child on loopback; stopped (and its state removed) on exit."""
 
-    def __init__(self, model: str, torch_threads: int | None) -> None:
+    def __init__(self, model: str, torch_threads: int | None, device: str = "cpu") -> None:
         self.state = Path(tempfile.mkdtemp(prefix="clasp-bench-"))
         self.http_url = f"http://127.0.0.1:{_free_port()}"
         self.zenoh = f"tcp/127.0.0.1:{_free_port()}"
         port = self.http_url.rsplit(":", 1)[1]
         cmd = [sys.executable, "-m", "server.cli", "serve", "--port", port, "--state-dir", str(self.state / "s"),
-               "--models", model, "--zenoh-listen", self.zenoh, "--log-level", "warning"]  # fmt: skip
+               "--models", model, "--zenoh-listen", self.zenoh, "--log-level", "warning",
+               "--device", device]  # fmt: skip
         env = {k: v for k, v in os.environ.items() if k != "CLASP_API_TOKEN"}
         if torch_threads:
             env["CLASP_TORCH_THREADS"] = str(torch_threads)
@@ -158,6 +159,7 @@ def service_bench(
     candidates: int = 4,
     waypoints: int = 5,
     torch_threads: int | None = None,
+    device: str = "cpu",
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Start a server, time every (query, concurrency, transport) cell, stop it; returns JSON-able results."""
@@ -175,7 +177,7 @@ def service_bench(
     }
     results = []
     say("starting the server …")
-    with _Server(model, torch_threads) as server:
+    with _Server(model, torch_threads, device) as server:
         server.wait_ready()
         most = max(concurrency)
         http_clients = [BeliefClient(server.http_url, timeout=120.0) for _ in range(most)]
@@ -205,6 +207,7 @@ def service_bench(
             "ig_candidates": candidates,
             "ig_waypoints": waypoints,
             "cpus": os.cpu_count(),
+            "device": device,
         },
         "results": results,
     }

@@ -14,6 +14,10 @@ bench_app = typer.Typer(help="Benchmarks that print side-by-side timings measure
 app.add_typer(bench_app, name="bench")
 
 
+DEVICE_OPTION = typer.Option("cpu", help="torch device: cpu, cuda[:N], or auto (cuda when a GPU is visible).")
+THREADS_OPTION = typer.Option(1, help="torch intra-op threads (0: torch's default; 1 resists a shared, busy CPU).")
+
+
 def _not_yet(what: str) -> None:
     typer.echo(f"`clasp {what}` is not built yet; see the open issues.", err=True)
     raise typer.Exit(2)
@@ -34,7 +38,9 @@ def serve(
     zenoh_config: str | None = typer.Option(None, "--zenoh-config", help="Zenoh JSON5 config file (flags override)"),
     zenoh: bool | None = typer.Option(None, "--zenoh/--no-zenoh", help="start the Zenoh bridge (default on)"),
     scouting: bool | None = typer.Option(None, "--scouting/--no-scouting", help="Zenoh multicast scouting (off)"),
-    device: str | None = typer.Option(None, help="torch device (env CLASP_DEVICE, default cpu)"),
+    device: str | None = typer.Option(
+        None, help="torch device: cpu, cuda[:N] or auto (cuda when a GPU is visible); env CLASP_DEVICE, default cpu"
+    ),
     log_level: str | None = typer.Option(None, help="log level (env CLASP_LOG_LEVEL, default info)"),
 ) -> None:
     """Run the belief server (HTTP + Zenoh) in the foreground; settings come from CLASP_* env, then these flags."""
@@ -353,18 +359,67 @@ def projection(
     model: str = typer.Option("aab", help="Shipped model to project with."),
     particles: int = typer.Option(100, help="Particles in the standard update."),
     seed: int = typer.Option(0, help="Seed of the initial belief (the same for both backends)."),
-    device: str = typer.Option("cpu", help="torch device."),
+    device: str = DEVICE_OPTION,
     threads: int = typer.Option(
         1, help="torch intra-op threads for both backends (0: torch's default; 1 resists a shared, busy CPU)."
     ),
 ) -> None:
-    """Time one standard CLASP update on the reference and batched backends."""
+    """Time one standard CLASP update on the reference and batched backends; FLOPs and fraction of sgemm peak."""
     import json
 
     from server.bench import format_projection, projection_bench
 
     result = projection_bench(model, particles=particles, seed=seed, device=device, threads=threads)
     typer.echo(json.dumps(result) if json_out else format_projection(result))
+
+
+@bench_app.command()
+def update(
+    json_out: bool = typer.Option(False, "--json", help="Print the figures as one JSON object."),
+    model: str = typer.Option("aab", help="Shipped model to project with."),
+    particles: int = typer.Option(100, help="Particles of the belief."),
+    objects: int = typer.Option(1, help="Copies of the box in one frame (2: the memory target's scene)."),
+    repeats: int = typer.Option(5, help="Updates on fresh beliefs; timings are medians."),
+    seed: int = typer.Option(0, help="Seed of the initial belief."),
+    device: str = DEVICE_OPTION,
+    threads: int = THREADS_OPTION,
+) -> None:
+    """Median wall time of the standard update, the first query after it, cached queries, and resident bytes."""
+    import json
+
+    from server.bench_update import format_update, update_bench
+
+    result = update_bench(model, particles, objects, repeats, seed=seed, device=device, threads=threads)
+    typer.echo(json.dumps(result) if json_out else format_update(result))
+
+
+@bench_app.command()
+def scaling(
+    markdown: bool = typer.Option(False, "--markdown", help="Print the docs/PERFORMANCE.md table."),
+    json_out: bool = typer.Option(False, "--json", help="Print the figures as one JSON object."),
+    model: str = typer.Option("aab", help="Shipped model of the particle and object rows."),
+    particles: list[int] = typer.Option([10, 100, 1000], help="Particle counts, repeatable (1000 takes ~a minute)."),
+    resolution: list[int] = typer.Option([32, 64], help="Grid sides, repeatable (untrained builds of the cpu config)."),
+    objects: list[int] = typer.Option([1, 2, 4], help="Object counts, repeatable."),
+    seed: int = typer.Option(0, help="Seed of every initial belief."),
+    device: str = DEVICE_OPTION,
+    threads: int = THREADS_OPTION,
+) -> None:
+    """How update and query costs grow with particles, resolution and objects (one axis at a time)."""
+    import json
+    import shlex
+    import sys
+
+    from server.bench_update import format_markdown, scaling_bench
+
+    result = scaling_bench(
+        model, particles, resolution, objects, seed=seed, device=device, threads=threads,
+        progress=lambda msg: typer.echo(msg, err=True),
+    )  # fmt: skip
+    if json_out:
+        typer.echo(json.dumps(result))
+    else:
+        typer.echo(format_markdown(result, shlex.join(["clasp", *sys.argv[1:]])))
 
 
 @bench_app.command()
@@ -375,6 +430,7 @@ def service(
     requests: int = typer.Option(20, help="Timed requests per client in each cell."),
     concurrency: list[int] = typer.Option([1, 16], help="Concurrent clients, repeatable."),
     torch_threads: int | None = typer.Option(None, help="torch threads of the server under test."),
+    device: str = DEVICE_OPTION,
 ) -> None:
     """Latency (p50/p99) of samples(n=10), likelihood and IG over HTTP and Zenoh, from 1 and 16 clients."""
     import json
@@ -387,6 +443,7 @@ def service(
         requests=requests,
         concurrency=concurrency,
         torch_threads=torch_threads,
+        device=device,
         progress=None if json_out else lambda msg: typer.echo(msg, err=True),
     )
     typer.echo(json.dumps(result) if json_out else format_service(result))

@@ -100,10 +100,34 @@ def _freeze(model: ShapeModel) -> ShapeModel:
     return model
 
 
-def build_untrained(network: str = "pssnet", config: str = "tiny", seed: int = 0) -> ShapeModel:
-    """A randomly initialised, frozen model: for tests that need the interface, not the accuracy."""
+def resolve_device(device: str | torch.device) -> torch.device:
+    """'auto' -> cuda when a GPU is visible, else cpu; any other name as torch spells it ('cpu', 'cuda', 'cuda:1').
+
+    Resolved once where a device is chosen (settings, bench options), so everything after holds a real device.
+    A named cuda device without a GPU fails here, with torch's message, rather than at the first decode.
+    """
+    if str(device) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {str(dev)!r} was asked for, but torch sees no CUDA GPU (use 'auto' or 'cpu')")
+    return dev
+
+
+def build_untrained(
+    network: str = "pssnet", config: str = "tiny", seed: int = 0, resolution: int | None = None, device: str = "cpu"
+) -> ShapeModel:
+    """A randomly initialised, frozen model: for tests and benches that need the interface, not the accuracy.
+
+    `resolution` overrides the named config's grid side (e.g. a 32³ build of the 64³ CPU config for scaling).
+    """
     torch.manual_seed(seed)
-    net, _ = build_net(network, config)
+    cfg: str | dict = config
+    if resolution is not None:
+        net, _ = build_net(network, config)
+        cfg = {**net.config.to_dict(), "resolution": int(resolution)}
+    net, _ = build_net(network, cfg)
+    net.to(device)
     gen = inference_net(network, net)
     name = config if network == "pssnet" else f"{config}_{network}"
     return _freeze(ShapeModel(name=name, network=network, net=gen, config=gen.config, meta={"config_name": config}))

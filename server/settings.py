@@ -36,7 +36,7 @@ class Settings(BaseSettings):
     # state and models
     state_dir: Path = Field(Path("clasp-state"), description="holds the SQLite store; scenes survive restarts")
     models: StrList = Field(default_factory=list, description="networks to load; empty means every shipped one")
-    device: str = Field("cpu", description="torch device the networks run on")
+    device: str = Field("cpu", description="torch device the networks run on: cpu, cuda[:N], or auto (cuda if any)")
     torch_threads: int | None = Field(None, ge=1, description="torch intra-op threads; None keeps torch's default")
 
     # per-request work bounds beyond shared.limits (which the schemas enforce already)
@@ -84,6 +84,14 @@ class Settings(BaseSettings):
                 return json.loads(text)
             return [part.strip() for part in text.split(",") if part.strip()]
         return value
+
+    @field_validator("device")
+    @classmethod
+    def _resolve_device(cls, value: str) -> str:
+        """'auto' becomes the concrete device here, so the service, its scenes and their saved state name one."""
+        from server.models import resolve_device
+
+        return str(resolve_device(value))
 
     @property
     def store_path(self) -> Path:

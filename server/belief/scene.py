@@ -21,6 +21,7 @@ import torch
 
 from server.belief.chamfer_batch import chamfer_batch
 from server.belief.constraints import ObjectConstraints, pack, points_to_mask, unpack
+from server.belief.decode import occupied
 from server.belief.info_gain import information_gain
 from server.belief.methods import get_method, update
 from server.belief.metrics import points_on_lattice
@@ -314,20 +315,16 @@ class SceneBelief:
         rows = np.flatnonzero(st.valid)
         packed = []
         for j, o in enumerate(self._objects):
-            v = int(np.prod(o.frame.shape))
-            bits = np.zeros((rows.size, (v + 7) // 8), dtype=np.uint8)
+            if rows.size == 0:
+                packed.append(np.zeros((0, (int(np.prod(o.frame.shape)) + 7) // 8), dtype=np.uint8))
+                continue
+            z = torch.as_tensor(st.latents[j, rows], device=self.device)
+            grid = occupied(self.model, z).cpu().numpy()  # (P, V) bool
             free = o.robot_free.ravel()
-            with torch.no_grad():
-                for s in range(0, rows.size, 32):
-                    r = rows[s : s + 32]
-                    z = torch.as_tensor(st.latents[j, r], device=self.device)
-                    grid = (self.model.decode(z).reshape(r.size, -1) > 0).cpu().numpy()
-                    for b, i in enumerate(r):
-                        if st.edited[j, i]:
-                            grid[b] &= ~free
-                            grid[b, st.added[j][i]] = True
-                    bits[s : s + r.size] = np.packbits(grid, axis=1)
-            packed.append(bits)
+            for b in np.flatnonzero(st.edited[j, rows]):
+                grid[b] &= ~free
+                grid[b, st.added[j][rows[b]]] = True
+            packed.append(np.packbits(grid, axis=1))
         self._cache = (self.version, rows, packed)
         return rows, packed
 
@@ -410,6 +407,20 @@ class SceneBelief:
                 for oid, f in self._id_frames()
             ],
         }
+
+    def resident_bytes(self) -> dict[str, int]:
+        """Bytes of the arrays this belief holds, by part: `state` (latents, masks, priors), `constraints` (vision
+        and robot grids), `cache` (packed decoded grids, once filled), `total`. The network is shared by every scene
+        of its model and not counted; Python object overhead (~100 B per array) is not either."""
+        st = self._state
+        state = sum(a.nbytes for a in (st.latents, st.alive, st.valid, st.assign, st.edited, st.prior_mean))
+        state += st.prior_logvar.nbytes + sum(a.nbytes for per in st.added for a in per)
+        grids = [g for o in self._objects for g in (o.vision_occupied, o.vision_free, o.robot_free)]
+        grids += [g for o in self._objects for g in (*o.contacts, *o.true_contacts)]
+        unique = {id(g): g for g in grids}  # copies of a constraint share the vision grids
+        constraints = sum(g.nbytes for g in unique.values())
+        cache = 0 if self._cache is None else self._cache[1].nbytes + sum(b.nbytes for b in self._cache[2])
+        return {"state": state, "constraints": constraints, "cache": cache, "total": state + constraints + cache}
 
     def constraints(self, object_id: str) -> ObjectConstraints:
         """The accumulated constraints of one object (read-only use: plots, evaluation)."""

@@ -98,24 +98,3 @@ class Context:
         """(n, L) float32 draws ψ = μ + σ ε from object j's prior, from the scene's RNG."""
         eps = self.rng.standard_normal((n, st.prior_mean.shape[1]))
         return (st.prior_mean[j] + np.exp(0.5 * st.prior_logvar[j]) * eps).astype(np.float32)
-
-
-def decode_occupied(model: object, z: torch.Tensor, chunk: int = 32) -> np.ndarray:
-    """(B, L) -> (B, V) bool: thresholded decode W > 0.5 ⇔ logit > 0, chunked to bound memory."""
-    out = []
-    with torch.no_grad():
-        for s in range(0, z.shape[0], chunk):
-            out.append((model.decode(z[s : s + chunk]).reshape(min(chunk, z.shape[0] - s), -1) > 0).cpu().numpy())
-    if not out:
-        return np.zeros((0, 0), dtype=bool)
-    return np.concatenate(out)
-
-
-def decode_probabilities(model: object, z: torch.Tensor, chunk: int = 32) -> np.ndarray:
-    """(B, L) -> (B, V) float32 W, chunked."""
-    out = []
-    with torch.no_grad():
-        for s in range(0, z.shape[0], chunk):
-            logits = model.decode(z[s : s + chunk]).reshape(min(chunk, z.shape[0] - s), -1)
-            out.append(torch.sigmoid(logits).cpu().numpy())
-    return np.concatenate(out) if out else np.zeros((0, 0), dtype=np.float32)

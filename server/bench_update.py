@@ -1,0 +1,192 @@
+"""`clasp bench update` and `clasp bench scaling`: what one full update and the queries after it cost.
+
+`update_bench` repeats the standard update (the deep box, one sweep + one contact, `clasp`, batched backend) on a
+fresh belief from the same seed and reports the median wall time, then the first query after it (which fills
+the decoded cache: one dense decode per object), a cached `samples(10)`, a `likelihood` of the true scene, and the
+bytes the belief holds (`SceneBelief.resident_bytes`).
+
+`scaling_bench` measures the same figures while varying one axis of the standard update at a time: particles
+(10, 100, 1000), grid resolution (32³, 64³: both untrained builds of the shipped CPU config, since no 32³ weights
+exist: a fair pair, but its projection steps are not a trained net's), and objects (1, 2, 4 copies of the box in
+one frame, so each object's projection runs). `format_markdown` turns it into the table of docs/PERFORMANCE.md
+with the command, commit and machine that produced it.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import subprocess
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from server.bench import load_bench_model, scenario_for, standard_belief
+from server.models import build_untrained, resolve_device
+
+__all__ = ["format_markdown", "format_update", "machine", "scaling_bench", "update_bench"]
+
+
+def measure(model, particles: int, objects: int, seed: int, device: str) -> dict[str, Any]:
+    """One standard update on a fresh belief and the queries after it; seconds and bytes."""
+    scene = scenario_for(model)
+    belief = standard_belief(model, particles, seed, device, objects=objects)
+    t0 = time.perf_counter()
+    result = belief.update([scene.sweep], [scene.contacts[0]])
+    t1 = time.perf_counter()
+    belief.samples(10)  # the first query after an update decodes every particle densely, once
+    t2 = time.perf_counter()
+    belief.samples(10)
+    t3 = time.perf_counter()
+    belief.likelihood({oid: scene.truth_points() for oid in belief.object_ids})
+    t4 = time.perf_counter()
+    mem = belief.resident_bytes()
+    return {
+        "update_s": t1 - t0,
+        "first_query_s": t2 - t1,
+        "samples_s": t3 - t2,
+        "likelihood_s": t4 - t3,
+        "kept": result.particles_after,
+        "steps_mean": result.steps_mean,
+        "resident_bytes": mem["total"],
+        "resident": mem,
+    }
+
+
+def update_bench(
+    model_name: str = "aab",
+    particles: int = 100,
+    objects: int = 1,
+    repeats: int = 5,
+    seed: int = 0,
+    device: str = "cpu",
+    threads: int = 1,
+) -> dict[str, Any]:
+    """`repeats` standard updates; medians of every timing, all update times, the last run's memory."""
+    if threads > 0:
+        torch.set_num_threads(threads)
+    device = str(resolve_device(device))
+    model, label = load_bench_model(model_name, device)
+    runs = [measure(model, particles, objects, seed, device) for _ in range(repeats)]
+    timings = ("update_s", "first_query_s", "samples_s", "likelihood_s")
+    return {
+        "model": label,
+        "particles": particles,
+        "objects": objects,
+        "repeats": repeats,
+        "seed": seed,
+        "device": device,
+        "threads": torch.get_num_threads(),
+        **{k: statistics.median(r[k] for r in runs) for k in timings},
+        "update_all_s": [round(r["update_s"], 4) for r in runs],
+        "kept": runs[-1]["kept"],
+        "steps_mean": runs[-1]["steps_mean"],
+        "resident_bytes": runs[-1]["resident_bytes"],
+        "resident": runs[-1]["resident"],
+    }
+
+
+def format_update(r: dict[str, Any]) -> str:
+    mem = r["resident"]
+    return "\n".join(
+        [
+            f"standard update: deep box, {r['particles']} particles, {r['objects']} object(s), model {r['model']}",
+            f"device {r['device']}, {r['threads']} torch threads, seed {r['seed']}, median of {r['repeats']}",
+            f"update          {r['update_s']:8.3f} s   (all: {', '.join(f'{t:.3f}' for t in r['update_all_s'])})",
+            f"first query     {r['first_query_s']:8.3f} s   (fills the decoded cache)",
+            f"samples(10)     {1000 * r['samples_s']:8.1f} ms  (cached)",
+            f"likelihood      {1000 * r['likelihood_s']:8.1f} ms  ({r['kept']} particles)",
+            f"resident        {mem['total'] / 2**20:8.2f} MiB (state {mem['state'] / 2**20:.2f}, constraints "
+            f"{mem['constraints'] / 2**20:.2f}, cache {mem['cache'] / 2**20:.2f})",
+        ]
+    )
+
+
+def scaling_bench(
+    model_name: str = "aab",
+    particles: Sequence[int] = (10, 100, 1000),
+    resolutions: Sequence[int] = (32, 64),
+    objects: Sequence[int] = (1, 2, 4),
+    seed: int = 0,
+    device: str = "cpu",
+    threads: int = 1,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """One row per value of each axis, the others at the standard (100 particles, 64³, 1 object)."""
+    say = progress or (lambda _msg: None)
+    if threads > 0:
+        torch.set_num_threads(threads)
+    device = str(resolve_device(device))
+    trained, label = load_bench_model(model_name, device)
+    plan: list[tuple[str, int, int, int]] = [("particles", n, 64, 1) for n in particles]
+    plan += [("resolution", 100, r, 1) for r in resolutions]
+    plan += [("objects", 100, 64, k) for k in objects]
+    rows = []
+    for axis, n, res, k in plan:
+        if axis == "resolution":
+            model = build_untrained("pssnet", "cpu", resolution=res, device=device)
+            name = f"untrained cpu config, {res}³"
+        else:
+            model, name = trained, label
+        say(f"{axis}: {n} particles, {res}³, {k} object(s) …")
+        row = measure(model, n, k, seed, device)
+        rows.append({"axis": axis, "particles": n, "resolution": res, "objects": k, "model": name, **row})
+    return {"device": device, "threads": torch.get_num_threads(), "seed": seed, "machine": machine(), "rows": rows}
+
+
+def machine() -> dict[str, Any]:
+    """Where a figure was measured: CPU model, cores, load, torch, commit (with '+dirty' for local changes)."""
+    model = platform.processor() or platform.machine()
+    try:
+        text = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+        model = next((ln.split(":", 1)[1].strip() for ln in text.splitlines() if ln.startswith("Model name")), model)
+    except (OSError, subprocess.SubprocessError):
+        pass
+    root = Path(__file__).resolve().parent.parent
+    commit = _git(root, "rev-parse", "--short", "HEAD")
+    if commit and _git(root, "status", "--porcelain", "--untracked-files=no", "--", "server"):
+        commit += "+dirty"
+    return {
+        "cpu": model,
+        "cpus": os.cpu_count(),
+        "load_average": [round(x, 2) for x in os.getloadavg()],
+        "torch": torch.__version__,
+        "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
+        "commit": commit,
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+    }
+
+
+def _git(root: Path, *args: str) -> str:
+    try:
+        return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+def format_markdown(r: dict[str, Any], command: str) -> str:
+    """The scaling table as Markdown, headed by what produced it."""
+    m = r["machine"]
+    gpu = f", GPU {m['cuda']}" if m["cuda"] else ""
+    lines = [
+        f"Command: `{command}` · commit `{m['commit']}` · {m['date']}",
+        f"Machine: {m['cpu']}, {m['cpus']} CPUs{gpu}; device "
+        f"{r['device']}, {r['threads']} torch thread(s); torch {m['torch']}; load average at the end "
+        f"{' / '.join(str(x) for x in m['load_average'])}",
+        "",
+        "| varied | particles | grid | objects | model | update (s) | steps | kept | first query (s) "
+        "| samples(10) (ms) | likelihood (ms) | resident (MiB) |",
+        "|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for row in r["rows"]:
+        lines.append(
+            f"| {row['axis']} | {row['particles']} | {row['resolution']}³ | {row['objects']} | {row['model']} "
+            f"| {row['update_s']:.2f} | {row['steps_mean']:.1f} | {row['kept']} | {row['first_query_s']:.2f} "
+            f"| {1000 * row['samples_s']:.1f} | {1000 * row['likelihood_s']:.0f} "
+            f"| {row['resident_bytes'] / 2**20:.1f} |"
+        )
+    return "\n".join(lines)
