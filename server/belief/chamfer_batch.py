@@ -33,9 +33,10 @@ def lattice_distances(grids: torch.Tensor, queries: torch.Tensor) -> torch.Tenso
     squared Euclidean distance (voxels²) from each query to the nearest occupied centre of each grid (inf if none).
 
     Separable (Saito–Toriwaki), restricted to what the queries need: d² = min_x' [(q_x − x')² + min_y' [(q_y − y')²
-    + min_z' (q_z − z')² over occupied z' of the line (x', y')]]. The z pass is a nearest-occupied scan (cummax),
-    the y pass runs only for the queries' distinct (q_y, q_z) pairs, the x pass only at the queries; all three only
-    over the bounding box of the grids' union, outside of which nothing is occupied. Queries may lie off the
+    + min_z' (q_z − z')² over occupied z' of the line (x', y')]]. The z pass is a nearest-occupied scan (cummax)
+    at the queries' distinct z; the y and x passes run either on the product of the queries' distinct coordinates
+    (when it is at most twice the queries) or on their distinct (q_y, q_z) pairs and then the queries; all passes
+    only over the bounding box of the grids' union, outside of which nothing is occupied. Queries may lie off the
     lattice and outside the grid. Integer queries below 2^11 are computed in float32 (exact: every term is an
     integer below 2^24), others in float64.
     """
@@ -54,16 +55,27 @@ def lattice_distances(grids: torch.Tensor, queries: torch.Tensor) -> torch.Tenso
     g = grids[:, lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]  # (P, nx, ny, nz)
     q = q - torch.tensor(lo, dtype=dtype, device=device)
     nx, ny, nz = g.shape[1:]
-    zs, z_of = torch.unique(q[:, 2], return_inverse=True)  # (Kz,)
-    ys, y_of = torch.unique(q[:, 1], return_inverse=True)  # (Ky,)
+    xs, x_of = torch.unique(q[:, 0], return_inverse=True)  # distinct query coordinates per axis
+    ys, y_of = torch.unique(q[:, 1], return_inverse=True)
+    zs, z_of = torch.unique(q[:, 2], return_inverse=True)
     pairs, yz_of = torch.unique(y_of * len(zs) + z_of, return_inverse=True)  # (M,) distinct (y, z) pairs
-    y_m, kz_m = ys[pairs // len(zs)], pairs % len(zs)
+    # the passes run on the product grid xs × ys × zs when it is not much larger than the queries (a solid
+    # truth: no gathers in the loops), else on the (y, z) pairs and then the queries themselves (a thin or
+    # scattered truth)
+    product = len(xs) * len(ys) * len(zs) <= 2 * q.shape[0]
+    if product:
+        y_t, kz_t, x_t = ys.repeat_interleave(len(zs)), torch.arange(len(zs), device=device).repeat(len(ys)), xs
+        col_of, row_of = yz_of.new_tensor(0), x_of * (len(ys) * len(zs)) + y_of * len(zs) + z_of
+    else:
+        y_t, kz_t, x_t = ys[pairs // len(zs)], pairs % len(zs), q[:, 0]
+        col_of, row_of = yz_of, None
+    cy = (y_t[None] - torch.arange(ny, dtype=dtype, device=device)[:, None]) ** 2  # (ny, M)
+    cx = (x_t[None] - torch.arange(nx, dtype=dtype, device=device)[:, None]) ** 2  # (nx, Kx or Q)
+    m = len(y_t)
     ar = torch.arange(nz, dtype=dtype, device=device)
     fl, cl = zs.floor().long(), zs.ceil().long()
-    cy = (y_m[None] - torch.arange(ny, dtype=dtype, device=device)[:, None]) ** 2  # (ny, M)
-    cx = (q[None, :, 0] - torch.arange(nx, dtype=dtype, device=device)[:, None]) ** 2  # (nx, Q)
-    # particles per chunk: the working set of one y/x step, B·nx·M or B·Q values, stays within a CPU's L2 cache
-    step = max(1, _CACHE_ELEMENTS // max(1, nx * len(pairs), q.shape[0], ny * nx * len(zs) // 8))
+    # particles per chunk: the working set of one y/x step stays within a CPU's L2 cache
+    step = max(1, _CACHE_ELEMENTS // max(1, nx * m, len(x_t) * (m if product else 1), ny * nx * len(zs) // 8))
     for s in range(0, p, step):
         gs = g[s : s + step]
         b = gs.shape[0]
@@ -73,20 +85,24 @@ def lattice_distances(grids: torch.Tensor, queries: torch.Tensor) -> torch.Tenso
         b_sel = below[..., fl.clamp(0, nz - 1)].masked_fill(fl < 0, -math.inf)  # (b, nx, ny, Kz)
         a_sel = above[..., cl.clamp(0, nz - 1)].masked_fill(cl > nz - 1, math.inf)
         g1 = torch.minimum((zs - b_sel) ** 2, (a_sel - zs) ** 2).permute(2, 0, 1, 3).contiguous()  # (ny, b, nx, Kz)
-        # y pass at the distinct (y, z) pairs; in place, one contiguous gather per y'
-        g2 = torch.full((b, nx, len(pairs)), math.inf, dtype=dtype, device=device)
-        tmp = torch.empty_like(g2)
+        g1 = g1 if product else g1[..., kz_t]  # (ny, b, nx, Kz) or (ny, b, nx, M)
+        # y pass: (b, nx, M) at the product's (y, z) columns or at the pairs
+        g2 = torch.full((b, nx, m), math.inf, dtype=dtype, device=device)
         for y in range(ny):
-            torch.index_select(g1[y], 2, kz_m, out=tmp)
-            torch.minimum(g2, tmp.add_(cy[y]), out=g2)
-        # x pass at the queries
+            src = g1[y].unsqueeze(2).expand(b, nx, len(ys), len(zs)).reshape(b, nx, m) if product else g1[y]
+            torch.minimum(g2, src + cy[y], out=g2)
         g2 = g2.permute(1, 0, 2).contiguous()  # (nx, b, M)
-        d = torch.full((b, q.shape[0]), math.inf, dtype=dtype, device=device)
-        tmp = torch.empty_like(d)
-        for x in range(nx):
-            torch.index_select(g2[x], 1, yz_of, out=tmp)
-            torch.minimum(d, tmp.add_(cx[x]), out=d)
-        out[s : s + step] = d
+        # x pass: the product grid (b, Kx, M), then one gather; or straight at the queries (b, Q)
+        if product:
+            d3 = torch.full((b, len(xs), m), math.inf, dtype=dtype, device=device)
+            for x in range(nx):
+                torch.minimum(d3, g2[x][:, None, :] + cx[x][:, None], out=d3)
+            out[s : s + step] = d3.reshape(b, -1)[:, row_of]
+        else:
+            d = torch.full((b, q.shape[0]), math.inf, dtype=dtype, device=device)
+            for x in range(nx):
+                torch.minimum(d, g2[x][:, col_of] + cx[x], out=d)
+            out[s : s + step] = d
     return out
 
 
