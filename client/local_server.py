@@ -112,14 +112,14 @@ class ServerProcess:
     ) -> Self:
         """`clasp serve` on 127.0.0.1 with free ports (unless given) plus `args` (``--models``, ``--log-level`` …).
 
-        Without `state_dir` the server gets a temporary directory (state and, without `log_path`, its log),
-        removed on close. With `zenoh` off it runs HTTP only (``--no-zenoh``).
+        Without `state_dir` the server gets a temporary directory, removed on close, for its state and (without
+        `log_path`) its log; a given `state_dir` holds the log by default. With `zenoh` off it runs HTTP only.
         """
         temporary = None
-        if state_dir is None or log_path is None:
+        if state_dir is None:
             temporary = Path(tempfile.mkdtemp(prefix="clasp-serve-"))
-            state_dir = state_dir or temporary / "state"
-            log_path = log_path or temporary / "server.log"
+            state_dir = temporary / "state"
+        log_path = log_path or (temporary or state_dir) / "server.log"
         port = port or free_port()
         command = [*SERVE, "--host", "127.0.0.1", "--port", str(port), "--state-dir", str(state_dir)]
         endpoint = ""

@@ -54,7 +54,9 @@ def test_kill9_and_a_restart_on_the_same_log_keep_both_runs(tmp_path: Path) -> N
     assert log.read_text().splitlines() == ["run 1", "run 2"]
 
 
-def test_serve_builds_the_command_and_cleans_its_temporary_directory(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_serve_builds_the_command_and_cleans_its_temporary_directory(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
     monkeypatch.setenv("CLASP_API_TOKEN", "leak")
     monkeypatch.setenv("ZENOH_CONFIG", "/nowhere.json5")
     env = isolated_env({"CLASP_TORCH_THREADS": "1"})
@@ -70,3 +72,8 @@ def test_serve_builds_the_command_and_cleans_its_temporary_directory(monkeypatch
     http_only = ServerProcess.serve(zenoh=False)
     assert "--no-zenoh" in http_only.command and http_only.zenoh_endpoint == ""
     http_only.close()
+    kept = ServerProcess.serve(state_dir=tmp_path / "state")  # the caller's directory: its log, never removed
+    assert kept.log_path == tmp_path / "state" / "server.log"
+    (tmp_path / "state").mkdir()
+    kept.close()
+    assert (tmp_path / "state").is_dir()
