@@ -45,14 +45,16 @@ def load_bench_model(model_name: str, device: str):
         return build_untrained("pssnet", "tiny", device=device), label
 
 
-def standard_belief(model, particles: int, seed: int, device: str, objects: int = 1, **overrides) -> SceneBelief:
+def standard_belief(
+    model, particles: int, seed: int, device: str, objects: int = 1, method: str = "clasp", **overrides
+) -> SceneBelief:
     """The standard update's initial belief: the deep box (scaled to the model's resolution), `objects` copies of
     it in one frame (so every object's grid holds the contact and projection runs once per object)."""
     scene = scenario_for(model)
     objs = [ObjectInput(f"box{k}" if objects > 1 else "box", scene.frame, scene.known_occupied, scene.known_free)
             for k in range(objects)]  # fmt: skip
     settings = settings_for_model(model, **overrides)
-    return SceneBelief(model, "clasp", objs, num_particles=particles, seed=seed, settings=settings, device=device)
+    return SceneBelief(model, method, objs, num_particles=particles, seed=seed, settings=settings, device=device)
 
 
 def scenario_for(model) -> DeepBox:

@@ -7,7 +7,8 @@ bytes the belief holds (`SceneBelief.resident_bytes`).
 
 `scaling_bench` measures the same figures while varying one axis of the standard update at a time: particles
 (10, 100, 1000), grid resolution (32³, 64³: both untrained builds of the shipped CPU config, since no 32³ weights
-exist: a fair pair, but its projection steps are not a trained net's), and objects (1, 2, 4 copies of the box in
+exist: a fair pair, but its projection steps are not a trained net's, and method `clasp_accept_failed` keeps the
+particles it fails, so the queries after it see all of them), and objects (1, 2, 4 copies of the box in
 one frame, so each object's projection runs). `format_markdown` turns it into the table of docs/PERFORMANCE.md
 with the command, commit and machine that produced it.
 """
@@ -31,10 +32,10 @@ from server.models import build_untrained, resolve_device
 __all__ = ["format_markdown", "format_update", "machine", "scaling_bench", "update_bench"]
 
 
-def measure(model, particles: int, objects: int, seed: int, device: str) -> dict[str, Any]:
+def measure(model, particles: int, objects: int, seed: int, device: str, method: str = "clasp") -> dict[str, Any]:
     """One standard update on a fresh belief and the queries after it; seconds and bytes."""
     scene = scenario_for(model)
-    belief = standard_belief(model, particles, seed, device, objects=objects)
+    belief = standard_belief(model, particles, seed, device, objects=objects, method=method)
     t0 = time.perf_counter()
     result = belief.update([scene.sweep], [scene.contacts[0]])
     t1 = time.perf_counter()
@@ -127,13 +128,13 @@ def scaling_bench(
     plan += [("objects", 100, 64, k) for k in objects]
     rows = []
     for axis, n, res, k in plan:
-        if axis == "resolution":
-            model = build_untrained("pssnet", "cpu", resolution=res, device=device)
-            name = f"untrained cpu config, {res}³"
+        if axis == "resolution":  # untrained nets fail most projections: keep them, so queries see every particle
+            model, method = build_untrained("pssnet", "cpu", resolution=res, device=device), "clasp_accept_failed"
+            name = f"untrained cpu config {res}³, {method}"
         else:
-            model, name = trained, label
+            model, name, method = trained, label, "clasp"
         say(f"{axis}: {n} particles, {res}³, {k} object(s) …")
-        row = measure(model, n, k, seed, device)
+        row = measure(model, n, k, seed, device, method)
         rows.append({"axis": axis, "particles": n, "resolution": res, "objects": k, "model": name, **row})
     return {"device": device, "threads": torch.get_num_threads(), "seed": seed, "machine": machine(), "rows": rows}
 

@@ -25,6 +25,7 @@ from server.belief.metrics import nn_distances
 from shared.geometry import Frame
 
 _LATTICE_TOL = 1e-6  # a query within this many voxels of a centre is that centre (world → voxel rounding)
+_PARTICLE_CHUNK = 64  # particles per block of chamfer_batch: bounds its memory at 1000 particles
 _CACHE_ELEMENTS = 1 << 18  # values in one step's working set (1 MiB of float32)
 
 
@@ -141,14 +142,11 @@ def chamfer_batch(
     p = parts[0][0].shape[0] if parts else 0
     points = [np.asarray(t, dtype=np.float64).reshape(-1, 3) for t, _ in truth]
     all_truth = np.concatenate(points) if points else np.zeros((0, 3))
-    count = torch.zeros(p, dtype=torch.float64)
-    to_truth = torch.zeros(p, dtype=torch.float64)  # Σ over each particle's voxels of the distance to the truth
-    to_mine = torch.full((p, len(all_truth)), math.inf, dtype=torch.float64)
+    # particle → truth: the distance from every voxel any particle occupies to the truth, once per object
+    unions = []
     for grids, frame in parts:
-        flat = grids.reshape(p, -1)
-        union = torch.nonzero(_any0(flat)).flatten()
-        used = flat.view(torch.uint8).index_select(1, union).double().cpu()  # (P, |U|)
-        count += used.sum(1)
+        union = torch.nonzero(_any0(grids.reshape(p, -1))).flatten()
+        d = torch.zeros(len(union), dtype=torch.float64)  # unused when the truth is empty
         if union.numel() and len(all_truth):
             centres = frame.to_world(np.stack(np.unravel_index(union.cpu().numpy(), frame.shape), 1))
             d = torch.full((len(centres),), math.inf, dtype=torch.float64)
@@ -158,16 +156,24 @@ def chamfer_batch(
                     d = torch.minimum(d, distances_to(target, truth_frame, centres)[0].cpu())
                 else:
                     d = torch.minimum(d, _brute(centres, pts))
-            to_truth += used @ d  # d is finite: some truth object is non-empty
-        if len(all_truth):
-            to_mine = torch.minimum(to_mine, distances_to(grids, frame, all_truth).cpu())
+        unions.append((union, d.to(grids.device)))  # d is finite: some truth object is non-empty
     out = np.empty(p)
-    for i in range(p):
-        n_mine, n_truth = float(count[i]), len(all_truth)
-        if n_mine == 0 and n_truth == 0:
-            out[i] = 0.0
-        elif n_mine == 0 or n_truth == 0:
-            out[i] = math.inf
-        else:
-            out[i] = float(to_truth[i]) / n_mine + float(to_mine[i].mean())
+    for s in range(0, p, _PARTICLE_CHUNK):  # chunks bound the (particles × voxels) and (particles × truth) blocks
+        rows = slice(s, min(p, s + _PARTICLE_CHUNK))
+        count, to_truth = 0.0, 0.0
+        to_mine = torch.full((rows.stop - s, len(all_truth)), math.inf, dtype=torch.float64)
+        for (grids, frame), (union, d) in zip(parts, unions, strict=True):
+            used = grids[rows].reshape(rows.stop - s, -1).view(torch.uint8).index_select(1, union).double()
+            count = count + used.sum(1).cpu()
+            to_truth = to_truth + (used @ d).cpu()
+            if len(all_truth):
+                to_mine = torch.minimum(to_mine, distances_to(grids[rows], frame, all_truth).cpu())
+        n_mine = torch.as_tensor(count, dtype=torch.float64).expand(rows.stop - s)
+        for i in range(rows.stop - s):
+            if n_mine[i] == 0 and len(all_truth) == 0:
+                out[s + i] = 0.0
+            elif n_mine[i] == 0 or len(all_truth) == 0:
+                out[s + i] = math.inf
+            else:
+                out[s + i] = float(to_truth[i]) / float(n_mine[i]) + float(to_mine[i].mean())
     return out

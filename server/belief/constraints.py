@@ -5,8 +5,9 @@ object's grid. A CHS is "the robot's occupied voxels at the contact configuratio
 (DESIGN §3), and known free space keeps growing, so the engine stores the raw contact occupancy and subtracts the
 free space at use time: a later sweep shrinks every earlier CHS, as it should.
 
-Masks are flat index arrays (int64, C order) rather than dense grids: the projection losses gather W only there,
-which is what a later sparse decode needs, and they are small to keep per scene.
+The projection reads masks as flat index arrays (int64, C order): the losses gather W only there, which is what
+the sparse decode needs. Contacts are held as packed bits (1 bit per voxel, 32 KiB at 64³) since a scene keeps
+every one for good: dense bool grids cost 8× that per contact and object (docs/PERFORMANCE.md, resident memory).
 """
 
 from __future__ import annotations
@@ -50,17 +51,18 @@ def unpack(bits: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
 class ObjectConstraints:
     """Everything known about one object's grid: vision (fixed at creation) and robot (accumulated).
 
-    `contacts[k]` is the raw robot occupancy of scene contact k inside this grid (before subtracting free space);
-    it may be empty when contact k's robot lies outside this grid. `true_contacts[k]` is the true contacted object
-    voxels (evaluation-only input for `direct_edit`/`ood`), empty when not supplied.
+    `contacts[k]` is the raw robot occupancy of scene contact k inside this grid (before subtracting free space),
+    as `pack`ed bits (read it with `contact(k)`); it may be empty when contact k's robot lies outside this grid.
+    `true_contacts[k]` (packed, `true_contact(k)`) is the true contacted object voxels (evaluation-only input for
+    `direct_edit`/`ood`), empty when not supplied.
     """
 
     frame: Frame
     vision_occupied: np.ndarray  # (X, Y, Z) bool
     vision_free: np.ndarray  # (X, Y, Z) bool
     robot_free: np.ndarray = None  # (X, Y, Z) bool, accumulated sweeps
-    contacts: list[np.ndarray] = field(default_factory=list)  # raw robot occupancy per contact, bool grids
-    true_contacts: list[np.ndarray] = field(default_factory=list)  # bool grids
+    contacts: list[np.ndarray] = field(default_factory=list)  # raw robot occupancy per contact, packed bits
+    true_contacts: list[np.ndarray] = field(default_factory=list)  # packed bits
 
     def __post_init__(self) -> None:
         if self.robot_free is None:
@@ -71,14 +73,22 @@ class ObjectConstraints:
         """Vision free ∪ robot free: what every CHS has subtracted."""
         return self.vision_free | self.robot_free
 
+    def contact(self, k: int) -> np.ndarray:
+        """(X, Y, Z) bool: the raw robot occupancy of contact k."""
+        return unpack(self.contacts[k], self.frame.shape)
+
+    def true_contact(self, k: int) -> np.ndarray:
+        """(X, Y, Z) bool: the true object voxels contact k touched (all False when not supplied)."""
+        return unpack(self.true_contacts[k], self.frame.shape)
+
     def chs(self, k: int) -> np.ndarray:
         """(X, Y, Z) bool: CHS of contact k in this grid = raw contact occupancy minus all known free space."""
-        return self.contacts[k] & ~self.known_free
+        return self.contact(k) & ~self.known_free
 
     def chs_flat(self) -> list[np.ndarray]:
         """Flat indices of every CHS, in contact order."""
         free = self.known_free
-        return [flat(c & ~free) for c in self.contacts]
+        return [flat(self.contact(k) & ~free) for k in range(len(self.contacts))]
 
     def free_flat(self) -> np.ndarray:
         """Flat indices of the robot-known-free voxels: the set L_free and the satisfaction test run over."""
@@ -102,8 +112,8 @@ class ObjectConstraints:
         for pts in free:
             self.robot_free |= points_to_mask(self.frame, pts)
         for k, pts in enumerate(contacts):
-            self.contacts.append(points_to_mask(self.frame, pts))
+            self.contacts.append(pack(points_to_mask(self.frame, pts)))
             if true_contacts is not None and k < len(true_contacts) and true_contacts[k] is not None:
-                self.true_contacts.append(points_to_mask(self.frame, true_contacts[k]))
+                self.true_contacts.append(pack(points_to_mask(self.frame, true_contacts[k])))
             else:
-                self.true_contacts.append(np.zeros(self.frame.shape, dtype=bool))
+                self.true_contacts.append(pack(np.zeros(self.frame.shape, dtype=bool)))

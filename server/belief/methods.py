@@ -237,10 +237,10 @@ def direct_edit(ctx: Context, st: BeliefState, rows: np.ndarray) -> None:
     st.edited[:, rows] = True
     n_contacts = st.assign.shape[0]
     for k in range(n_contacts):
-        truth = [j for j in range(st.num_objects) if ctx.objects[j].true_contacts[k].any()]
+        truth = [j for j in range(st.num_objects) if ctx.objects[j].true_contacts[k].any()]  # packed: any bit
         if truth:
             for j in truth:
-                voxels = np.flatnonzero(ctx.objects[j].true_contacts[k].ravel())
+                voxels = np.flatnonzero(ctx.objects[j].true_contact(k).ravel())
                 for i in rows:
                     st.added[j][i] = np.union1d(st.added[j][i], voxels)
                 st.assign[k, rows, j] = True
@@ -272,8 +272,8 @@ def _ood(ctx: Context, st: BeliefState) -> None:
     """Re-encode each object with the robot's information as if it were vision, then resample every particle."""
     for j, obj in enumerate(ctx.objects):
         occ = obj.vision_occupied.copy()
-        for t in obj.true_contacts:
-            occ |= t
+        for k in range(len(obj.true_contacts)):
+            occ |= obj.true_contact(k)
         free = obj.known_free & ~occ
         with torch.no_grad():
             mean, logvar = ctx.model.encode(

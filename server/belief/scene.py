@@ -172,10 +172,10 @@ class SceneBelief:
             "vision_free": np.stack([pack(o.vision_free) for o in self._objects]),
             "robot_free": np.stack([pack(o.robot_free) for o in self._objects]),
             "contacts": np.array(
-                [[pack(o.contacts[k]) for k in range(len(o.contacts))] for o in self._objects], dtype=np.uint8
+                [[o.contacts[k] for k in range(len(o.contacts))] for o in self._objects], dtype=np.uint8
             ),
             "true_contacts": np.array(
-                [[pack(o.true_contacts[k]) for k in range(len(o.contacts))] for o in self._objects], dtype=np.uint8
+                [[o.true_contacts[k] for k in range(len(o.contacts))] for o in self._objects], dtype=np.uint8
             ),
             "latents": st.latents.copy(),
             "alive": st.alive.copy(),
@@ -221,8 +221,8 @@ class SceneBelief:
             )
             o.robot_free = unpack(state["robot_free"][a], f.shape)
             k = contacts.shape[1] if contacts.ndim >= 2 else 0
-            o.contacts = [unpack(contacts[a, i], f.shape) for i in range(k)]
-            o.true_contacts = [unpack(trues[a, i], f.shape) for i in range(k)]
+            o.contacts = [np.array(contacts[a, i], dtype=np.uint8) for i in range(k)]
+            o.true_contacts = [np.array(trues[a, i], dtype=np.uint8) for i in range(k)]
             self._objects.append(o)
         lens = np.asarray(state["added_len"])
         flat_added = np.asarray(state["added"], dtype=np.int64)
