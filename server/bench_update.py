@@ -140,7 +140,8 @@ def scaling_bench(
 
 
 def machine() -> dict[str, Any]:
-    """Where a figure was measured: CPU model, cores, load, torch, commit (with '+dirty' for local changes)."""
+    """Where a figure was measured: CPU model, cores, load, torch, commit ('+dirty' when the engine or the benches
+    have uncommitted changes)."""
     model = platform.processor() or platform.machine()
     try:
         text = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
@@ -149,7 +150,8 @@ def machine() -> dict[str, Any]:
         pass
     root = Path(__file__).resolve().parent.parent
     commit = _git(root, "rev-parse", "--short", "HEAD")
-    if commit and _git(root, "status", "--porcelain", "--untracked-files=no", "--", "server"):
+    engine = ("server/belief", "server/nets", "server/models.py", "server/bench.py", "server/bench_update.py")
+    if commit and _git(root, "status", "--porcelain", "--untracked-files=no", "--", *engine):
         commit += "+dirty"
     return {
         "cpu": model,
