@@ -395,7 +395,9 @@ def update(
 
 @bench_app.command()
 def scaling(
-    markdown: bool = typer.Option(False, "--markdown", help="Print the docs/PERFORMANCE.md table."),
+    markdown: bool = typer.Option(
+        False, "--markdown", help="Print the docs/PERFORMANCE.md table (also what prints without --json)."
+    ),
     json_out: bool = typer.Option(False, "--json", help="Print the figures as one JSON object."),
     model: str = typer.Option("aab", help="Shipped model of the particle and object rows."),
     particles: list[int] = typer.Option([10, 100, 1000], help="Particle counts, repeatable (1000 takes ~a minute)."),
@@ -416,7 +418,7 @@ def scaling(
         model, particles, resolution, objects, seed=seed, device=device, threads=threads,
         progress=lambda msg: typer.echo(msg, err=True),
     )  # fmt: skip
-    if json_out:
+    if json_out and not markdown:
         typer.echo(json.dumps(result))
     else:
         typer.echo(format_markdown(result, shlex.join(["clasp", *sys.argv[1:]])))

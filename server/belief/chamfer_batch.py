@@ -130,50 +130,58 @@ def _brute(a: np.ndarray, b: np.ndarray) -> torch.Tensor:
 
 
 def chamfer_batch(
-    parts: list[tuple[torch.Tensor, Frame]], truth: list[tuple[np.ndarray, np.ndarray | None]]
+    parts: list[tuple[np.ndarray, Frame]],
+    truth: list[tuple[np.ndarray, np.ndarray | None]],
+    device: torch.device | str = "cpu",
 ) -> np.ndarray:
     """Scene Chamfer distance (metres) of every particle against one truth: (P,) float64.
 
-    parts: per object, (P, X, Y, Z) bool grids of the P particles in that object's frame. truth: per object (same
-    order), its true occupied world points (N, 3) and, when those are exactly centres of that object's frame, their
-    bool grid there (else None: the distance to them is then brute force, exact). The scene is the union of its
-    objects (DESIGN §3); empty sets as in `metrics.chamfer`: both empty 0, one empty inf.
+    parts: per object, the P particles' grids in that object's frame as packed bits (P, ⌈V/8⌉) uint8, C order:
+    the belief's cache format, unpacked here 64 particles at a time so 1000 particles never hold 1000 dense grids.
+    truth: per object (same order), its true occupied world points (N, 3) and, when those are exactly centres of
+    that object's frame, their bool grid there (else None: the distance to them is then brute force, exact). The
+    scene is the union of its objects (DESIGN §3); empty sets as in `metrics.chamfer`: both empty 0, one empty inf.
     """
     p = parts[0][0].shape[0] if parts else 0
     points = [np.asarray(t, dtype=np.float64).reshape(-1, 3) for t, _ in truth]
     all_truth = np.concatenate(points) if points else np.zeros((0, 3))
     # particle → truth: the distance from every voxel any particle occupies to the truth, once per object
     unions = []
-    for grids, frame in parts:
-        union = torch.nonzero(_any0(grids.reshape(p, -1))).flatten()
+    for packed, frame in parts:
+        v = int(np.prod(frame.shape))
+        union_np = np.flatnonzero(np.unpackbits(np.bitwise_or.reduce(packed, axis=0), count=v)) if p else []
+        union = torch.as_tensor(np.asarray(union_np, dtype=np.int64), device=device)
         d = torch.zeros(len(union), dtype=torch.float64)  # unused when the truth is empty
         if union.numel() and len(all_truth):
-            centres = frame.to_world(np.stack(np.unravel_index(union.cpu().numpy(), frame.shape), 1))
+            centres = frame.to_world(np.stack(np.unravel_index(union_np, frame.shape), 1))
             d = torch.full((len(centres),), math.inf, dtype=torch.float64)
             for (pts, grid), (_, truth_frame) in zip(truth, parts, strict=True):
                 if grid is not None:
-                    target = torch.as_tensor(grid, device=grids.device)[None]
+                    target = torch.as_tensor(grid, device=device)[None]
                     d = torch.minimum(d, distances_to(target, truth_frame, centres)[0].cpu())
                 else:
                     d = torch.minimum(d, _brute(centres, pts))
-        unions.append((union, d.to(grids.device)))  # d is finite: some truth object is non-empty
+        unions.append((union, d.to(device)))  # d is finite: some truth object is non-empty
     out = np.empty(p)
     for s in range(0, p, _PARTICLE_CHUNK):  # chunks bound the (particles × voxels) and (particles × truth) blocks
         rows = slice(s, min(p, s + _PARTICLE_CHUNK))
-        count, to_truth = 0.0, 0.0
-        to_mine = torch.full((rows.stop - s, len(all_truth)), math.inf, dtype=torch.float64)
-        for (grids, frame), (union, d) in zip(parts, unions, strict=True):
-            used = grids[rows].reshape(rows.stop - s, -1).view(torch.uint8).index_select(1, union).double()
-            count = count + used.sum(1).cpu()
-            to_truth = to_truth + (used @ d).cpu()
+        b = rows.stop - s
+        count, to_truth = torch.zeros(b, dtype=torch.float64), torch.zeros(b, dtype=torch.float64)
+        to_mine = torch.full((b, len(all_truth)), math.inf, dtype=torch.float64)
+        for (packed, frame), (union, d) in zip(parts, unions, strict=True):
+            flat = np.unpackbits(packed[rows], axis=1, count=int(np.prod(frame.shape)))  # (b, V) uint8 0/1
+            grids = torch.from_numpy(flat).to(device)
+            used = grids.index_select(1, union).double()  # (b, |U|)
+            count += used.sum(1).cpu()
+            to_truth += (used @ d).cpu()
             if len(all_truth):
-                to_mine = torch.minimum(to_mine, distances_to(grids[rows], frame, all_truth).cpu())
-        n_mine = torch.as_tensor(count, dtype=torch.float64).expand(rows.stop - s)
-        for i in range(rows.stop - s):
-            if n_mine[i] == 0 and len(all_truth) == 0:
+                dist = distances_to(grids.view(torch.bool).reshape(b, *frame.shape), frame, all_truth)
+                to_mine = torch.minimum(to_mine, dist.cpu())
+        for i in range(b):
+            if count[i] == 0 and len(all_truth) == 0:
                 out[s + i] = 0.0
-            elif n_mine[i] == 0 or len(all_truth) == 0:
+            elif count[i] == 0 or len(all_truth) == 0:
                 out[s + i] = math.inf
             else:
-                out[s + i] = float(to_truth[i]) / float(n_mine[i]) + float(to_mine[i].mean())
+                out[s + i] = float(to_truth[i]) / float(count[i]) + float(to_mine[i].mean())
     return out

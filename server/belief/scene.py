@@ -373,14 +373,11 @@ class SceneBelief:
             if not np.all(np.isfinite(p)):
                 raise ValueError(f"truth for {oid!r} contains NaN or infinite coordinates")
         index = {oid: j for j, oid in enumerate(self.object_ids)}
-        rows, _ = self._decoded()
+        rows, packed = self._decoded()
         frames = [self.frames[index[o]] for o in names]
-        parts = [
-            (torch.as_tensor(self._grids(index[o]), device=self.device).reshape(rows.size, *f.shape), f)
-            for o, f in zip(names, frames, strict=True)
-        ]
+        parts = [(packed[index[o]], f) for o, f in zip(names, frames, strict=True)]
         lattice = [(pts[o], points_on_lattice(pts[o], f)) for o, f in zip(names, frames, strict=True)]
-        cds = list(chamfer_batch(parts, lattice)) if rows.size else []
+        cds = list(chamfer_batch(parts, lattice, self.device)) if rows.size else []
         if not cds:
             return 0.0, [], float("inf")
         inv = [0.0 if not np.isfinite(c) else 1.0 / max(c, 1e-12) for c in cds]
