@@ -3,7 +3,8 @@
 `update_bench` repeats the standard update (the deep box, one sweep + one contact, `clasp`, batched backend) on a
 fresh belief from the same seed and reports the median wall time, then the first query after it (which fills
 the decoded cache: one dense decode per object), a cached `samples(10)`, a `likelihood` of the true scene, and the
-bytes the belief holds (`SceneBelief.resident_bytes`).
+bytes the belief holds (`SceneBelief.resident_bytes`); on its last run, the dense decode and the likelihood also
+their former way, side by side, with how far the results differ.
 
 `scaling_bench` measures the same figures while varying one axis of the standard update at a time: particles
 (10, 100, 1000), grid resolution (32³, 64³: both untrained builds of the shipped CPU config, since no 32³ weights
@@ -32,8 +33,11 @@ from server.models import build_untrained, resolve_device
 __all__ = ["format_markdown", "format_update", "machine", "scaling_bench", "update_bench"]
 
 
-def measure(model, particles: int, objects: int, seed: int, device: str, method: str = "clasp") -> dict[str, Any]:
-    """One standard update on a fresh belief and the queries after it; seconds and bytes."""
+def measure(
+    model, particles: int, objects: int, seed: int, device: str, method: str = "clasp", reference: bool = False
+) -> dict[str, Any]:
+    """One standard update on a fresh belief and the queries after it; seconds and bytes. With `reference`, also
+    the former ways of the two queries on the same belief, side by side (`reference_queries`)."""
     scene = scenario_for(model)
     belief = standard_belief(model, particles, seed, device, objects=objects, method=method)
     t0 = time.perf_counter()
@@ -46,7 +50,9 @@ def measure(model, particles: int, objects: int, seed: int, device: str, method:
     belief.likelihood({oid: scene.truth_points() for oid in belief.object_ids})
     t4 = time.perf_counter()
     mem = belief.resident_bytes()
+    extra = reference_queries(belief, scene) if reference else {}
     return {
+        **extra,
         "update_s": t1 - t0,
         "first_query_s": t2 - t1,
         "samples_s": t3 - t2,
@@ -55,6 +61,46 @@ def measure(model, particles: int, objects: int, seed: int, device: str, method:
         "steps_mean": result.steps_mean,
         "resident_bytes": mem["total"],
         "resident": mem,
+    }
+
+
+def reference_queries(belief, scene) -> dict[str, Any]:
+    """The baselines the fast queries replaced, timed on `belief` as it is now: the dense decode as
+    `model.decode` over chunks of 32 (what filled the cache before `server.belief.decode`), and the likelihood as
+    one `metrics.chamfer_scene` per particle against the truth's distance transform (before `chamfer_batch`);
+    with the largest relative difference of the per-particle Chamfer distances and of the thresholded voxels."""
+    import numpy as np
+
+    from server.belief.decode import occupied
+    from server.belief.metrics import GridTarget, chamfer_scene, points_on_lattice
+
+    rows, _ = belief._decoded()
+    z = torch.as_tensor(belief._state.latents[0, rows], device=belief.device)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        dense = [belief.model.decode(z[s : s + 32]).reshape(len(z[s : s + 32]), -1) > 0 for s in range(0, len(z), 32)]
+    t1 = time.perf_counter()
+    fast = occupied(belief.model, z)
+    t2 = time.perf_counter()
+    ref_grid = torch.cat(dense) if dense else fast
+    truth = {oid: scene.truth_points() for oid in belief.object_ids}
+    _, cds, _ = belief.likelihood(truth)
+    frames = belief.frames
+    targets = [GridTarget(points_on_lattice(truth[o], f), f) for o, f in zip(belief.object_ids, frames, strict=True)]
+    t3 = time.perf_counter()
+    ref_cds = []
+    for p in range(rows.size):
+        parts = [(belief._grids(j, [p])[0].reshape(f.shape), f) for j, f in enumerate(frames)]
+        ref_cds.append(chamfer_scene(parts, targets))
+    t4 = time.perf_counter()
+    a, b = np.asarray(cds), np.asarray(ref_cds)
+    finite = np.isfinite(a) & np.isfinite(b)
+    return {
+        "decode_reference_s": t1 - t0,
+        "decode_s": t2 - t1,
+        "decode_voxels_differing": int((ref_grid != fast).sum()),
+        "likelihood_reference_s": t4 - t3,
+        "likelihood_max_rel_diff": float(np.max(np.abs(a - b)[finite] / b[finite], initial=0.0)),
     }
 
 
@@ -72,8 +118,9 @@ def update_bench(
         torch.set_num_threads(threads)
     device = str(resolve_device(device))
     model, label = load_bench_model(model_name, device)
-    runs = [measure(model, particles, objects, seed, device) for _ in range(repeats)]
+    runs = [measure(model, particles, objects, seed, device, reference=i == repeats - 1) for i in range(repeats)]
     timings = ("update_s", "first_query_s", "samples_s", "likelihood_s")
+    ref_keys = ("decode_reference_s", "decode_s", "decode_voxels_differing", "likelihood_reference_s")
     return {
         "model": label,
         "particles": particles,
@@ -88,6 +135,7 @@ def update_bench(
         "steps_mean": runs[-1]["steps_mean"],
         "resident_bytes": runs[-1]["resident_bytes"],
         "resident": runs[-1]["resident"],
+        **{k: runs[-1][k] for k in (*ref_keys, "likelihood_max_rel_diff")},
     }
 
 
@@ -101,6 +149,11 @@ def format_update(r: dict[str, Any]) -> str:
             f"first query     {r['first_query_s']:8.3f} s   (fills the decoded cache)",
             f"samples(10)     {1000 * r['samples_s']:8.1f} ms  (cached)",
             f"likelihood      {1000 * r['likelihood_s']:8.1f} ms  ({r['kept']} particles)",
+            "side by side on the last run's belief (object 1 decode; likelihood of all objects):",
+            f"  dense decode  {r['decode_s']:8.3f} s   vs {r['decode_reference_s']:.3f} s model.decode ×32 "
+            f"({r['decode_voxels_differing']} voxels differ)",
+            f"  likelihood    {r['likelihood_s']:8.3f} s   vs {r['likelihood_reference_s']:.3f} s chamfer_scene "
+            f"per particle (max rel. diff {r['likelihood_max_rel_diff']:.1e})",
             f"resident        {mem['total'] / 2**20:8.2f} MiB (state {mem['state'] / 2**20:.2f}, constraints "
             f"{mem['constraints'] / 2**20:.2f}, cache {mem['cache'] / 2**20:.2f})",
         ]

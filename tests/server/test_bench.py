@@ -46,6 +46,9 @@ def test_update_bench_medians_and_memory() -> None:
     mem = r["resident"]
     assert mem["total"] == mem["state"] + mem["constraints"] + mem["cache"] == r["resident_bytes"]
     assert mem["cache"] >= 2 * r["kept"] * 64**3 // 8  # packed bits of every kept particle of both objects
+    assert r["likelihood_max_rel_diff"] < 1e-6  # the batched Chamfer is the reference's, to float rounding
+    assert r["decode_voxels_differing"] <= 1e-5 * r["kept"] * 64**3  # the fast decode is the network's
+    assert r["decode_reference_s"] > 0 and r["likelihood_reference_s"] > 0
     assert "resident" in format_update(r)
     json.dumps(r)
 
