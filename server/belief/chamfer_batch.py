@@ -87,22 +87,28 @@ def lattice_distances(grids: torch.Tensor, queries: torch.Tensor) -> torch.Tenso
         a_sel = above[..., cl.clamp(0, nz - 1)].masked_fill(cl > nz - 1, math.inf)
         g1 = torch.minimum((zs - b_sel) ** 2, (a_sel - zs) ** 2).permute(2, 0, 1, 3).contiguous()  # (ny, b, nx, Kz)
         g1 = g1 if product else g1[..., kz_t]  # (ny, b, nx, Kz) or (ny, b, nx, M)
-        # y pass: (b, nx, M) at the product's (y, z) columns or at the pairs
-        g2 = torch.full((b, nx, m), math.inf, dtype=dtype, device=device)
+        # y pass: (b, nx, M) at the product's (y, z) columns or at the pairs; in place, no allocation per step
+        if product:
+            g2 = torch.full((b, nx, len(ys), len(zs)), math.inf, dtype=dtype, device=device)
+            tmp, src, cost = torch.empty_like(g2), g1.unsqueeze(3), cy.view(ny, len(ys), len(zs))[..., :1]
+        else:
+            g2 = torch.full((b, nx, m), math.inf, dtype=dtype, device=device)
+            tmp, src, cost = torch.empty_like(g2), g1, cy
         for y in range(ny):
-            src = g1[y].unsqueeze(2).expand(b, nx, len(ys), len(zs)).reshape(b, nx, m) if product else g1[y]
-            torch.minimum(g2, src + cy[y], out=g2)
-        g2 = g2.permute(1, 0, 2).contiguous()  # (nx, b, M)
+            torch.minimum(g2, torch.add(src[y], cost[y], out=tmp), out=g2)
+        g2 = g2.reshape(b, nx, m).permute(1, 0, 2).contiguous()  # (nx, b, M)
         # x pass: the product grid (b, Kx, M), then one gather; or straight at the queries (b, Q)
         if product:
-            d3 = torch.full((b, len(xs), m), math.inf, dtype=dtype, device=device)
+            d = torch.full((b, len(xs), m), math.inf, dtype=dtype, device=device)
+            tmp = torch.empty_like(d)
             for x in range(nx):
-                torch.minimum(d3, g2[x][:, None, :] + cx[x][:, None], out=d3)
-            out[s : s + step] = d3.reshape(b, -1)[:, row_of]
+                torch.minimum(d, torch.add(g2[x][:, None, :], cx[x][:, None], out=tmp), out=d)
+            out[s : s + step] = d.reshape(b, -1)[:, row_of]
         else:
             d = torch.full((b, q.shape[0]), math.inf, dtype=dtype, device=device)
+            tmp = torch.empty_like(d)
             for x in range(nx):
-                torch.minimum(d, g2[x][:, col_of] + cx[x], out=d)
+                torch.minimum(d, torch.index_select(g2[x], 1, col_of, out=tmp).add_(cx[x]), out=d)
             out[s : s + step] = d
     return out
 
