@@ -11,6 +11,16 @@ including its convex-hull treatment of meshes, without reading mesh files or min
 Layout (metres, world z up): robot base at `ROBOT_BASE`; table top at `TABLE_TOP`, spanning x 0.10…0.70 and
 y −0.85…−0.15; objects on it near (0.40, −0.45), ~0.6 m from the base; the head camera (`sim_driver.camera`) at
 about object height looking along +x, so the objects' +x sides are the occluded ones.
+
+Two scenes are built for one experiment each (paper §5):
+- `deep_box` is deeper than vision believes: `DEEP_BOXES` cracker boxes back to back (36 cm along the view). The
+  `aab` prior of a 16 × 21 cm face draws depths of ~12…32 voxels (mean ~22; 3 boxes, 18 cm, sat inside that mass
+  and rejection kept a quarter of its particles), so contacts far behind the face leave rejection with nothing.
+  It stands `DEEP_OFFSET_X` nearer the camera so its back stays on the table (x ≤ 0.67 with the jitter) and
+  inside the object grid (face ~voxel 20 of 64 with noise, back ~56), still well inside the robot's reach.
+- `multi` puts the box and the mug `MULTI_GAP` apart in y, with one shared placement jitter so the gap holds for
+  every seed: a contact near the gap then lies in both objects' unseen space and may be explained by either,
+  which is what contact disambiguation (§4.3) decides. 12 cm apart, no contact was ever ambiguous.
 """
 
 from __future__ import annotations
@@ -48,6 +58,9 @@ MESH_SURFACE_BAND = 0.3
 
 # cracker box (issue 6): 16 cm wide (y), 6 cm deep along the view (x), 21 cm tall
 CRACKER_HALF = (0.03, 0.08, 0.105)
+DEEP_BOXES = 6  # deep_box: 36 cm deep, beyond every depth the aab prior draws for its face (see module doc)
+DEEP_OFFSET_X = -0.12  # deep_box's face nearer the camera: back at x 0.61…0.67 (table ends at 0.70)
+MULTI_GAP = 0.03  # metres between the box's −y side and the mug's +y side in `multi`
 
 SCENES = ("shallow_box", "deep_box", "mug", "pybullet_mug", "multi")
 
@@ -321,10 +334,16 @@ class World:
 
 # -- scenes --------------------------------------------------------------------------------------------------
 def _cracker(
-    world: World, rng: np.random.Generator, object_id: str, offset: tuple[float, float] = (0.0, 0.0), boxes: int = 1
+    world: World,
+    rng: np.random.Generator,
+    object_id: str,
+    offset: tuple[float, float] = (0.0, 0.0),
+    boxes: int = 1,
+    at: tuple[float, float] | None = None,
 ) -> SceneObject:
-    """`boxes` cracker boxes stacked back to back along the view (1: shallow_box, 3: deep_box)."""
-    x, y = world.site(rng, offset)
+    """`boxes` cracker boxes stacked back to back along the view (1: shallow_box, `DEEP_BOXES`: deep_box), the
+    visible face's centre at `at`, or at a seeded site `offset` from the nominal one."""
+    x, y = world.site(rng, offset) if at is None else at
     hx, _, hz = CRACKER_HALF
     parts = tuple(Part("box", CRACKER_HALF, ((2 * i - (boxes - 1)) * hx, 0.0, 0.0)) for i in range(boxes))
     centre = (x + (boxes - 1) * hx, y, TABLE_TOP + hz)  # the visible face stays where a single box's would be
@@ -365,9 +384,14 @@ def mug_parts() -> tuple[Part, ...]:
 
 
 def _mug(
-    world: World, rng: np.random.Generator, object_id: str, offset: tuple[float, float] = (0.0, 0.0)
+    world: World,
+    rng: np.random.Generator,
+    object_id: str,
+    offset: tuple[float, float] = (0.0, 0.0),
+    at: tuple[float, float] | None = None,
 ) -> SceneObject:
-    x, y = world.site(rng, offset)
+    """The procedural mug, its nearest point (on the −x side) at `at` or at a seeded site `offset` from nominal."""
+    x, y = world.site(rng, offset) if at is None else at
     yaw = float(rng.uniform(-0.2, 0.2))  # the handle stays behind the body
     position = (x + MUG_RADIUS, y, TABLE_TOP)
     parts = mug_parts()
@@ -385,10 +409,23 @@ def _pybullet_mug(world: World, rng: np.random.Generator, object_id: str) -> Sce
     return SceneObject(object_id, body, "pybullet_mug", position, yaw, (Part("mesh"),), mesh=mesh)
 
 
+def _multi(world: World, rng: np.random.Generator) -> list[SceneObject]:
+    """The cracker box (+y) and the mug (−y) `MULTI_GAP` apart, the pair centred on one seeded site.
+
+    One jitter moves both, so the gap is the same in every trial (two independent ±3 cm draws made it anything
+    from touching to 12 cm); the mug's front is level with the box's face, as in the old layout.
+    """
+    x, y = world.site(rng)
+    width = 2 * CRACKER_HALF[1] + MULTI_GAP + 2 * MUG_RADIUS
+    box_y = y + width / 2 - CRACKER_HALF[1]
+    mug_y = y - width / 2 + MUG_RADIUS
+    return [_cracker(world, rng, "box", at=(x, box_y)), _mug(world, rng, "mug", at=(x, mug_y))]
+
+
 _BUILDERS: dict[str, Callable[[World, np.random.Generator], list[SceneObject]]] = {
     "shallow_box": lambda w, rng: [_cracker(w, rng, "box")],
-    "deep_box": lambda w, rng: [_cracker(w, rng, "box", boxes=3)],
+    "deep_box": lambda w, rng: [_cracker(w, rng, "box", offset=(DEEP_OFFSET_X, 0.0), boxes=DEEP_BOXES)],
     "mug": lambda w, rng: [_mug(w, rng, "mug")],
     "pybullet_mug": lambda w, rng: [_pybullet_mug(w, rng, "mug")],
-    "multi": lambda w, rng: [_cracker(w, rng, "box", offset=(0.0, 0.12)), _mug(w, rng, "mug", offset=(0.0, -0.13))],
+    "multi": _multi,
 }

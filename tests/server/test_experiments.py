@@ -417,3 +417,30 @@ def test_ig_then_sweeps_turns_to_sweeps_when_ig_is_done_or_keeps_missing() -> No
     assert run(1, [False, True, True]) == ["ig", "sweep", "sweep"]  # IG done after one motion
     assert run(9, [True, False, True, False, False, True]) == ["ig", "ig", "ig", "ig", "ig", "sweep"]
     assert run(9, [False, False, False]) == ["ig", "ig", "sweep"]  # two misses in a row
+
+
+def test_ambiguity_report_lists_candidates_feasible_objects_and_assignments(one_thread: None) -> None:
+    """`server.eval.ambiguity`: a contact inside both objects' (unknown) grids is ambiguous and both can explain it;
+    CLASP gives each particle one of them, the no-disambiguation ablation both; a contact in one grid is not."""
+    from server.belief import ObjectInput
+    from server.eval.ambiguity import contact_ambiguity, markdown
+    from server.eval.replay import Step, Trial
+
+    frames = [Frame((0.0, 0.0, 0.0), 0.01, (16, 16, 16)), Frame((0.05, 0.03, 0.0), 0.01, (16, 16, 16))]
+    empty = np.zeros((16, 16, 16), dtype=bool)
+    objects = [ObjectInput(oid, f, empty, empty) for oid, f in zip("ab", frames, strict=True)]
+    both = frames[0].to_world(np.array([[7, 8, 8]]))  # voxel (2, 5, 8) of frame b: a box there can reach it
+    only_a = frames[0].to_world(np.array([[4, 8, 8]]))  # x 0.045: in front of frame b
+    assert frames[1].inside(frames[1].to_index(both)).all() and not frames[1].inside(frames[1].to_index(only_a)).any()
+    trial = Trial("multi", 0, 3, objects, {}, [Step([], [both], None), Step([], [only_a], None)], ["sweep*"] * 2)
+    rows = contact_ambiguity(trial, _BoxModel(), "clasp", particles=12)
+    assert [(r.observation, r.contact, r.motion) for r in rows] == [(1, 0, "sweep*"), (2, 1, "sweep*")]
+    first, second = rows
+    assert first.candidates == ("a", "b") and first.feasible == ("a", "b") and first.ambiguous
+    assert sum(first.assigned.values()) == first.particles_after > 0  # one object per surviving particle
+    assert second.candidates == second.feasible == ("a",) and not second.ambiguous
+    assert second.assigned == {"a": second.particles_after, "b": 0}
+    table = markdown(rows, "synthetic")
+    assert "| 1 | 0 | sweep* | a, b | a, b |" in table and "1 of 2 contacts had more than one feasible object" in table
+    ablation = contact_ambiguity(trial, _BoxModel(), "clasp_no_disambiguation", particles=12)[0]
+    assert ablation.ambiguous and ablation.assigned == {"a": ablation.particles_after, "b": ablation.particles_after}

@@ -137,3 +137,28 @@ def test_depth_creation_request_carries_the_image_and_labels(world: World) -> No
     labels = req.segmentation.to_array(image.camera.height, image.camera.width)
     points = req.depth_image.camera().backproject(depth, labels == world.objects[0].body)
     assert np.allclose(frame_around(points).origin, view.frame.origin, atol=1e-5)
+
+
+@pytest.mark.timeout(120)
+def test_multi_first_sweep_contact_lies_in_both_objects_unseen_space() -> None:
+    """multi's objects stand close enough that a contact can be either's (paper §4.3): the first scripted sweep
+    touches the mug, and its CHS (contact voxels minus vision's and the sweep's free space) reaches into the box's
+    grid too, so the belief has two candidate objects to disambiguate (12 cm apart it only ever had one)."""
+    fake = FakeBelief(n_particles=2)
+    config = SimConfig(scene="multi", seed=0, strategy="scripted", max_observations=1, noise=True)
+    with Simulation(config, fake) as sim:
+        steps = sim.run()
+        views = sim.views
+    (obs,) = fake.observed
+    assert steps[1].touched == ["mug"] and len(obs.contacts) == 1
+    free = np.concatenate([f.to_array() for f in obs.free])
+    chs_sizes = []
+    for view in views:
+        idx = view.frame.to_index(free)
+        robot_free = np.zeros(view.frame.shape, dtype=bool)
+        robot_free[tuple(idx[view.frame.inside(idx)].T)] = True
+        idx = view.frame.to_index(obs.contacts[0].to_array())
+        contact = np.zeros(view.frame.shape, dtype=bool)
+        contact[tuple(idx[view.frame.inside(idx)].T)] = True
+        chs_sizes.append(int((contact & ~view.known_free & ~robot_free).sum()))
+    assert all(n > 10 for n in chs_sizes), chs_sizes

@@ -103,3 +103,48 @@ def test_column_rule_frees_the_perspective_shadow_beside_the_object(world: World
     behind = np.argwhere(view.known_occupied)[:, 0].max() + 1
     assert not view.known_free[behind:][:, hit & truth.any(axis=0)].any()  # the box's own columns stay unknown
     assert (view.known_free & truth).sum() <= 0.05 * truth.sum()  # rim columns vision did not see as box
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4])
+def test_deep_box_is_deep_on_the_table_inside_its_grid_and_in_reach(seed: int) -> None:
+    """deep_box is 36 cm along the view (beyond the depths the aab prior draws for its face, see world.py), its
+    front and back on the table, the whole truth inside the 64³ frame vision puts around its face (with noise),
+    and the robot can put its flange above the box's back."""
+    from sim_driver.planner import ik
+    from sim_driver.robot import Robot
+    from sim_driver.world import DEEP_BOXES, TABLE_CENTRE, TABLE_HALF, TABLE_TOP
+
+    with World("deep_box", seed=seed) as w:
+        (obj,) = w.objects
+        lo, hi = w.aabb(obj.body)
+        assert hi[0] - lo[0] == pytest.approx(2 * DEEP_BOXES * CRACKER_HALF[0], abs=0.01) and DEEP_BOXES * 6 >= 36
+        table_lo, table_hi = TABLE_CENTRE[0] - TABLE_HALF[0], TABLE_CENTRE[0] + TABLE_HALF[0]
+        assert table_lo < lo[0] and hi[0] < table_hi - 0.02
+        _, (view,) = see(w, np.random.default_rng(seed))
+        truth = w.truth_grid(obj, view.frame)
+        idx = np.argwhere(truth)
+        assert np.ptp(idx[:, 0]) + 1 >= 36
+        assert idx.min() > 0 and idx.max() < RESOLUTION - 4  # no face of it is cut by the frame
+        above_back = (hi[0] - 0.03, float(obj.position[1]), TABLE_TOP + 2 * CRACKER_HALF[2] + 0.08)
+        assert ik(w, Robot(w), above_back) is not None
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4])
+def test_multi_objects_stand_a_few_cm_apart_and_are_both_seen(seed: int) -> None:
+    """multi: the box (+y) and the mug (−y) are MULTI_GAP apart in every trial (one jitter moves both), do not
+    touch, and each is seen with its own label."""
+    import pybullet as p
+
+    from sim_driver.world import MULTI_GAP
+
+    with World("multi", seed=seed) as w:
+        box, mug = w.objects
+        assert box.position[1] > mug.position[1]
+        gap = min(h[8] for h in p.getClosestPoints(box.body, mug.body, 0.2, physicsClientId=w.cid))
+        assert MULTI_GAP - 0.01 < gap < MULTI_GAP + 0.005  # the mug's staves reach slightly past its radius
+        _, views = see(w, None)
+        assert [v.object_id for v in views] == ["box", "mug"]
+        for obj, other, view in zip(w.objects, w.objects[::-1], views, strict=True):
+            seen = view.known_occupied
+            assert seen.sum() > 100 and (seen & w.truth_grid(obj, view.frame)).any()
+            assert not (seen & w.truth_grid(other, view.frame)).any()  # the gap keeps the labels apart
