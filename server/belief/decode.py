@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from server.belief.sparse import _pssnet_decoder
+from server.belief.sparse import pssnet_decoder
 
 CHUNK = 4  # particles per decode: the working set of one chunk fits a CPU's L2/L3 (see module docstring)
 _VERIFIED: dict[int, bool] = {}  # id(decoder) -> whether the fast path reproduced model.decode's signs
@@ -39,7 +39,7 @@ def occupied(model: object, z: Tensor, chunk: int = CHUNK) -> Tensor:
 
 def _fast_decoder(model: object):
     """The model's PSSNet decoder when the fast path reproduces it (checked once per network), else None."""
-    dec = _pssnet_decoder(model)
+    dec = pssnet_decoder(model)
     if dec is None or getattr(dec, "out", None) is not None or not getattr(dec, "extra", 0):
         return None
     key = id(dec)

@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 
-def _pssnet_decoder(model: object):
+def pssnet_decoder(model: object):
     """The model's PSSNet Decoder module if it has the structure this file decodes sparsely, else None."""
     try:
         from server.nets.pssnet import Decoder
@@ -117,7 +117,7 @@ class SparseDecode:
     @staticmethod
     def for_model(model: object, idx: Tensor) -> SparseDecode | None:
         """A sparse decoder for `model` at `idx`, or None when the model is not a PSSNet this reproduces."""
-        dec = _pssnet_decoder(model)
+        dec = pssnet_decoder(model)
         if dec is None:
             return None
         key = id(dec)
