@@ -13,15 +13,9 @@ user pays: JSON encoding, schema validation on both sides, and the transport.
 from __future__ import annotations
 
 import os
-import shutil
-import socket
-import subprocess
-import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -30,63 +24,6 @@ __all__ = ["format_service", "service_bench"]
 
 QUERIES = ("samples", "likelihood", "information_gain")
 TRANSPORTS = ("http", "zenoh")
-_START_TIMEOUT = 180.0
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-class _Server:
-    """A `clasp serve` child on loopback; stopped (and its state removed) on exit."""
-
-    def __init__(self, model: str, torch_threads: int | None, device: str = "cpu") -> None:
-        self.state = Path(tempfile.mkdtemp(prefix="clasp-bench-"))
-        self.http_url = f"http://127.0.0.1:{_free_port()}"
-        self.zenoh = f"tcp/127.0.0.1:{_free_port()}"
-        port = self.http_url.rsplit(":", 1)[1]
-        cmd = [sys.executable, "-m", "server.cli", "serve", "--port", port, "--state-dir", str(self.state / "s"),
-               "--models", model, "--zenoh-listen", self.zenoh, "--log-level", "warning",
-               "--device", device]  # fmt: skip
-        env = {k: v for k, v in os.environ.items() if k != "CLASP_API_TOKEN"}
-        if torch_threads:
-            env["CLASP_TORCH_THREADS"] = str(torch_threads)
-        self._log = (self.state / "server.log").open("wb")
-        self.process = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env=env)
-
-    def wait_ready(self) -> None:
-        import httpx
-
-        deadline = time.monotonic() + _START_TIMEOUT
-        while time.monotonic() < deadline:
-            if self.process.poll() is not None:
-                raise RuntimeError(f"server exited with {self.process.returncode}: {self.log_tail()}")
-            try:
-                if httpx.get(f"{self.http_url}/readyz", timeout=2.0).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.25)
-        raise RuntimeError(f"server not ready in {_START_TIMEOUT:g} s: {self.log_tail()}")
-
-    def log_tail(self) -> str:
-        return (self.state / "server.log").read_text(errors="replace")[-3000:]
-
-    def __enter__(self) -> _Server:
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        if self.process.poll() is None:
-            self.process.terminate()
-            try:
-                self.process.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait(timeout=10)
-        self._log.close()
-        shutil.rmtree(self.state, ignore_errors=True)
 
 
 def _bodies(world: Any, candidates: int, waypoints: int) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -165,6 +102,7 @@ def service_bench(
     """Start a server, time every (query, concurrency, transport) cell, stop it; returns JSON-able results."""
     from client import BeliefClient, ZenohBeliefClient
     from client.fake_driver import BoxWorld
+    from client.local_server import ServerProcess
 
     say = progress or (lambda _msg: None)
     world = BoxWorld.random(seed=0)
@@ -177,11 +115,15 @@ def service_bench(
     }
     results = []
     say("starting the server …")
-    with _Server(model, torch_threads, device) as server:
-        server.wait_ready()
+    env = {k: v for k, v in os.environ.items() if k != "CLASP_API_TOKEN"}
+    if torch_threads:
+        env["CLASP_TORCH_THREADS"] = str(torch_threads)
+    # free loopback ports and a temporary state directory (removed on exit); entering waits for /readyz
+    args = ("--models", model, "--log-level", "warning", "--device", device)
+    with ServerProcess.serve(*args, env=env) as server:
         most = max(concurrency)
         http_clients = [BeliefClient(server.http_url, timeout=120.0) for _ in range(most)]
-        zenoh_client = ZenohBeliefClient(connect=[server.zenoh], timeout=120.0)
+        zenoh_client = ZenohBeliefClient(connect=[server.zenoh_endpoint], timeout=120.0)
         try:
             http_clients[0].create_scene(world.create_body(scene, model=model, particles=particles, seed=0))
             for query in QUERIES:
