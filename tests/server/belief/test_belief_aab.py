@@ -1,8 +1,10 @@
 """Acceptance on the shipped `aab` model (engine issue): the deep-box check.
 
-A box 32 voxels deep seen face-on; the robot sweeps the space behind it and touches its true back face, then
-slides along its side and touches the back face's edge (server/belief/scenarios.py). Requires
-server/weights/aab.safetensors: this test does not skip without it, it fails, so a missing model is visible.
+A box 38 voxels deep seen face-on; the robot sweeps the space behind it and touches its true back face, then
+slides along its side and touches the back face's edge (server/belief/scenarios.py). 38 voxels is deeper than any
+box the shipped `aab` prior draws for that view (200 draws: none beyond 35; the contacts touch its last two layers),
+which is the paper's deep-box case: the truth lies outside what vision believes, so only moving particles reach it.
+Requires server/weights/aab.safetensors: this test does not skip without it, it fails, so a missing model is visible.
 """
 
 from __future__ import annotations
@@ -12,10 +14,11 @@ import pytest
 import torch
 
 from server.belief import ObjectInput, SceneBelief, settings_for_model
-from server.belief.scenarios import deep_box
+from server.belief.scenarios import FRONT, deep_box
 from server.models import load_model
 
 N = 20
+DEPTH = 38
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +28,7 @@ def aab():
 
 @pytest.fixture(scope="module")
 def scene():
-    return deep_box(depth=32)
+    return deep_box(depth=DEPTH)
 
 
 def belief(model, scene, method: str = "clasp", seed: int = 0) -> SceneBelief:
@@ -56,18 +59,21 @@ def test_deep_box_clasp_update(aab, scene) -> None:
     np.testing.assert_array_equal(again._state.latents, b._state.latents)
 
 
-def test_deep_box_rejection_keeps_only_lucky_draws_after_two_contacts(aab, scene) -> None:
-    """The engine issue asks that rejection keep no particle after two such contacts. On an axis-aligned box seen
-    face-on, vision fixes everything but the depth, so both back-face contacts test the same thing: rejection
-    keeps exactly the prior draws whose depth was already right (shipped aab, seed 0: 3 of 20; on training
-    checkpoints 0-3 of 20 by seed), and the second contact removes none of them. What holds, and is asserted:
-    rejection never projects, keeps at most a fifth of the belief, and far fewer than CLASP."""
+def test_deep_box_rejection_keeps_no_particle_after_two_contacts(aab, scene) -> None:
+    """Rejection never moves a particle, so it keeps only prior draws that already reach the back face; none of
+    the vision-only draws is that deep, so none survives, the update still succeeds and says the belief is empty.
+    CLASP, projecting the same draws, keeps most of them."""
     b = belief(aab, scene, "rejection")
     latents = b._state.latents.copy()
+    with torch.no_grad():
+        occ = aab.decode(torch.as_tensor(latents[0])) > 0  # (N, R, R, R) the vision-only draws
+    last_x = int((occ.flatten(2).any(2) * torch.arange(occ.shape[1])).max())  # the deepest occupied x of any draw
+    assert last_x < FRONT + DEPTH - 2, f"a vision-only draw already reaches the contacts (x={last_x})"
     b.update(*scene.observation(0))
     r = b.update(*scene.observation(1))
-    assert r.particles_after <= N // 5
-    np.testing.assert_array_equal(b._state.latents, latents)
+    assert r.particles_after == 0 and r.empty
+    np.testing.assert_array_equal(b._state.latents, latents)  # nothing was projected
+    assert b.samples(5) == []
     c = belief(aab, scene)
     c.update(*scene.observation(0))
-    assert c.update(*scene.observation(1)).particles_after >= r.particles_after + N // 2
+    assert c.update(*scene.observation(1)).particles_after > N // 2
