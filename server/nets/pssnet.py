@@ -70,7 +70,10 @@ CONFIGS: dict[str, PSSNetConfig] = {
     # trains in seconds: for tests only
     "tiny": PSSNetConfig(width=2, encoder_kernel=2, stem_stride=2, decoder_min_channels=2),
     # the shipped CPU models: trains to useful accuracy in about an hour on one core
-    "cpu": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, surface_weight=4.0),
+    "cpu": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0),
+    # the shipped mug: the cpu config with the seen surface weighted 4× (aab trained this way recalled more of the
+    # seen face, 0.84 vs 0.78, but its latent projected far worse, so the shipped aab is the plain cpu config)
+    "cpu_surface": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, surface_weight=4.0),
     # the authors' width (64-128-256-512 encoder, k=2): about 22.5M parameters, for GPUs
     "paper": PSSNetConfig(width=64, encoder_kernel=2, coord_channels=False, box_render=False, pos_weight=1.0),
 }
