@@ -212,6 +212,7 @@ def train(args: TrainArgs) -> dict:
     """Run (or resume) one training job to its budget, then evaluate and write the model. Returns the JSON doc."""
     if (args.minutes is None) == (args.steps is None):
         raise ValueError("give exactly one of minutes or steps")
+    commit = git_commit()  # the code that starts the run: a long run outlives the checkout's HEAD
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     net, cfg = build_net(args.network, args.config)
@@ -273,7 +274,7 @@ def train(args: TrainArgs) -> dict:
         "dataset": args.dataset,
         "config_name": args.config,
         "seed": args.seed,
-        "git_commit": git_commit(),
+        "git_commit": commit,
         "steps": step,
         "batch_size": args.batch_size,
         "train_minutes": round(elapsed / 60, 2),
