@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 
@@ -67,22 +68,30 @@ def test_errors_carry_the_service_code(zc, make_create):
     assert big.value.code == "too_large_request"
 
 
+def _err_bodies(session: zenoh.Session, key: str, payload: bytes | None = None) -> list[dict]:
+    """The bridge's error bodies for one query, retried while declarations propagate (no reply yet) and while the
+    only answer is Zenoh's own "Timeout" error, which a loaded machine produces and which is not JSON."""
+    for _ in range(50):
+        bodies = []
+        for r in session.get(key, payload=payload, timeout=10.0):
+            assert r.err is not None, "a bad query must be answered with an error"
+            with contextlib.suppress(json.JSONDecodeError):  # Zenoh's timeout, not the bridge
+                bodies.append(json.loads(r.err.payload.to_bytes()))
+        if bodies:
+            return bodies
+        time.sleep(0.05)
+    return []
+
+
 def test_raw_bad_payloads_get_reply_err_bodies(bridge, zenoh_endpoint, fake_service, make_create):
     fake_service.create_scene(SceneCreate.model_validate(make_create("s1")))
     with zenoh.open(client_config(connect=[zenoh_endpoint])) as session:
         key = keys.query_key("s1", "likelihood")
         for payload, code in ((b"{not json", "invalid_json"), (b'{"objects": []}', "invalid_request")):
-            replies = []
-            for _ in range(50):  # declarations propagate asynchronously
-                replies = list(session.get(key, payload=payload, timeout=5.0))
-                if replies:
-                    break
-                time.sleep(0.05)
-            assert len(replies) == 1 and replies[0].err is not None
-            body = json.loads(replies[0].err.payload.to_bytes())
-            assert body["code"] == code and body["message"]
-        wild = list(session.get("clasp/scenes/*/info", timeout=5.0))
-        assert wild and json.loads(wild[0].err.payload.to_bytes())["code"] == "invalid_request"
+            bodies = _err_bodies(session, key, payload)
+            assert len(bodies) == 1 and bodies[0]["code"] == code and bodies[0]["message"]
+        wild = _err_bodies(session, "clasp/scenes/*/info")
+        assert wild and wild[0]["code"] == "invalid_request"
 
 
 def test_observations_apply_in_order_and_publish_beliefs(zc, fake_service, bridge, make_create):
