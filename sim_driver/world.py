@@ -58,7 +58,7 @@ MESH_SURFACE_BAND = 0.3
 
 # cracker box (issue 6): 16 cm wide (y), 6 cm deep along the view (x), 21 cm tall
 CRACKER_HALF = (0.03, 0.08, 0.105)
-DEEP_BOXES = 6  # deep_box: 36 cm deep, beyond every depth the aab prior draws for its face (see module doc)
+DEEP_BOXES = 6  # deep_box: 36 cm deep; 1 of 400 vision-only aab draws reaches that depth (see module doc)
 DEEP_OFFSET_X = -0.12  # deep_box's face nearer the camera: back at x 0.61…0.67 (table ends at 0.70)
 MULTI_GAP = 0.03  # metres between the box's −y side and the mug's +y side in `multi`
 
