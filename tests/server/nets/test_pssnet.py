@@ -81,3 +81,25 @@ def test_named_configs() -> None:
     assert 20e6 < n < 25e6  # the authors' ≈22.5M
     with pytest.raises(ValueError, match="unknown PSSNet config"):
         get_config("huge")
+
+
+def test_surface_weight_adds_the_seen_surface_voxels_loss_again(batch) -> None:
+    """With surface_weight w, each voxel the camera would see first (the truth's first hit along +x) counts w times
+    in the reconstruction loss, and no other voxel changes: the difference between two weights is (w - 1) times the
+    loss over exactly those voxels."""
+    recon = {}
+    for w in (1.0, 4.0):
+        cfg = get_config("tiny")
+        cfg.surface_weight = w
+        torch.manual_seed(0)
+        net = PSSNet(cfg)
+        torch.manual_seed(1)  # the same reparameterisation and teacher noise for both
+        logits, losses = net(batch.inputs(), batch.occupied, batch.box)
+        recon[w] = float(losses["recon"])
+    seen = (torch.cumsum(batch.occupied.int(), dim=1) == 1) & batch.occupied.bool()
+    assert seen.any()
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(
+        logits, batch.occupied.float(), pos_weight=torch.tensor(cfg.pos_weight), reduction="none"
+    )
+    on_surface = float((bce * seen).flatten(1).sum(1).mean())
+    assert recon[4.0] - recon[1.0] == pytest.approx(3.0 * on_surface, rel=1e-4)
