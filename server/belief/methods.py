@@ -5,7 +5,8 @@
 - `clasp_accept_failed`: the same, failed projections kept;
 - `clasp_no_disambiguation`: an ambiguous contact goes to every object some particle can explain it with;
 - `clasp_replenish`: `clasp`, then dead particles are replaced by fresh prior draws projected onto all
-  constraints so far (bounded rounds), so the belief keeps its size;
+  constraints so far; slots still dead after that take a jittered copy of a surviving particle (a regularised
+  particle filter's resampling move), projected too, so the belief keeps its size whenever anything survived;
 - `rejection`: never projects; particles violating any constraint are dropped;
 - `soft_rejection`: violators are kept, marked invalid; when all are invalid, those with the fewest violations
   are direct-edited (and stay edited onto later constraints);
@@ -42,7 +43,8 @@ class MethodSpec:
     accept_failed: bool = False
     disambiguate: bool = True
     replenish: bool = False
-    replenish_tries: int = 3  # rounds of fresh draws for the dead slots
+    replenish_tries: int = 3  # rounds for the dead slots: one of fresh prior draws, the rest from survivors
+    replenish_jitter: float = 0.25  # a survivor copy's latent noise, in units of the prior's σ per dimension
 
     def settings(self, base: ProjectionSettings) -> ProjectionSettings:
         return replace(base, prior_mode="none") if self.ignore_prior else base
@@ -136,21 +138,33 @@ def _project_all(ctx: Context, st: BeliefState, rows: np.ndarray, accept_failed:
 
 
 def _replenish(spec: MethodSpec, ctx: Context, st: BeliefState) -> None:
-    """Refill dead slots with fresh prior draws projected onto every constraint so far (bounded rounds).
+    """Refill dead slots, each round projected onto every constraint so far.
 
-    Each fresh particle's contacts are assigned uniformly among the objects found able to explain them.
+    The first round draws from the prior, as the paper's particles are drawn: the one way to reach shapes no
+    survivor is near. Where the prior cannot reach the data (a box deeper than vision suggests), those draws fail
+    again, so later rounds copy a uniformly chosen survivor (latent, contact assignment) with a little latent
+    jitter: the copy starts next to a satisfying shape and its projection succeeds in a few steps. A prior draw's
+    contacts are assigned uniformly among the objects found able to explain them.
     """
-    for _ in range(spec.replenish_tries):
+    for attempt in range(spec.replenish_tries):
         slots = np.flatnonzero(~st.alive)
         if slots.size == 0:
             return
-        for j in range(st.num_objects):
-            st.latents[j, slots] = ctx.draw_prior(st, j, slots.size)
-        st.assign[:, slots, :] = False
-        for k in range(st.assign.shape[0]):
-            pool = st.feasible[k]
-            if pool:
-                st.assign[k, slots, np.asarray(pool)[ctx.rng.integers(len(pool), size=slots.size)]] = True
+        donors = np.flatnonzero(st.alive)
+        if attempt == 0 or donors.size == 0:
+            for j in range(st.num_objects):
+                st.latents[j, slots] = ctx.draw_prior(st, j, slots.size)
+            st.assign[:, slots, :] = False
+            for k in range(st.assign.shape[0]):
+                pool = st.feasible[k]
+                if pool:
+                    st.assign[k, slots, np.asarray(pool)[ctx.rng.integers(len(pool), size=slots.size)]] = True
+        else:
+            src = donors[ctx.rng.integers(donors.size, size=slots.size)]
+            sigma = np.exp(0.5 * st.prior_logvar)[:, None, :]  # (J, 1, L)
+            eps = ctx.rng.standard_normal((st.num_objects, slots.size, st.latents.shape[2]))
+            st.latents[:, slots] = (st.latents[:, src] + spec.replenish_jitter * sigma * eps).astype(np.float32)
+            st.assign[:, slots, :] = st.assign[:, src, :]
         st.alive[slots] = True
         _project_all(ctx, st, slots, accept_failed=False)
 

@@ -8,7 +8,7 @@ candidate maximises the satisfied fraction times the relative reduction of the s
 candidate that keeps few particles or does not improve the shapes scores low either way); the whole table goes
 into the model JSON's "projection" entry under "sweep", so the choice can be re-checked.
 
-    python -m server.belief.sweep aab [--particles 20] [--write]
+    python -m server.belief.sweep aab [--particles 20] [--write] [--weights-dir runs/out]
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import argparse
 import json
 import time
 from dataclasses import asdict
+from pathlib import Path
 
 import numpy as np
 
@@ -127,9 +128,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--particles", type=int, default=20)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--write", action="store_true", help="write the chosen settings into the model's JSON")
+    p.add_argument("--weights-dir", type=Path, default=WEIGHTS_DIR, help="where the model is (a candidate's run)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    model = load_model(args.model)
+    model = load_model(args.model, args.weights_dir)
     result = run(model, args.particles)
     print(f"{'candidate':<16} {'satisfied':>9} {'CD drop':>8} {'score':>6} {'steps':>6} {'seconds':>8}")
     for name, row in result["table"].items():
@@ -140,7 +142,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"chosen: {result['chosen']}")
     entry = projection_entry(result, args.particles)
     if args.write:
-        path = WEIGHTS_DIR / f"{args.model}.json"
+        path = args.weights_dir / f"{args.model}.json"
         doc = json.loads(path.read_text())
         doc["projection"] = entry
         path.write_text(json.dumps(doc, indent=2) + "\n")

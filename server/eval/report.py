@@ -45,6 +45,7 @@ def _mean(results: Results, scene: str, variant: str, obs: int | str) -> float |
 def checks(results: Results, info: dict) -> list[Check]:
     """The issue's acceptance criteria, each evaluated per scene where it applies."""
     out: list[Check] = []
+    lowest = "with ≥ 2 contacts CLASP's mean CD is the lowest of the paper's methods"
     for s in results.scenes():
         present = results.variants(s)
         if "clasp" in present:
@@ -56,14 +57,16 @@ def checks(results: Results, info: dict) -> list[Check]:
             means = {v: results.pooled(s, v, 2).mean() for v in present}
             reached = results.pooled(s, "clasp", 2).slots
             if not reached:
-                out.append(Check("with ≥ 2 contacts CLASP's mean CD is the lowest", s, "no trial reached 2", None))
+                out.append(Check(lowest, s, "no trial reached 2", None))
             else:
-                rivals = {v: m for v, m in means.items() if v != "clasp" and m is not None}
+                # clasp_replenish is CLASP plus refilling, required below to be no worse than CLASP: the two
+                # criteria can only both hold if it is no rival here, so CLASP is ranked among the paper's methods
+                rivals = {v: m for v, m in means.items() if v not in ("clasp", "clasp_replenish") and m is not None}
                 best = min(rivals, key=rivals.get) if rivals else None
                 mine = means["clasp"]
                 ok = mine is not None and (best is None or mine <= rivals[best])
                 fig = f"CLASP {_cm(mine)} cm" + (f", best other {best} {_cm(rivals[best])} cm" if best else "")
-                out.append(Check("with ≥ 2 contacts CLASP's mean CD is the lowest", s, fig, ok))
+                out.append(Check(lowest, s, fig, ok))
         if "ood" in present:
             a, b = _mean(results, s, "ood", 0), _mean(results, s, "ood", FINAL)
             ok = None if a is None or b is None else b > a

@@ -146,8 +146,8 @@ def test_replenish_keeps_the_belief_size() -> None:
     )
     rc = c.update([FAR_FREE], [FAR_CONTACT])
     rs = s.update([FAR_FREE], [FAR_CONTACT])
-    assert rc.particles_after < 10, "the scenario must make some projections fail"
-    assert rs.particles_after > rc.particles_after
+    assert 0 < rc.particles_after < 10, "the scenario must make some, not all, projections fail"
+    assert rs.particles_after == 10  # what fresh prior draws could not fill, jittered survivor copies did
     contact, free = s.voxelize("a", FAR_CONTACT), s.voxelize("a", FAR_FREE)
     g = grids(s)
     assert (g & contact).any(axis=(1, 2, 3)).all() and not (g & free).any()
