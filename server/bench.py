@@ -21,7 +21,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import flop_registry
 
 from server.belief import ObjectInput, SceneBelief, settings_for_model
-from server.belief.scenarios import DeepBox, deep_box
+from server.belief.scenarios import Scenario, deep_box
 from server.models import resolve_device
 
 
@@ -57,7 +57,7 @@ def standard_belief(
     return SceneBelief(model, method, objs, num_particles=particles, seed=seed, settings=settings, device=device)
 
 
-def scenario_for(model) -> DeepBox:
+def scenario_for(model) -> Scenario:
     """The deep box at the model's resolution: the standard 32×20×20 box at 64³, half its size (12×10×10) at 32³."""
     r = int(getattr(model, "resolution", 64))
     return deep_box() if r == 64 else deep_box(depth=r * 3 // 8, width=r * 5 // 16, height=r * 5 // 16, resolution=r)

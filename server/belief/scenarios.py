@@ -1,4 +1,4 @@
-"""The standard deep-box observation: one definition for the acceptance test, the bench and the settings sweep.
+"""The standard held-out observations: one definition for the acceptance test, the bench and the settings sweep.
 
 A box deeper than the camera can tell (`depth` voxels along +x, seen face-on) sits in a 64³ grid whose frame is
 the world (origin 0, 1 cm voxels). Vision sees only its front face. Two robot observations follow:
@@ -9,6 +9,10 @@ the world (origin 0, 1 cm voxels). Vision sees only its front face. Two robot ob
 The first pins the depth; the second the occluded side face too, which vision saw only through noise. With `depth`
 beyond the prior's typical box, the vision-only belief is too shallow and the first contact is far from its
 predicted mass; the sweeps stop projection from overshooting.
+
+`hidden_handle` is the mug model's counterpart (paper §5's mug scene): a mug whose handle points straight away
+from the camera, so vision sees the body only; the robot sweeps the space behind the handle and touches its far
+end. The vision-only belief puts the handle anywhere around the body (or nowhere); one contact fixes it.
 """
 
 from __future__ import annotations
@@ -23,17 +27,17 @@ FRONT = 16  # first occupied x (the sim's frame_around puts the visible surface 
 
 
 @dataclass
-class DeepBox:
+class Scenario:
     """A scene and its observations, all world-frame (N, 3) point sets; `truth` is the true occupied grid."""
 
     frame: Frame
     truth: np.ndarray  # (R, R, R) bool
     known_occupied: np.ndarray
     known_free: np.ndarray
-    sweep: np.ndarray  # free points behind the box (observation 1)
-    contacts: list[np.ndarray]  # robot occupancy at each contact (pads on the back face), one per observation
-    true_contacts: list[np.ndarray]  # the true box voxels each pad touched
-    side_sweep: np.ndarray  # free points along the +y side face (observation 2)
+    sweep: np.ndarray  # free points behind the object (observation 1)
+    contacts: list[np.ndarray]  # robot occupancy at each contact (pads on the hidden far side), one per observation
+    true_contacts: list[np.ndarray]  # the true voxels each pad touched
+    side_sweep: np.ndarray  # free points along the +y side (observation 2)
 
     def observation(self, k: int) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
         """(free, contacts, true_contacts) of observation k ∈ {0, 1}, as `SceneBelief.update` takes them."""
@@ -57,7 +61,7 @@ def deep_box(
     resolution: int = 64,
     voxel_size: float = 0.01,
     noise_seed: int | None = None,
-) -> DeepBox:
+) -> Scenario:
     """Build the scene: box x ∈ [FRONT, FRONT + depth), centred in y and z (shifted by `offset`)."""
     r = resolution
     frame = Frame((0.0, 0.0, 0.0), voxel_size, (r, r, r))
@@ -84,6 +88,53 @@ def deep_box(
         contacts.append(frame.to_world(pad))
         touched = pad[truth[pad[:, 0], pad[:, 1], pad[:, 2]]]
         true_contacts.append(frame.to_world(touched))
-    return DeepBox(
+    return Scenario(
         frame, truth, known_occupied, known_free, frame.to_world(sweep), contacts, true_contacts, frame.to_world(side)
+    )
+
+
+def hidden_handle(
+    outer: float = 4.5,
+    height: float = 10.0,
+    major: float = 2.5,
+    minor: float = 1.0,
+    shift: tuple[int, int, int] = (0, 0, 0),
+    resolution: int = 64,
+    voxel_size: float = 0.01,
+    noise_seed: int | None = None,
+) -> Scenario:
+    """A mug (`server.data.mug` shape, 1.5-voxel wall) with its handle along +x, hidden behind the body."""
+    from server.data.mug import rasterise
+
+    r = resolution
+    params = {
+        "outer": np.array([outer]),
+        "wall": np.array([1.5]),
+        "height": np.array([height]),
+        "bottom": np.array([1.5]),
+        "major": np.array([min(major, height / 2 - minor - 0.5)]),
+        "minor": np.array([minor]),
+        "angle": np.array([0.0]),
+        "shift": np.array([shift], dtype=np.float64),
+    }
+    truth = rasterise(params, r)[0]
+    frame = Frame((0.0, 0.0, 0.0), voxel_size, (r, r, r))
+    rng = np.random.default_rng(noise_seed) if noise_seed is not None else None
+    known_occupied, known_free = view_along_x(truth, rng)
+    idx = np.argwhere(truth)
+    lo, hi = idx.min(0), idx.max(0) + 1  # the mug's bounding box; hi[0] is the handle's far end
+    sweep = _block((hi[0], max(0, lo[1] - 4), max(0, lo[2] - 4)), (r, min(r, hi[1] + 4), min(r, hi[2] + 4)))
+    yc, zc = (lo[1] + hi[1]) // 2, (lo[2] + hi[2]) // 2
+    pad = _block((hi[0] - 2, yc - 2, zc - 2), (hi[0] + 2, yc + 2, zc + 2))  # on the handle's outermost arc
+    touched = pad[truth[pad[:, 0], pad[:, 1], pad[:, 2]]]
+    side = _block((lo[0], hi[1], max(0, lo[2] - 2)), (min(r, hi[0] + 2), min(r, hi[1] + 3), min(r, hi[2] + 2)))
+    return Scenario(
+        frame,
+        truth,
+        known_occupied,
+        known_free,
+        frame.to_world(sweep),
+        [frame.to_world(pad)],
+        [frame.to_world(touched)],
+        frame.to_world(side),
     )

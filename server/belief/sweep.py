@@ -1,12 +1,13 @@
-"""Choose a model's projection settings by a sweep on held-out deep-box scenes (engine issue).
+"""Choose a model's projection settings by a sweep on held-out scenes of its dataset (engine issue).
 
-Every candidate runs the same CLASP update (one sweep behind the box, one contact at its true back face) on the
-same scenes and particles. Scenes are held out from the acceptance test: other depths, widths and offsets, with
-the paper's depth noise (seeds ≥ 100). Reported per candidate: the satisfied fraction (particles kept / drawn),
-Adam steps per projection, the mean Chamfer distance to the truth before and after, and seconds. The chosen
-candidate maximises the satisfied fraction times the relative reduction of the scenes' summed mean CD (a
-candidate that keeps few particles or does not improve the shapes scores low either way); the whole table goes
-into the model JSON's "projection" entry under "sweep", so the choice can be re-checked.
+Every candidate runs the same CLASP update (one sweep behind the object, one contact on its hidden far side) on the
+same scenes and particles, with the paper's depth noise (seeds ≥ 100). An `aab` model gets deep boxes, held out from
+the acceptance test (other depths, widths and offsets); a `mug` model gets mugs of the training ranges with the
+handle hidden behind the body, touched at its far end (`server.belief.scenarios`). Reported per candidate: the
+satisfied fraction (particles kept / drawn), Adam steps per projection, the mean Chamfer distance to the truth
+before and after, and seconds. The chosen candidate maximises the satisfied fraction times the relative reduction of
+the scenes' summed mean CD (a candidate that keeps few particles or does not improve the shapes scores low either
+way); the whole table goes into the model JSON's "projection" entry under "sweep", so the choice can be re-checked.
 
     python -m server.belief.sweep aab [--particles 20] [--write] [--weights-dir runs/out]
 """
@@ -22,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from server.belief.projection import ProjectionSettings, make_settings
-from server.belief.scenarios import deep_box
+from server.belief.scenarios import Scenario, deep_box, hidden_handle
 from server.belief.scene import ObjectInput, SceneBelief
 
 CANDIDATES: dict[str, ProjectionSettings] = {
@@ -46,18 +47,39 @@ HELD_OUT = [
     (30, 28, 16, (2, 0), 104),
     (40, 14, 14, (-2, -3), 105),
 ]
+# (outer radius, height, handle major, handle minor, shift, noise seed): mugs of the training ranges
+HELD_OUT_MUGS = [
+    (4.5, 10.0, 2.5, 1.0, (0, 0, 0), 200),
+    (3.5, 8.0, 2.0, 0.8, (3, -2, 1), 201),
+    (5.0, 13.0, 3.0, 1.2, (-4, 3, -2), 202),
+    (4.0, 12.0, 3.5, 1.0, (2, 4, 0), 203),
+    (5.5, 9.0, 2.0, 1.3, (-2, -4, 2), 204),
+    (3.0, 7.0, 1.5, 0.7, (0, 2, -3), 205),
+]
+
+
+def held_out(dataset: str) -> list[tuple[str, Scenario]]:
+    """The named held-out scenes of a model's dataset: deep boxes for `aab`, hidden-handle mugs for `mug`."""
+    if dataset == "mug":
+        return [
+            (f"mug r{o}h{h}M{a}m{b}@{sh}/noise{n}", hidden_handle(o, h, a, b, sh, noise_seed=n))
+            for o, h, a, b, sh, n in HELD_OUT_MUGS
+        ]
+    return [
+        (f"{d}x{w}x{h}@{o}/noise{n}", deep_box(depth=d, width=w, height=h, offset=o, noise_seed=n))
+        for d, w, h, o, n in HELD_OUT
+    ]
 
 
 def evaluate(
-    model: object, settings: ProjectionSettings, particles: int = 20, seed: int = 0, scenes: list | None = None
+    model: object, settings: ProjectionSettings, scenes: list[tuple[str, Scenario]], particles: int = 20, seed: int = 0
 ) -> dict:
     """One candidate over every held-out scene: the means of the per-scene figures, and the figures."""
     rows = []
-    for depth, width, height, offset, noise in scenes or HELD_OUT:
-        sc = deep_box(depth=depth, width=width, height=height, offset=offset, noise_seed=noise)
-        obj = ObjectInput("box", sc.frame, sc.known_occupied, sc.known_free)
+    for name, sc in scenes:
+        obj = ObjectInput("object", sc.frame, sc.known_occupied, sc.known_free)
         b = SceneBelief(model, "clasp", [obj], num_particles=particles, seed=seed, settings=settings)
-        truth = {"box": sc.truth_points()}
+        truth = {"object": sc.truth_points()}
         _, _, before = b.likelihood(truth)
         t0 = time.perf_counter()
         r = b.update([sc.sweep], [sc.contacts[0]])
@@ -65,7 +87,7 @@ def evaluate(
         _, _, after = b.likelihood(truth)
         rows.append(
             {
-                "scene": f"{depth}x{width}x{height}@{offset}/noise{noise}",
+                "scene": name,
                 "satisfied": r.particles_after / particles,
                 "steps_mean": r.steps_mean,
                 "cd_before_cm": 100 * before,
@@ -91,14 +113,15 @@ def evaluate(
 
 def run(
     model: object,
+    scenes: list[tuple[str, Scenario]],
     particles: int = 20,
     candidates: dict[str, ProjectionSettings] | None = None,
-    scenes: list | None = None,
 ) -> dict:
-    """Evaluate every candidate; returns {"chosen": name, "settings": {...}, "table": {name: summary}}."""
-    table = {name: evaluate(model, s, particles, scenes=scenes) for name, s in (candidates or CANDIDATES).items()}
+    """Evaluate every candidate on `scenes`; returns {"chosen", "settings", "scenes", "table": {name: summary}}."""
+    cands = candidates or CANDIDATES
+    table = {name: evaluate(model, s, scenes, particles) for name, s in cands.items()}
     chosen = max(table, key=lambda n: (table[n]["score"], table[n]["satisfied"]))
-    return {"chosen": chosen, "settings": asdict((candidates or CANDIDATES)[chosen]), "table": table}
+    return {"chosen": chosen, "settings": asdict(cands[chosen]), "scenes": [n for n, _ in scenes], "table": table}
 
 
 def projection_entry(result: dict, particles: int) -> dict:
@@ -111,7 +134,7 @@ def projection_entry(result: dict, particles: int) -> dict:
             "chosen": result["chosen"],
             "rule": "max satisfied fraction × (1 − Σ mean CD after / Σ mean CD before), one clasp update",
             "particles": particles,
-            "scenes": [f"{d}x{w}x{h}@{o}/noise{n}" for d, w, h, o, n in HELD_OUT],
+            "scenes": result["scenes"],
             "candidates": summary,
             "command": f"python -m server.belief.sweep <model> --particles {particles} --write",
         },
@@ -132,7 +155,7 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     model = load_model(args.model, args.weights_dir)
-    result = run(model, args.particles)
+    result = run(model, held_out(str(model.meta.get("dataset", "aab"))), args.particles)
     print(f"{'candidate':<16} {'satisfied':>9} {'CD drop':>8} {'score':>6} {'steps':>6} {'seconds':>8}")
     for name, row in result["table"].items():
         print(

@@ -57,13 +57,13 @@ def test_backends_agree_on_the_deep_box(tiny) -> None:
 
 def test_sweep_reports_every_candidate_and_writes_a_loadable_entry(tiny) -> None:
     from server.belief.projection import settings_for_model
-    from server.belief.sweep import HELD_OUT, projection_entry, run
+    from server.belief.sweep import held_out, projection_entry, run
 
     candidates = {"paper": make_settings("paper", max_steps=5), "cpu": make_settings("cpu", max_steps=5)}
-    result = run(tiny, particles=2, candidates=candidates, scenes=HELD_OUT[:1])
+    result = run(tiny, held_out("aab")[:1], particles=2, candidates=candidates)
     assert set(result["table"]) == {"paper", "cpu"} and result["chosen"] in candidates
     entry = projection_entry(result, 2)
-    assert entry["sweep"]["chosen"] == result["chosen"]
+    assert entry["sweep"]["chosen"] == result["chosen"] and entry["sweep"]["scenes"] == ["24x16x16@(0, 0)/noise100"]
 
     class Shipped:
         projection = entry
