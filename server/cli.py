@@ -80,7 +80,9 @@ def train(
     dataset: str = typer.Option("aab", help="aab | mug"),
     network: str = typer.Option("pssnet", help="pssnet | vae_gan"),
     config: str = typer.Option(
-        "cpu", help="named config: tiny (tests), cpu (shipped aab), cpu_surface (shipped mug), paper (authors' width)"
+        "cpu",
+        help="named config: tiny (tests), cpu (shipped aab), cpu_surface (shipped mug), cpu_box_noise (tried on aab),"
+        " paper (authors' width)",
     ),
     name: str = typer.Option(None, help="output name (default: the dataset, or <dataset>_vae_gan)"),
     minutes: float = typer.Option(None, help="wall-clock budget; the learning-rate schedule follows elapsed time"),

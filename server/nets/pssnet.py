@@ -75,8 +75,8 @@ CONFIGS: dict[str, PSSNetConfig] = {
     # seen face, 0.84 vs 0.78, but its latent projected far worse, so the shipped aab is the plain cpu config)
     "cpu_surface": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, surface_weight=4.0),
     # the cpu config with the decoder trained on a box as wrong as the encoder's (about ±1 voxel, measured on the
-    # shipped aab): at 0.5 voxel the decoder trusted the box's front face, so a face estimated one voxel too deep
-    # dropped the whole seen face (22 % of held-out boxes); pos_weight then makes it cover the uncertain layer
+    # shipped aab, whose front face lands one voxel too deep on 22 % of held-out boxes and so misses the whole seen
+    # face). Measured on aab (docs/MODELS.md): visible recall 0.78 -> 0.81 but best-of-10 IoU 0.82 -> 0.76; not shipped
     "cpu_box_noise": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, box_teacher_noise=1.0),
     # the authors' width (64-128-256-512 encoder, k=2): about 22.5M parameters, for GPUs
     "paper": PSSNetConfig(width=64, encoder_kernel=2, coord_channels=False, box_render=False, pos_weight=1.0),
