@@ -82,7 +82,7 @@ def train(
     config: str = typer.Option(
         "cpu",
         help="named config: tiny (tests), cpu (shipped aab), cpu_surface (shipped mug), cpu_box_noise (tried on aab),"
-        " paper (authors' width)",
+        " cpu_moments (the encoder also reads the seen surface's moments), paper (authors' width)",
     ),
     name: str = typer.Option(None, help="output name (default: the dataset, or <dataset>_vae_gan)"),
     minutes: float = typer.Option(None, help="wall-clock budget; the learning-rate schedule follows elapsed time"),

@@ -7,12 +7,16 @@ the *true* box, and the box part is fitted by a Gaussian NLL, so its variance is
 is sampled from the encoder's Gaussian. That variance is where the samples' diversity on occluded depth comes from:
 single-view conditional VAEs learn to ignore feature noise, so "best of 10" would equal the mean without it.
 
-Two additions, both switchable in the config, make the narrow network that trains on a 2-core CPU work:
+Three additions, each switchable in the config, make the narrow network that trains on a 2-core CPU work:
 - coordinate channels on the encoder input, so conv + ReLU + max-pool can read off extents directly
   (ReLU(coord + occupied·K − K) pooled with max is the occupied voxels' largest coordinate);
 - a soft box rendered from the 24 box dims and fed to every decoder stage, so the decoder only learns the residual
   between the bounding box and the shape. It stays differentiable in the box corners, which is what projection
-  needs: a contact behind the seen face can pull the back face out.
+  needs: a contact behind the seen face can pull the back face out;
+- the seen surface's moments (its voxel count, mean and spread of each coordinate) fed straight to the encoder
+  head. Max-pooling reads extremes, and under the paper's depth noise the extreme depth of a flat face is 2-7
+  voxels off, while the mean depth places it within half a voxel (std 0.45 on held-out boxes). The seen face's
+  depth is the one certain thing in a view, and a box whose decoded face sits one voxel too deep misses it all.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ class PSSNetConfig:
     stem_stride: int = 1  # 2 replaces the first conv + pool by a 2×2×2 stride-2 conv: 8× less work at 64³ on CPU
     decoder_min_channels: int = 4  # floor on the decoder's channels so the 32³ stage keeps a few at tiny widths
     coord_channels: bool = True  # append x, y, z coordinates to the encoder input (see module docstring)
+    surface_moments: bool = False  # give the encoder head the seen surface's voxel count and mean/std coordinates
     box_render: bool = True  # feed the rendered soft box to each decoder stage
     box_tau: float = 0.5  # render edge softness in voxels: sharp enough for 1-voxel IoU, soft enough for gradients
     pos_weight: float = 3.0  # BCE weight on occupied voxels: measured here to lift recall and IoU for thin boxes
@@ -78,6 +83,8 @@ CONFIGS: dict[str, PSSNetConfig] = {
     # shipped aab, whose front face lands one voxel too deep on 22 % of held-out boxes and so misses the whole seen
     # face). Measured on aab (docs/MODELS.md): visible recall 0.78 -> 0.81 but best-of-10 IoU 0.82 -> 0.76; not shipped
     "cpu_box_noise": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, box_teacher_noise=1.0),
+    # the cpu config whose encoder head also reads the seen surface's moments (module docstring)
+    "cpu_moments": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, surface_moments=True),
     # the authors' width (64-128-256-512 encoder, k=2): about 22.5M parameters, for GPUs
     "paper": PSSNetConfig(width=64, encoder_kernel=2, coord_channels=False, box_render=False, pos_weight=1.0),
 }
@@ -139,6 +146,23 @@ def coordinate_grid(resolution: int, device: torch.device, dtype: torch.dtype) -
     return torch.stack(torch.meshgrid(u, u, u, indexing="ij"))[None]
 
 
+SURFACE_MOMENTS = 7  # log-count, mean (x, y, z), std (x, y, z)
+
+
+def surface_moments(known_occupied: Tensor) -> Tensor:
+    """(B, R, R, R) seen-surface occupancy -> (B, 7) float32: log(1 + count) / log(R³), then the mean and the
+    standard deviation of the voxel-centre coordinates in [-1, 1] (zeros for an empty view). Always float32: under
+    bf16 autocast a sum over a thousand voxels would lose a tenth of a voxel, the precision this is for."""
+    r = known_occupied.shape[-1]
+    with torch.autocast(known_occupied.device.type, enabled=False):
+        occ = known_occupied.float().flatten(1)  # (B, R³)
+        n = occ.sum(1, keepdim=True)  # (B, 1)
+        coords = coordinate_grid(r, occ.device, occ.dtype).flatten(2)[0]  # (3, R³)
+        mean = occ @ coords.T / n.clamp(min=1)  # (B, 3)
+        var = (occ @ coords.pow(2).T / n.clamp(min=1) - mean.pow(2)).clamp(min=0)
+    return torch.cat([(1 + n).log() / math.log(r**3), mean, var.sqrt()], 1)
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # modules
 
@@ -173,16 +197,18 @@ class Encoder(nn.Module):
             EncoderBlock(a, b, config.encoder_kernel, s) for a, b, s in zip(chans, chans[1:], strides, strict=False)
         )
         self.side = config.resolution // 16
-        self.head = nn.Linear(chans[-1] * self.side**3, 2 * config.latent_size)
+        moments = SURFACE_MOMENTS if config.surface_moments else 0
+        self.head = nn.Linear(chans[-1] * self.side**3 + moments, 2 * config.latent_size)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         c = self.config
+        extra = [surface_moments(x[:, 0])] if c.surface_moments else []
         if c.coord_channels:
             coords = coordinate_grid(c.resolution, x.device, x.dtype).expand(x.shape[0], -1, -1, -1, -1)
             x = torch.cat([x, coords], 1)  # (B, 5, R, R, R)
         for block in self.blocks:
             x = block(x)  # (B, C, R/2^i, ...)
-        h = self.head(x.flatten(1).float())  # (B, 2L)
+        h = self.head(torch.cat([x.flatten(1).float(), *extra], 1))  # (B, 2L)
         mean, logvar = h.chunk(2, dim=1)
         return mean, logvar.clamp(c.logvar_min, c.logvar_max)
 

@@ -3,12 +3,21 @@
 from __future__ import annotations
 
 import itertools
+import math
 
 import pytest
 import torch
 
 from server.data.aab import AABDataset
-from server.nets.pssnet import CONFIGS, PSSNet, box_corners, box_extents, get_config, render_box
+from server.nets.pssnet import (
+    CONFIGS,
+    PSSNet,
+    box_corners,
+    box_extents,
+    get_config,
+    render_box,
+    surface_moments,
+)
 
 
 @pytest.fixture(scope="module")
@@ -103,3 +112,32 @@ def test_surface_weight_adds_the_seen_surface_voxels_loss_again(batch) -> None:
     )
     on_surface = float((bce * seen).flatten(1).sum(1).mean())
     assert recon[4.0] - recon[1.0] == pytest.approx(3.0 * on_surface, rel=1e-4)
+
+
+def test_surface_moments_place_a_flat_face_exactly() -> None:
+    """A face 10 voxels deep, spanning y 20..29 and z 30..49: the count and the coordinates' mean and spread come out
+    exactly, in the [-1, 1] units of the box latent, and bf16 autocast does not round them."""
+    occ = torch.zeros(2, 64, 64, 64, dtype=torch.bool)
+    occ[0, 10, 20:30, 30:50] = True
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        m = surface_moments(occ)
+    assert m.dtype == torch.float32
+    centre = lambda i: (i + 0.5) / 32 - 1  # noqa: E731
+    assert float(m[0, 0]) == pytest.approx(math.log(201) / math.log(64**3), rel=1e-6)
+    assert m[0, 1:4].tolist() == pytest.approx([centre(10), centre(24.5), centre(39.5)], abs=1e-6)
+    assert float(m[0, 4]) == pytest.approx(0.0, abs=1e-3)  # a flat face has no spread in depth
+    assert float(m[0, 5]) == pytest.approx(float(torch.arange(10.0).std(correction=0)) / 32, rel=1e-4)
+    assert torch.equal(m[1], torch.zeros(7))  # an empty view
+
+
+def test_surface_moments_reach_the_encoder_head(batch) -> None:
+    """With surface_moments the head has 7 more inputs, and the loss reaches their weights."""
+    cfg = get_config("tiny")
+    cfg.surface_moments = True
+    torch.manual_seed(0)
+    net = PSSNet(cfg)
+    assert net.encoder.head.in_features == PSSNet(get_config("tiny")).encoder.head.in_features + 7
+    x = batch.inputs()
+    _, losses = net(x, batch.occupied, batch.box)
+    losses["loss"].backward()
+    assert net.encoder.head.weight.grad[:, -7:].abs().sum() > 0
