@@ -39,7 +39,7 @@ from shared.errors import (
     SeqConflict,
     Unavailable,
 )
-from shared.geometry import Frame, frame_around, view_from_depth
+from shared.geometry import Frame, object_view
 from shared.keys import new_scene_id
 from shared.limits import MAX_SEED
 from shared.schemas import (
@@ -505,13 +505,13 @@ class BeliefService:
         out = []
         for obj in req.objects:
             mask = labels == obj.label
-            points = camera.backproject(depth, mask)
-            if len(points) == 0:
+            if not camera.backproject(depth, mask).size:
                 raise InvalidInput(
                     f"object {obj.object_id!r} (label {obj.label}) has no valid depth pixels", code="invalid_input"
                 )
-            frame = frame_around(points, voxel_size=req.voxel_size, resolution=resolution, front_margin=resolution // 4)
-            occupied, free = view_from_depth(camera, depth, mask, frame)
+            frame, occupied, free = object_view(
+                camera, depth, mask, req.voxel_size, resolution, support_height=req.support_height
+            )
             out.append(engine.ObjectInput(obj.object_id, frame, occupied, free))
         return out
 

@@ -123,12 +123,19 @@ def frame_around(
     voxel_size: float = DEFAULT_VOXEL_SIZE,
     resolution: int = RESOLUTION,
     front_margin: int = RESOLUTION // 4,
+    support_height: float | None = None,
 ) -> Frame:
     """A grid for an object seen along +x: its visible points centred in y and z, their nearest x in the middle of
     voxel `front_margin`, so the occluded depth behind the surface fits inside.
 
     The nearest surface sits mid-voxel rather than on a voxel boundary, where floor() would put coplanar points
     (a face seen head-on) on either side of it depending on rounding.
+
+    With `support_height` (the world z of the table top the object rests on), the grid is shifted by under half a
+    voxel so that height is a voxel boundary. Otherwise a row of voxels straddles the table top wherever the
+    visible points' noisy z range puts it: their centres are under the table, unseen, and not wholly below it, so
+    every column in that row stays unknown, which no training view has (every column there is free or hit). In
+    the simulated deep box that one row moved the aab prior's front face 7 voxels and doubled its width.
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(p) == 0:
@@ -137,6 +144,8 @@ def frame_around(
     centre = (lo + hi) / 2
     half = resolution * voxel_size / 2
     origin = (lo[0] - (front_margin + 0.5) * voxel_size, centre[1] - half, centre[2] - half)
+    if support_height is not None:
+        origin = (origin[0], origin[1], support_height - round((support_height - origin[2]) / voxel_size) * voxel_size)
     return Frame(origin=tuple(float(v) for v in origin), voxel_size=float(voxel_size), shape=(resolution,) * 3)
 
 
@@ -226,3 +235,39 @@ def view_from_depth(
         seen = (known_free | known_occupied).any(axis=0)  # a column of invalid pixels still says nothing
         known_free |= view_from_depth_map(first_hit_depth(known_occupied), frame.shape[0])[1] & seen[None]
     return known_occupied, known_free
+
+
+def below_support(frame: Frame, support_height: float) -> np.ndarray:
+    """(X, Y, Z) bool: voxels whose centre is below the support surface (the table top). A voxel is an object's when
+    its centre is inside the object, so none of these is a resting object's. (With the frame's table top on a voxel
+    boundary the centres sit half a voxel from it, clear of rounding either way.)"""
+    z = frame.origin[2] + (np.arange(frame.shape[2]) + 0.5) * frame.voxel_size
+    below = z < support_height
+    return np.broadcast_to(below[None, None, :], frame.shape).copy()
+
+
+def object_view(
+    camera: Camera,
+    depth: np.ndarray,
+    mask: np.ndarray,
+    voxel_size: float = DEFAULT_VOXEL_SIZE,
+    resolution: int = RESOLUTION,
+    support_height: float | None = None,
+    columns: bool = True,
+    frame: Frame | None = None,
+) -> tuple[Frame, np.ndarray, np.ndarray]:
+    """One segmented object of a depth image -> (its frame, known_occupied, known_free): what the simulated robot
+    and the server's depth-image scene creation both do, so the two forms of a scene agree voxel for voxel.
+
+    With `support_height` the frame puts the table top on a voxel boundary (`frame_around`) and the voxels below
+    it are known free: the robot knows its table, and nothing of an object resting on it lies below it. Without
+    that, the camera leaves everything under the table top unknown (it sees the top surface), which the networks
+    never saw in training, and they fill that space with object. A given `frame` (one the server placed) is used
+    as it is. Raises ValueError when the mask has no valid depth pixel.
+    """
+    if frame is None:
+        frame = frame_around(camera.backproject(depth, mask), voxel_size, resolution, resolution // 4, support_height)
+    occupied, free = view_from_depth(camera, depth, mask, frame, columns=columns)
+    if support_height is not None:
+        free |= below_support(frame, support_height) & ~occupied
+    return frame, occupied, free

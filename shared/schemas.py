@@ -496,7 +496,8 @@ class SceneCreate(BaseModel):
     Two forms: objects as ObjectViews (grids in each object's frame), or objects as LabelledObjects with a
     `depth_image` and a `segmentation` (then the server builds each object's frame around its visible points,
     with `voxel_size`). `projection` overrides the model's projection settings (lr, steps, delta, prior_mode, …);
-    the server validates its keys.
+    the server validates its keys. `support_height` (depth form) is the world z of the table top the objects rest
+    on: the frames put it on a voxel boundary and the voxels below it are known free (`shared.geometry.object_view`).
     """
 
     model_config = _REQUEST
@@ -510,6 +511,7 @@ class SceneCreate(BaseModel):
     depth_image: DepthImage | None = None
     segmentation: Segmentation | None = None
     voxel_size: PositiveFloat = DEFAULT_VOXEL_SIZE
+    support_height: FiniteFloat | None = None
     projection: dict[str, Any] | None = None
 
     @field_validator("scene_id")
@@ -549,9 +551,10 @@ class SceneCreate(BaseModel):
     @model_validator(mode="after")
     def _route(self) -> SceneCreate:
         if not self.labelled:
-            if self.depth_image is not None or self.segmentation is not None:
+            if self.depth_image is not None or self.segmentation is not None or self.support_height is not None:
                 raise _fail(
-                    "invalid_request", "depth_image and segmentation go with labelled objects ({object_id, label})"
+                    "invalid_request",
+                    "depth_image, segmentation and support_height go with labelled objects ({object_id, label})",
                 )
             return self
         if self.depth_image is None or self.segmentation is None:

@@ -1,8 +1,8 @@
 """The head camera: a PyBullet depth + segmentation image from a fixed pose looking along +x, and its conversion.
 
 The image is rendered with PyBullet's TinyRenderer (works in DIRECT), its OpenGL depth buffer linearised to metric
-optical depth, the paper's noise added where a ray sees an object, and then handed to `shared.geometry` (frame
-around the visible points, `view_from_depth`) so the simulator and the server carve voxels the same way.
+optical depth, the paper's noise added where a ray sees an object, and then handed to `shared.geometry.object_view`
+(frame around the visible points, carving, the table top) so the simulator and the server carve voxels the same way.
 """
 
 from __future__ import annotations
@@ -19,8 +19,7 @@ from shared.geometry import (
     Camera,
     Frame,
     depth_noise,
-    frame_around,
-    view_from_depth,
+    object_view,
 )
 from sim_driver.world import OBJECT_SITE, TABLE_TOP, World
 
@@ -100,13 +99,6 @@ def add_noise(
     return Image(image.camera, depth, image.segmentation)
 
 
-def below_support(frame: Frame, support_height: float) -> np.ndarray:
-    """(X, Y, Z) bool: voxels lying wholly below the support surface (the table top), so no object's."""
-    z = frame.origin[2] + (np.arange(frame.shape[2]) + 0.5) * frame.voxel_size
-    below = z <= support_height - frame.voxel_size / 2
-    return np.broadcast_to(below[None, None, :], frame.shape).copy()
-
-
 def object_views(
     world: World,
     image: Image,
@@ -114,27 +106,19 @@ def object_views(
     support_height: float | None = TABLE_TOP,
     columns: bool = True,
 ) -> list[ObjectView]:
-    """Per scene object: a 64³ frame around its visible pixels and (known_occupied, known_free) in it.
-
-    `columns` is `shared.geometry.view_from_depth`'s column rule (DESIGN §3).
-
-    With `support_height` the voxels below the table top are known free too: the robot knows its table, and
-    nothing of an object resting on it lies below it. Without that, the camera leaves everything under the
-    table top unknown (it sees the top surface), which the networks never saw in training (there, every column
-    that misses the object is free) and they fill that space with object.
+    """Per scene object: a 64³ frame around its visible pixels and (known_occupied, known_free) in it, by
+    `shared.geometry.object_view` (the table-top rule is explained there; `columns` is DESIGN §3's column rule).
 
     An object the camera does not see at all is an error: the belief needs a visual prior for every object.
     """
     views = []
     for obj in world.objects:
         mask = image.segmentation == obj.body
-        points = image.camera.backproject(image.depth, mask)
-        if len(points) == 0:
+        if not image.camera.backproject(image.depth, mask).size:
             raise ValueError(f"object {obj.object_id!r} is not visible from the camera")
-        frame = frame_around(points, voxel_size)
-        occ, free = view_from_depth(image.camera, image.depth, mask, frame, columns=columns)
-        if support_height is not None:
-            free |= below_support(frame, support_height) & ~occ
+        frame, occ, free = object_view(
+            image.camera, image.depth, mask, voxel_size, support_height=support_height, columns=columns
+        )
         views.append(ObjectView(obj.object_id, obj.body, frame, occ, free))
     return views
 

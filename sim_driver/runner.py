@@ -20,7 +20,7 @@ from typing import Protocol
 
 import numpy as np
 
-from shared.geometry import view_from_depth
+from shared.geometry import object_view
 from shared.schemas import (
     Candidate,
     DepthImage,
@@ -82,7 +82,8 @@ class SimConfig:
     scene_id: str | None = None
     gui: bool = False
     create_from: str = "grids"  # "grids": send each object's views; "depth": send the image, the server carves
-    table_known: bool = True  # grids: voxels below the table top are known free (see camera.object_views)
+    table_known: bool = True  # the table top is a voxel boundary and voxels below it are known free (both forms;
+    # shared.geometry.object_view)
     columns_free: bool = True  # grids: DESIGN §3's column rule on top of the perspective carving (ditto)
 
     def model_name(self) -> str:
@@ -124,8 +125,11 @@ def creation_request(config: SimConfig, views: list[SimView]) -> SceneCreate:
     )
 
 
-def depth_request(config: SimConfig, image: Image, labels: dict[str, int]) -> SceneCreate:
-    """The depth-image form of SceneCreate: the raw (noisy) image and segmentation, one label per object."""
+def depth_request(
+    config: SimConfig, image: Image, labels: dict[str, int], support_height: float | None = None
+) -> SceneCreate:
+    """The depth-image form of SceneCreate: the raw (noisy) image and segmentation, one label per object, and the
+    table top when the robot knows its table."""
     return SceneCreate(
         scene_id=config.scene_id,
         model=config.model_name(),
@@ -135,6 +139,7 @@ def depth_request(config: SimConfig, image: Image, labels: dict[str, int]) -> Sc
         objects=[LabelledObject(object_id=k, label=v) for k, v in labels.items()],
         depth_image=DepthImage.from_array(image.depth, image.camera),
         segmentation=Segmentation.from_array(image.segmentation),
+        support_height=support_height,
     )
 
 
@@ -218,7 +223,7 @@ class Simulation:
         """See the scene, create it on the server, record the request and truth; step 0 (vision only)."""
         t0 = time.perf_counter()
         grids = self.config.create_from == "grids"
-        support = TABLE_TOP if self.config.table_known and grids else None
+        support = TABLE_TOP if self.config.table_known else None
         rng = self.rng if self.config.noise else None
         image, self.views = see(
             self.world,
@@ -228,7 +233,8 @@ class Simulation:
             columns=self.config.columns_free and grids,
         )
         if self.config.create_from == "depth":
-            request = depth_request(self.config, image, {o.object_id: o.body for o in self.world.objects})
+            labels = {o.object_id: o.body for o in self.world.objects}
+            request = depth_request(self.config, image, labels, support)
             summary = self.client.create_scene(request)
             # the server placed the frames: carve the same image into them, so robot and server share grids
             frames = {o.object_id: o.frame() for o in summary.objects}
@@ -237,7 +243,13 @@ class Simulation:
                     v.object_id,
                     v.label,
                     frames[v.object_id],
-                    *view_from_depth(image.camera, image.depth, image.segmentation == v.label, frames[v.object_id]),
+                    *object_view(
+                        image.camera,
+                        image.depth,
+                        image.segmentation == v.label,
+                        support_height=support,
+                        frame=frames[v.object_id],
+                    )[1:],
                 )
                 for v in self.views
             ]

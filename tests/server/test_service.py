@@ -67,6 +67,7 @@ class FakeBelief:
         self.version = 0
         self.settings = {"lr": 0.1} if settings is None else settings.asdict()
         self.occupied_counts = [int(o.known_occupied.sum()) for o in objects]
+        self.free_counts = [int(o.known_free.sum()) for o in objects]
 
     @property
     def particles_alive(self) -> int:
@@ -423,6 +424,13 @@ def test_depth_image_creation_builds_frames_around_each_label(make) -> None:
     assert s.objects[0].origin != s.objects[1].origin
     belief = svc._scene(s.scene_id).belief
     assert all(c > 0 for c in belief.occupied_counts), "each object sees its own pixels"
+    # with a support height, each frame puts it on a voxel boundary and knows the voxels below it free (this one
+    # cuts through both squares, so some voxels behind their faces, unknown without it, lie below it)
+    t = svc.create_scene(req.model_copy(update={"scene_id": "t", "support_height": 0.05}))
+    for o in t.objects:
+        assert (0.05 - o.origin[2]) / 0.02 == pytest.approx(round((0.05 - o.origin[2]) / 0.02))
+    table = svc._scene("t").belief
+    assert all(a > b for a, b in zip(table.free_counts, belief.free_counts, strict=True))
     with pytest.raises(InvalidInput):
         svc.create_scene(
             req.model_copy(update={"scene_id": "c", "depth_image": DepthImage.from_array(np.full((h, w), np.nan), cam)})

@@ -13,6 +13,7 @@ from shared.geometry import (
     RESOLUTION,
     Camera,
     Frame,
+    below_support,
     bilinear_resize,
     depth_noise,
     first_hit_depth,
@@ -144,6 +145,20 @@ def test_frame_around_places_the_surface_mid_voxel() -> None:
     assert np.allclose(np.asarray(frame.origin[1:]) + 0.32, [0.0, 0.3])  # centred in y and z
     with pytest.raises(ValueError):
         frame_around(np.zeros((0, 3)))
+
+
+@pytest.mark.parametrize("z_shift", [0.0, 0.0031, 0.0049, 0.0051, 0.0099])
+def test_frame_around_puts_the_support_on_a_voxel_boundary(z_shift: float) -> None:
+    pts = np.array([[1.0, -0.1, 0.3 + z_shift], [1.2, 0.1, 0.5 + z_shift]])
+    free = frame_around(pts, voxel_size=0.01)
+    table = frame_around(pts, voxel_size=0.01, support_height=0.3)
+    layers = (0.3 - table.origin[2]) / 0.01
+    assert layers == pytest.approx(round(layers), abs=1e-9)
+    assert abs(table.origin[2] - free.origin[2]) <= 0.005 + 1e-12  # still centred on the points within half a voxel
+    assert table.origin[:2] == free.origin[:2]
+    centres = table.origin[2] + (np.arange(N) + 0.5) * 0.01
+    assert np.array_equal(below_support(table, 0.3)[0, 0], centres < 0.3)
+    assert np.abs(centres - 0.3).min() == pytest.approx(0.005)  # no centre sits on the table top
 
 
 # ---------------------------------------------------------------------------------------------- pinhole camera

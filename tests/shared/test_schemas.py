@@ -277,6 +277,8 @@ def test_scene_create_rejections() -> None:
     assert code(S.SceneCreate, {"objects": [view_body()]}) == "invalid_request"  # model is required
     with_depth = depth_route()
     assert code(S.SceneCreate, {**base, "depth_image": with_depth["depth_image"]}) == "invalid_request"
+    assert code(S.SceneCreate, {**base, "support_height": 0.3}) == "invalid_request"  # the grids are already carved
+    assert code(S.SceneCreate, {**with_depth, "support_height": float("nan")}) == "non_finite"
 
 
 def test_depth_route_rejections() -> None:

@@ -124,19 +124,24 @@ def test_multi_object_free_space_is_consistent_in_every_frame() -> None:
         assert not t.occupied[idx[:, 0], idx[:, 1], idx[:, 2]].any(), t.obj.object_id
 
 
-def test_depth_creation_request_carries_the_image_and_labels(world: World) -> None:
-    """`create_from="depth"`: the server gets the raw image and builds the frames with shared.geometry."""
-    from shared.geometry import frame_around
+def test_depth_creation_request_carries_the_image_labels_and_table(world: World) -> None:
+    """`create_from="depth"`: the server gets the raw image, the labels and the table top, and builds the same frame
+    and grids with shared.geometry.object_view as the robot's own view."""
+    from shared.geometry import object_view
     from sim_driver.runner import depth_request
+    from sim_driver.world import TABLE_TOP
 
     image, (view,) = see(world, np.random.default_rng(0))
-    req = depth_request(SimConfig(), image, {"box": world.objects[0].body})
-    assert req.labelled and req.objects[0].label == world.objects[0].body
+    req = depth_request(SimConfig(), image, {"box": world.objects[0].body}, TABLE_TOP)
+    assert req.labelled and req.objects[0].label == world.objects[0].body and req.support_height == TABLE_TOP
     depth = req.depth_image.to_array()
     assert np.array_equal(np.isfinite(depth), np.isfinite(image.depth))
     labels = req.segmentation.to_array(image.camera.height, image.camera.width)
-    points = req.depth_image.camera().backproject(depth, labels == world.objects[0].body)
-    assert np.allclose(frame_around(points).origin, view.frame.origin, atol=1e-5)
+    frame, occ, free = object_view(
+        req.depth_image.camera(), depth, labels == world.objects[0].body, support_height=req.support_height
+    )
+    assert np.allclose(frame.origin, view.frame.origin, atol=1e-5)
+    assert (occ != view.known_occupied).mean() < 1e-3 and (free != view.known_free).mean() < 1e-3
 
 
 @pytest.mark.timeout(120)

@@ -62,18 +62,35 @@ def test_unknown_scene_is_refused() -> None:
         World("nope")
 
 
-def test_below_the_table_top_is_known_free_only_when_asked(world: World) -> None:
+def test_the_table_top_is_a_voxel_boundary_and_below_it_is_free(world: World) -> None:
+    from shared.geometry import object_view
     from sim_driver.world import TABLE_TOP
 
     image = render(world)
-    (plain,) = object_views(world, image, support_height=None, columns=False)
     (table,) = object_views(world, image, columns=False)
-    truth = world.truth_grid(world.objects[0], table.frame)
-    z = table.frame.origin[2] + (np.arange(RESOLUTION) + 0.5) * table.frame.voxel_size
-    below = z < TABLE_TOP - 0.005
-    assert table.known_free[:, :, below].all() and not plain.known_free[:, :, below].all()
+    f = table.frame
+    assert (TABLE_TOP - f.origin[2]) / f.voxel_size == pytest.approx(round((TABLE_TOP - f.origin[2]) / f.voxel_size))
+    mask = image.segmentation == world.objects[0].body
+    _, _, plain_free = object_view(image.camera, image.depth, mask, columns=False, frame=f)
+    truth = world.truth_grid(world.objects[0], f)
+    below = f.origin[2] + (np.arange(RESOLUTION) + 0.5) * f.voxel_size < TABLE_TOP
+    assert below.any() and table.known_free[:, :, below].all() and not plain_free[:, :, below].all()
     assert not (table.known_free & truth).any()
-    assert np.array_equal(table.known_free[:, :, ~below], plain.known_free[:, :, ~below])
+    assert np.array_equal(table.known_free[:, :, ~below], plain_free[:, :, ~below])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4])
+def test_every_column_of_every_object_grid_is_seen(seed: int) -> None:
+    """The networks were trained on views where each +x column is free up to the first hit, or free throughout: a
+    column that is neither (here: a row straddling the table top, unseen and not below it) made the aab prior of
+    the simulated deep box 7 voxels too shallow in front and twice its width. With the table known, no column of
+    any scene is left unknown."""
+    for scene in SCENES:
+        with World(scene, seed=seed) as w:
+            _, views = see(w, np.random.default_rng(seed))
+            for view in views:
+                unseen = ~(view.known_free | view.known_occupied).any(axis=0)
+                assert not unseen.any(), (scene, view.object_id, np.argwhere(unseen)[:5])
 
 
 def test_pybullet_mug_truth_is_a_hollow_cup_with_a_hidden_handle() -> None:
