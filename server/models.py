@@ -53,9 +53,10 @@ class ShapeModel:
         x = torch.stack([known_occupied, known_free], 1).to(self.device, torch.float32)
         return self.net.encode(x)
 
-    def decode(self, z: Tensor) -> Tensor:
-        """(B, L) -> occupancy logits (B, R, R, R); differentiable in z (projection descends through it)."""
-        return self.net.decode(z)
+    def decode(self, z: Tensor, box_grad_tau: float = 0.0) -> Tensor:
+        """(B, L) -> occupancy logits (B, R, R, R); differentiable in z (projection descends through it, with the
+        box render's surrogate gradient `box_grad_tau`, `server.nets.pssnet.box_step`)."""
+        return self.net.decode(z, box_grad_tau)
 
     def parameters_count(self) -> int:
         return sum(p.numel() for p in self.net.parameters())

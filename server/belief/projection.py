@@ -60,6 +60,8 @@ class ProjectionSettings:
     active_margin: float = 3.0  # a free voxel is "near δ" when its logit > logit δ − margin at the last full check
     active_refresh: int = 5  # full check of every constrained voxel at least every this many steps
     chunk: int = 64  # batched backend: rows decoded per forward/backward (bounds memory)
+    box_grad_tau: float = 0.0  # voxels; > 0: the box render's backward pass also carries a step this wide, so a
+    # contact far outside a particle's box still pulls its faces (server.nets.pssnet.box_step); values unchanged
 
     def __post_init__(self) -> None:
         if self.prior_mode not in PRIOR_MODES:
@@ -68,6 +70,8 @@ class ProjectionSettings:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if not 0.0 < self.delta < 1.0 or not 0.0 < self.occ_threshold < 1.0:
             raise ValueError("delta and occ_threshold are probabilities in (0, 1)")
+        if not 0.0 <= self.box_grad_tau <= 64.0:
+            raise ValueError(f"box_grad_tau is a width in voxels in [0, 64], got {self.box_grad_tau}")
 
     def asdict(self) -> dict:
         return asdict(self)
@@ -103,7 +107,7 @@ def settings_for_model(model: object, **overrides: object) -> ProjectionSettings
 
 
 class Decoder(Protocol):
-    def decode(self, z: torch.Tensor) -> torch.Tensor: ...
+    def decode(self, z: torch.Tensor, box_grad_tau: float = 0.0) -> torch.Tensor: ...
 
 
 @dataclass
@@ -252,7 +256,7 @@ def project(model: Decoder, z0: torch.Tensor, problem: Problem, settings: Projec
     )
     if settings.backend == "reference":
         return _project_reference(model, z0, problem, settings, tau)
-    view = _SparseView.build(model, problem) if settings.sparse else None
+    view = _SparseView.build(model, problem, settings.box_grad_tau) if settings.sparse else None
     return _project_batched(model, z0, problem, settings, tau, view)
 
 
@@ -265,14 +269,14 @@ class _SparseView:
     problem: Problem
 
     @staticmethod
-    def build(model: Decoder, problem: Problem) -> _SparseView | None:
+    def build(model: Decoder, problem: Problem, box_grad_tau: float = 0.0) -> _SparseView | None:
         """The view of every constrained voxel S = free ∪ CHS; None when the model has no exact sparse decode."""
         from server.belief.sparse import SparseDecode
 
         voxels = torch.unique(torch.cat([problem.free_idx, problem.chs_idx[problem.chs_valid]]))
         if voxels.numel() == 0:
             return None
-        decode = SparseDecode.for_model(model, voxels)
+        decode = SparseDecode.for_model(model, voxels, box_grad_tau)
         return None if decode is None else _SparseView(voxels, decode, _reindex(problem, voxels, problem.free_idx))
 
     def active(self, hot: torch.Tensor) -> _SparseView:
@@ -285,7 +289,7 @@ class _SparseView:
         if keep.numel() == 0:  # nothing near δ and no contact: keep one voxel so the decode has a shape
             keep = p.free_idx[:1]
         voxels = self.voxels[keep]
-        decode = SparseDecode(self.decode.dec, voxels)
+        decode = SparseDecode(self.decode.dec, voxels, box_grad_tau=self.decode.box_grad_tau)
         sub = _reindex(replace(p, free_idx=free_pos), keep, free_pos)
         return _SparseView(voxels, decode, sub)
 
@@ -297,9 +301,9 @@ def _reindex(problem: Problem, voxels: torch.Tensor, free_idx: torch.Tensor) -> 
     return replace(problem, free_idx=free, chs_idx=chs_idx)
 
 
-def _decode_flat(model: Decoder, z: torch.Tensor) -> torch.Tensor:
+def _decode_flat(model: Decoder, z: torch.Tensor, box_grad_tau: float = 0.0) -> torch.Tensor:
     """(B, L) -> (B, V) logits."""
-    return model.decode(z).reshape(z.shape[0], -1)
+    return model.decode(z, box_grad_tau).reshape(z.shape[0], -1)
 
 
 def _project_reference(
@@ -317,7 +321,7 @@ def _project_reference(
         opt = torch.optim.Adam([z], lr=settings.lr, betas=(settings.beta1, settings.beta2), eps=settings.eps)
         prev = None
         for t in range(settings.max_steps + 1):
-            loss, sat = losses(_decode_flat(model, z), z, sub, settings, tau)
+            loss, sat = losses(_decode_flat(model, z, settings.box_grad_tau), z, sub, settings, tau)
             value = float(loss.item())
             last[i], steps[i] = value, t
             if bool(sat.item()):
@@ -382,7 +386,7 @@ def _project_batched(
     is confirmed that way), so accept/reject is always decided on every constrained voxel.
     """
     if view is None:
-        full_decode, full_problem = (lambda q: _decode_flat(model, q)), problem
+        full_decode, full_problem = (lambda q: _decode_flat(model, q, settings.box_grad_tau)), problem
     else:
         full_decode, full_problem = view.decode, view.problem
     use_active = view is not None and settings.active_set

@@ -81,8 +81,9 @@ class SparseDecode:
     ancestors of S (or of S's 27-neighbourhood for the 3³-output variant).
     """
 
-    def __init__(self, decoder, idx: Tensor, sparse_levels: int = 4) -> None:
+    def __init__(self, decoder, idx: Tensor, sparse_levels: int = 4, box_grad_tau: float = 0.0) -> None:
         self.dec = decoder
+        self.box_grad_tau = box_grad_tau  # the render's surrogate gradient width (pssnet.box_step)
         self.has_out = getattr(decoder, "out", None) is not None
         r = decoder.config.resolution
         device = idx.device
@@ -115,7 +116,7 @@ class SparseDecode:
         self.levels = levels[::-1]  # coarse to fine
 
     @staticmethod
-    def for_model(model: object, idx: Tensor) -> SparseDecode | None:
+    def for_model(model: object, idx: Tensor, box_grad_tau: float = 0.0) -> SparseDecode | None:
         """A sparse decoder for `model` at `idx`, or None when the model is not a PSSNet this reproduces."""
         dec = pssnet_decoder(model)
         if dec is None:
@@ -123,23 +124,25 @@ class SparseDecode:
         key = id(dec)
         if key not in _VERIFIED:
             _VERIFIED[key] = _verify(model, dec)
-        return SparseDecode(dec, idx) if _VERIFIED[key] else None
+        return SparseDecode(dec, idx, box_grad_tau=box_grad_tau) if _VERIFIED[key] else None
 
     def __call__(self, z: Tensor) -> Tensor:
         from server.nets.pssnet import render_box
 
         dec, c = self.dec, self.dec.config
-        r = c.resolution
+        r, g = c.resolution, self.box_grad_tau
         b = z.shape[0]
         x = F.relu(dec.fc(z)).view(b, dec.chans[0], dec.side, dec.side, dec.side)
         box = z[:, -c.box_size :].float() if dec.extra else None
         n_dense = len(dec.ups) - self.n_sparse
         for up in dec.ups[:n_dense]:
             if box is not None:
-                x = torch.cat([x, render_box(box, x.shape[-1], c.box_tau * x.shape[-1] / r).to(x.dtype)], 1)
+                k = x.shape[-1] / r
+                x = torch.cat([x, render_box(box, x.shape[-1], c.box_tau * k, g * k).to(x.dtype)], 1)
             x = F.relu(_tconv2(x, up.weight, up.bias))
         if box is not None:
-            x = torch.cat([x, render_box(box, x.shape[-1], c.box_tau * x.shape[-1] / r).to(x.dtype)], 1)
+            k = x.shape[-1] / r
+            x = torch.cat([x, render_box(box, x.shape[-1], c.box_tau * k, g * k).to(x.dtype)], 1)
         # channels last from here on: (B, voxels, C), so every level is one plain matmul with no permutes
         cols = x.flatten(2).transpose(1, 2)  # (B, side³, C)
         for k, (lvl, up) in enumerate(zip(self.levels, dec.ups[n_dense:], strict=True)):
@@ -153,11 +156,13 @@ class SparseDecode:
             if last and not self.has_out:
                 logits = f[..., 0]
                 if box is not None:
-                    logits = logits + dec.box_scale * (2 * _box_at(box, lvl.u, lvl.side, c.box_tau * lvl.side / r) - 1)
+                    soft = _box_at(box, lvl.u, lvl.side, c.box_tau * lvl.side / r, g * lvl.side / r)
+                    logits = logits + dec.box_scale * (2 * soft - 1)
                 return logits.float()
             f = F.relu(f)
             if box is not None:
-                f = torch.cat([f, _box_at(box, lvl.u, lvl.side, c.box_tau * lvl.side / r)[..., None].to(f.dtype)], 2)
+                soft = _box_at(box, lvl.u, lvl.side, c.box_tau * lvl.side / r, g * lvl.side / r)
+                f = torch.cat([f, soft[..., None].to(f.dtype)], 2)
             cols = f
         # the 3³-output variant: cols are the finest features on N(S) in `needed` order, (B, N, C)
         g = torch.cat([cols, cols.new_zeros(b, 1, cols.shape[2])], 1)[:, self.slot]  # (B, S, 27, C)
@@ -165,7 +170,7 @@ class SparseDecode:
         return (torch.einsum("bskc,ck->bs", g, w_out) + dec.out.bias[0]).float()
 
 
-def _box_at(box: Tensor, u: Tensor, side: int, tau_voxels: float) -> Tensor:
+def _box_at(box: Tensor, u: Tensor, side: int, tau_voxels: float, grad_tau_voxels: float = 0.0) -> Tensor:
     """(B, 24), (N, 3) coordinates at `side` -> (B, N): pssnet.render_box at those voxels only.
 
     Mirrors render_box's formula, sigmoid(min over axes of the signed distance to the faces / τ), written as the
@@ -173,12 +178,12 @@ def _box_at(box: Tensor, u: Tensor, side: int, tau_voxels: float) -> Tensor:
     instead of (B, N). `_verify` compares with the real render_box through the dense decode, so a change there
     turns the sparse path off instead of making it wrong.
     """
-    from server.nets.pssnet import box_extents
+    from server.nets.pssnet import box_extents, box_step
 
     lo, hi = box_extents(box)
     t = (torch.arange(side, device=box.device, dtype=box.dtype) + 0.5) / side * 2 - 1  # (side,)
     d = torch.minimum(t[None, None] - lo[..., None], hi[..., None] - t[None, None])  # (B, 3, side), inside > 0
-    p = torch.sigmoid(d / (tau_voxels * 2 / side))  # (B, 3, side)
+    p = box_step(d, tau_voxels * 2 / side, grad_tau_voxels * 2 / side)  # (B, 3, side)
     px = torch.index_select(p[:, 0], 1, u[:, 0])  # (B, N)
     py = torch.index_select(p[:, 1], 1, u[:, 1])
     pz = torch.index_select(p[:, 2], 1, u[:, 2])

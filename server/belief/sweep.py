@@ -36,9 +36,16 @@ CANDIDATES: dict[str, ProjectionSettings] = {
     "lr0.05_logits": make_settings("paper", lr=0.05, free_on_logits=True, occ_on_logits=True),
     "lr0.3_logits": make_settings("paper", lr=0.3, free_on_logits=True, occ_on_logits=True),
     "cpu_hinge": make_settings("cpu", prior_mode="hinge"),
+    # the box render's surrogate gradient (pssnet.box_step): contacts far outside a particle's box pull its faces
+    "lr0.01_logits_grad2": make_settings("paper", free_on_logits=True, occ_on_logits=True, box_grad_tau=2.0),
+    "lr0.01_logits_grad4": make_settings("paper", free_on_logits=True, occ_on_logits=True, box_grad_tau=4.0),
+    "lr0.03_logits_grad4": make_settings("paper", lr=0.03, free_on_logits=True, occ_on_logits=True, box_grad_tau=4.0),
+    "authors_grad4": make_settings("authors", box_grad_tau=4.0),
 }
 
-# (depth, width, height, offset (y, z), noise seed): none is the acceptance test's 32 × 20 × 20 noiseless box
+# (depth, width, height, offset (y, z), noise seed): none is the acceptance test's 32 × 20 × 20 noiseless box; the
+# last two are deeper than the aab prior reaches (its back-face contacts 8 or more voxels past every draw), as the
+# simulated deep_box is
 HELD_OUT = [
     (24, 16, 16, (0, 0), 100),
     (28, 24, 12, (3, -2), 101),
@@ -46,6 +53,8 @@ HELD_OUT = [
     (36, 20, 28, (0, 3), 103),
     (30, 28, 16, (2, 0), 104),
     (40, 14, 14, (-2, -3), 105),
+    (44, 18, 18, (1, -1), 106),
+    (42, 22, 14, (-3, 2), 107),
 ]
 # (outer radius, height, handle major, handle minor, shift, noise seed): mugs of the training ranges
 HELD_OUT_MUGS = [
@@ -156,10 +165,10 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
     model = load_model(args.model, args.weights_dir)
     result = run(model, held_out(str(model.meta.get("dataset", "aab"))), args.particles)
-    print(f"{'candidate':<16} {'satisfied':>9} {'CD drop':>8} {'score':>6} {'steps':>6} {'seconds':>8}")
+    print(f"{'candidate':<20} {'satisfied':>9} {'CD drop':>8} {'score':>6} {'steps':>6} {'seconds':>8}")
     for name, row in result["table"].items():
         print(
-            f"{name:<16} {row['satisfied']:9.2f} {row['cd_drop']:8.2f} {row['score']:6.3f}"
+            f"{name:<20} {row['satisfied']:9.2f} {row['cd_drop']:8.2f} {row['score']:6.3f}"
             f" {row['steps_mean']:6.1f} {row['seconds']:8.1f}"
         )
     print(f"chosen: {result['chosen']}")

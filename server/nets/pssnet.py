@@ -125,19 +125,36 @@ def box_extents(box: Tensor) -> tuple[Tensor, Tensor]:
     return lo, hi
 
 
-def render_box(box: Tensor, resolution: int, tau_voxels: float) -> Tensor:
+def box_step(d: Tensor, tau: float, grad_tau: float = 0.0) -> Tensor:
+    """sigmoid(d / tau): the render's soft inside test of a signed distance d to a face (tau in d's units).
+
+    With grad_tau > 0 the value is the same but the backward pass also carries the gradient of sigmoid(d / grad_tau).
+    The sharp step's gradient vanishes a few voxels from a face (sigmoid'(-12) is 6e-6, 6 voxels out at tau 0.5),
+    so a contact 6 voxels behind a particle's back face cannot pull the face out; the wide step reaches it.
+    Training never differentiates the render in the box (the decoder is given the true box), so this is a
+    projection setting (`ProjectionSettings.box_grad_tau`) and changes no decoded shape.
+    """
+    p = torch.sigmoid(d / tau)
+    if grad_tau > 0:
+        wide = torch.sigmoid(d / grad_tau)
+        p = p + (wide - wide.detach())
+    return p
+
+
+def render_box(box: Tensor, resolution: int, tau_voxels: float, grad_tau_voxels: float = 0.0) -> Tensor:
     """(B, 24) box latent -> (B, 1, r, r, r) soft occupancy in [0, 1] at grid side `resolution`.
 
     sigmoid(d / tau) of the signed distance d to the nearest face (positive inside), so every voxel centre inside
     the box, corners included, is above 0.5 and every one outside below; the distance is the minimum of three
-    per-axis profiles, which costs B·r³ comparisons and no more.
+    per-axis profiles, which costs B·r³ comparisons and no more. `grad_tau_voxels`: see `box_step`.
     """
     lo, hi = box_extents(box)
     u = (torch.arange(resolution, device=box.device, dtype=box.dtype) + 0.5) / resolution * 2 - 1  # (r,)
     d = torch.minimum(u[None, None] - lo[..., None], hi[..., None] - u[None, None])  # (B, 3, r) inside > 0
     dx, dy, dz = d[:, 0, :, None, None], d[:, 1, None, :, None], d[:, 2, None, None, :]
     dist = torch.minimum(torch.minimum(dx, dy), dz)  # (B, r, r, r)
-    return torch.sigmoid(dist / (tau_voxels * 2 / resolution))[:, None]
+    unit = 2 / resolution  # one voxel in [-1, 1] units
+    return box_step(dist, tau_voxels * unit, grad_tau_voxels * unit)[:, None]
 
 
 def coordinate_grid(resolution: int, device: torch.device, dtype: torch.dtype) -> Tensor:
@@ -234,20 +251,23 @@ class Decoder(nn.Module):
             # training refines a box rather than noise, and the empty bulk of the grid costs almost no loss
             self.box_scale = nn.Parameter(torch.tensor(8.0))
 
-    def forward(self, z: Tensor) -> Tensor:
+    def forward(self, z: Tensor, box_grad_tau: float = 0.0) -> Tensor:
+        """`box_grad_tau` (fine voxels): the render's surrogate gradient width, see `box_step`."""
         c = self.config
         b = z.shape[0]
         x = F.relu(self.fc(z)).view(b, self.chans[0], self.side, self.side, self.side)  # (B, 8w, 4, 4, 4)
         box = z[:, -c.box_size :].float() if self.extra else None
         for i, up in enumerate(self.ups):
             if box is not None:
-                x = torch.cat([x, render_box(box, x.shape[-1], c.box_tau * x.shape[-1] / c.resolution).to(x.dtype)], 1)
+                k = x.shape[-1] / c.resolution  # this stage's voxels per fine voxel
+                x = torch.cat([x, render_box(box, x.shape[-1], c.box_tau * k, box_grad_tau * k).to(x.dtype)], 1)
             x = up(x)  # side doubles: (B, C_i, 2s, 2s, 2s)
             if i < len(self.ups) - 1:
                 x = F.relu(x)
         logits = x[:, 0].float()  # (B, R, R, R)
         if box is not None:
-            logits = logits + self.box_scale * (2 * render_box(box, c.resolution, c.box_tau)[:, 0] - 1)
+            soft = render_box(box, c.resolution, c.box_tau, box_grad_tau)[:, 0]
+            logits = logits + self.box_scale * (2 * soft - 1)
         return logits
 
 
@@ -264,9 +284,9 @@ class PSSNet(nn.Module):
         """(B, 2, R, R, R) float (known_occupied, known_free) -> mean, logvar (B, L)."""
         return self.encoder(x)
 
-    def decode(self, z: Tensor) -> Tensor:
+    def decode(self, z: Tensor, box_grad_tau: float = 0.0) -> Tensor:
         """(B, L) -> occupancy logits (B, R, R, R)."""
-        return self.decoder(z)
+        return self.decoder(z, box_grad_tau)
 
     def forward(
         self, x: Tensor, target: Tensor | None = None, box: Tensor | None = None

@@ -74,9 +74,9 @@ class VAE_GAN(nn.Module):
         """(B, 2, R, R, R) -> mean, logvar (B, L)."""
         return self.vae.encode(x)
 
-    def decode(self, z: Tensor) -> Tensor:
+    def decode(self, z: Tensor, box_grad_tau: float = 0.0) -> Tensor:
         """(B, L) -> logits (B, R, R, R)."""
-        return self.vae.decode(z)
+        return self.vae.decode(z, box_grad_tau)
 
     def forward(self, x: Tensor, target: Tensor | None = None) -> tuple[Tensor, dict[str, Tensor] | None]:
         """The generator's losses (ELBO + adversarial); the critic's step is `critic_loss`."""

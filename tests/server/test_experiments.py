@@ -241,7 +241,7 @@ class _BoxModel:
     def encode(self, occ: torch.Tensor, free: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return torch.zeros(occ.shape[0], 6), torch.full((occ.shape[0], 6), 2 * float(np.log(0.5)))
 
-    def decode(self, z: torch.Tensor) -> torch.Tensor:
+    def decode(self, z: torch.Tensor, box_grad_tau: float = 0.0) -> torch.Tensor:
         u = torch.arange(16, dtype=z.dtype) + 0.5
         lo, hi = torch.tensor([4.0, 4, 4]) + 2 * z[:, :3], torch.tensor([8.0, 12, 12]) + 2 * z[:, 3:]
         d = torch.minimum(u[None, None] - lo[:, :, None], hi[:, :, None] - u[None, None])  # (B, 3, R)

@@ -61,7 +61,7 @@ class BoxModel:
         logvar = torch.full((b, 6), 2 * float(np.log(self.std)))
         return mean, logvar
 
-    def decode(self, z: torch.Tensor) -> torch.Tensor:
+    def decode(self, z: torch.Tensor, box_grad_tau: float = 0.0) -> torch.Tensor:
         return self.net(z)
 
 

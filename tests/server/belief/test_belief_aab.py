@@ -77,3 +77,17 @@ def test_deep_box_rejection_keeps_no_particle_after_two_contacts(aab, scene) -> 
     c = belief(aab, scene)
     c.update(*scene.observation(0))
     assert c.update(*scene.observation(1)).particles_after > N // 2
+
+
+def test_contacts_far_beyond_the_prior_are_reached_through_the_render_surrogate(aab) -> None:
+    """A box 44 voxels deep: its back-face contacts lie 8 or more voxels past every prior draw's back face, where
+    the sharp box render's gradient has vanished. With the shipped settings (whose sweep chose a surrogate width,
+    `box_grad_tau`) most particles reach them; with the surrogate off, none does."""
+    deeper = deep_box(depth=44)
+    assert settings_for_model(aab).box_grad_tau > 0
+    kept = {}
+    for g in (0.0, settings_for_model(aab).box_grad_tau):
+        obj = ObjectInput("box", deeper.frame, deeper.known_occupied, deeper.known_free)
+        b = SceneBelief(aab, "clasp", [obj], num_particles=N, seed=0, settings=settings_for_model(aab, box_grad_tau=g))
+        kept[g] = b.update(*deeper.observation(0)).particles_after
+    assert kept[0.0] < N // 4 and kept[settings_for_model(aab).box_grad_tau] > N // 2, kept

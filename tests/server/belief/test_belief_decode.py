@@ -24,7 +24,7 @@ def test_fast_decode_equals_model_decode() -> None:
 
 def test_other_decoders_fall_back_to_model_decode() -> None:
     class Plain:
-        def decode(self, z: torch.Tensor) -> torch.Tensor:
+        def decode(self, z: torch.Tensor, box_grad_tau: float = 0.0) -> torch.Tensor:
             return z[:, :8].reshape(-1, 2, 2, 2)
 
     z = torch.randn(5, 8)

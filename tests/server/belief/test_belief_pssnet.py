@@ -37,6 +37,11 @@ def test_sparse_decode_gradients_match(tiny) -> None:
     (g_dense,) = torch.autograd.grad(tiny.decode(z).reshape(2, -1)[:, idx].sigmoid().sum(), z)
     (g_sparse,) = torch.autograd.grad(SparseDecode.for_model(tiny, idx)(z).sigmoid().sum(), z)
     torch.testing.assert_close(g_sparse, g_dense, rtol=1e-4, atol=1e-6)
+    # with the render's surrogate gradient the two still agree, and it is not the plain gradient
+    (w_dense,) = torch.autograd.grad(tiny.decode(z, 4.0).reshape(2, -1)[:, idx].sigmoid().sum(), z)
+    (w_sparse,) = torch.autograd.grad(SparseDecode.for_model(tiny, idx, 4.0)(z).sigmoid().sum(), z)
+    torch.testing.assert_close(w_sparse, w_dense, rtol=1e-4, atol=1e-6)
+    assert not torch.allclose(w_dense, g_dense)
 
 
 def test_backends_agree_on_the_deep_box(tiny) -> None:

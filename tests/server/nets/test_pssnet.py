@@ -14,6 +14,7 @@ from server.nets.pssnet import (
     PSSNet,
     box_corners,
     box_extents,
+    box_step,
     get_config,
     render_box,
     surface_moments,
@@ -57,6 +58,23 @@ def test_decode_is_differentiable_in_the_box_part() -> None:
     z = torch.cat([torch.zeros(1, 176), box_corners(lo, hi, 64)], 1).requires_grad_(True)
     net.decode(z)[0, 31, 25, 25].backward()  # just behind the back face
     assert z.grad[0, 176:].abs().sum() > 0
+
+
+def test_box_grad_tau_keeps_the_decode_and_reaches_far_contacts() -> None:
+    """The surrogate gradient changes no value, and it gives a voxel 8 voxels behind the back face a pull on the
+    box that the sharp render (tau 0.5 voxel) has lost."""
+    d = torch.linspace(-0.5, 0.5, 11, requires_grad=True)
+    assert torch.equal(box_step(d, 0.03, 0.1), torch.sigmoid(d / 0.03))
+    net = tiny()
+    lo, hi = torch.tensor([[20, 20, 20]]), torch.tensor([[30, 34, 38]])
+    grads = {}
+    for g in (0.0, 4.0):
+        z = torch.cat([torch.zeros(1, 176), box_corners(lo, hi, 64)], 1).requires_grad_(True)
+        logits = net.decode(z, box_grad_tau=g)
+        logits[0, 37, 25, 25].backward()  # 8 voxels behind the back face (x = 29)
+        grads[g] = (logits.detach(), z.grad[0, 176:].abs().sum())
+    assert torch.equal(grads[0.0][0], grads[4.0][0])
+    assert grads[4.0][1] > 1e3 * grads[0.0][1]
 
 
 def test_overfits_one_batch(batch) -> None:
