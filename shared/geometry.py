@@ -214,11 +214,14 @@ def view_from_depth(
     The default margin is half a voxel: then, as in `view_along_x` (the training data), the voxel just in front of
     the seen surface's voxel is free; a whole voxel would leave a gap of unknown voxels the networks never saw.
 
-    With `columns` (DESIGN §3: "a column that misses the object is all free") known_free also holds every voxel in
-    front of the first occupied voxel of its +x column, and whole columns with none that the camera saw into.
-    Carving alone keeps the perspective shadow behind the object unknown, widening with depth; the networks,
-    trained on `view_along_x`, fill all of it (an early aab checkpoint completed a 16 x 21 x 6 cm box as
-    29 x 26 x 26 voxels; with the column rule, 16 x 22 x 17).
+    With `columns` (DESIGN §3: "a column that misses the object is all free") the view takes the form of the
+    training views (`view_along_x`): known_free also holds every voxel in front of the first occupied voxel of its
+    +x column, and whole columns with none that the camera saw into; and known_occupied keeps only that first
+    voxel of each column, the rest of the column left unknown. Carving alone keeps the perspective shadow behind
+    the object unknown, widening with depth; the networks fill all of it (an early aab checkpoint completed a
+    16 x 21 x 6 cm box as 29 x 26 x 26 voxels; with the column rule, 16 x 22 x 17). And a pinhole image puts several
+    pixels of different noisy depth into one column (1.5-1.8 occupied voxels per column on the simulated boxes),
+    which the shipped aab read as a face 1.5-3 voxels nearer than the truth; with one per column, 0.3-1.
     """
     margin = 0.5 * frame.voxel_size if free_margin is None else free_margin
     d = np.asarray(depth, dtype=np.float64)
@@ -233,7 +236,9 @@ def view_from_depth(
     known_free = (on_image & (z < measured - margin)).reshape(frame.shape) & ~known_occupied
     if columns:
         seen = (known_free | known_occupied).any(axis=0)  # a column of invalid pixels still says nothing
-        known_free |= view_from_depth_map(first_hit_depth(known_occupied), frame.shape[0])[1] & seen[None]
+        first, in_front = view_from_depth_map(first_hit_depth(known_occupied), frame.shape[0])
+        known_free |= in_front & seen[None]
+        known_occupied = first
     return known_occupied, known_free
 
 

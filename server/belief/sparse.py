@@ -137,12 +137,12 @@ class SparseDecode:
         n_dense = len(dec.ups) - self.n_sparse
         for up in dec.ups[:n_dense]:
             if box is not None:
-                k = x.shape[-1] / r
-                x = torch.cat([x, render_box(box, x.shape[-1], c.box_tau * k, g * k).to(x.dtype)], 1)
+                scale = x.shape[-1] / r
+                x = torch.cat([x, render_box(box, x.shape[-1], c.box_tau * scale, g * scale).to(x.dtype)], 1)
             x = F.relu(_tconv2(x, up.weight, up.bias))
         if box is not None:
-            k = x.shape[-1] / r
-            x = torch.cat([x, render_box(box, x.shape[-1], c.box_tau * k, g * k).to(x.dtype)], 1)
+            scale = x.shape[-1] / r
+            x = torch.cat([x, render_box(box, x.shape[-1], c.box_tau * scale, g * scale).to(x.dtype)], 1)
         # channels last from here on: (B, voxels, C), so every level is one plain matmul with no permutes
         cols = x.flatten(2).transpose(1, 2)  # (B, side³, C)
         for k, (lvl, up) in enumerate(zip(self.levels, dec.ups[n_dense:], strict=True)):

@@ -12,7 +12,8 @@ Three additions, each switchable in the config, make the narrow network that tra
   (ReLU(coord + occupied·K − K) pooled with max is the occupied voxels' largest coordinate);
 - a soft box rendered from the 24 box dims and fed to every decoder stage, so the decoder only learns the residual
   between the bounding box and the shape. It stays differentiable in the box corners, which is what projection
-  needs: a contact behind the seen face can pull the back face out;
+  needs: a contact behind the seen face can pull the back face out (from more than a few voxels away only with
+  the surrogate gradient of `box_step`);
 - the seen surface's moments (its voxel count, mean and spread of each coordinate) fed straight to the encoder
   head. Max-pooling reads extremes, and under the paper's depth noise the extreme depth of a flat face is 2-7
   voxels off, while the mean depth places it within half a voxel (std 0.45 on held-out boxes). The seen face's

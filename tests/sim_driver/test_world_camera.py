@@ -93,6 +93,20 @@ def test_every_column_of_every_object_grid_is_seen(seed: int) -> None:
                 assert not unseen.any(), (scene, view.object_id, np.argwhere(unseen)[:5])
 
 
+def test_the_column_rule_keeps_one_seen_voxel_per_column_as_training_views_do(world: World) -> None:
+    """Several noisy pixels fall in one +x column of a pinhole image; the training views have one seen voxel per
+    column, its nearest, and so do the column-rule views (the rest of the column is unknown, not free)."""
+    _, (carved,) = see(world, np.random.default_rng(1), columns=False)
+    _, (view,) = see(world, np.random.default_rng(1))
+    assert carved.known_occupied.sum(0).max() > 1  # what the image alone gives
+    per_column = view.known_occupied.sum(0)
+    assert per_column.max() == 1 and np.array_equal(per_column > 0, carved.known_occupied.any(0))
+    first = carved.known_occupied.argmax(0)
+    hit = per_column > 0
+    assert np.array_equal(view.known_occupied.argmax(0)[hit], first[hit])
+    assert not (view.known_free & carved.known_occupied).any()
+
+
 def test_pybullet_mug_truth_is_a_hollow_cup_with_a_hidden_handle() -> None:
     """Its collision hulls are a solid cylinder; the truth comes from the visual mesh, so the cup is empty."""
     with World("pybullet_mug", seed=0) as w:
@@ -103,7 +117,9 @@ def test_pybullet_mug_truth_is_a_hollow_cup_with_a_hidden_handle() -> None:
         assert not truth[tuple(axis)]  # inside the cup
         assert truth.sum() > 300
         seen = view.known_occupied
-        assert (seen & truth).sum() >= 0.8 * seen.sum()
+        # each column's first seen voxel holds a surface point; on a curved wall its centre (the truth's test) is
+        # outside the mesh about a fifth of the time
+        assert (seen & truth).sum() >= 0.75 * seen.sum()
         # the handle points away from the camera: true voxels lie well behind anything seen
         assert np.argwhere(truth)[:, 0].max() >= np.argwhere(seen)[:, 0].max() + 3
 
