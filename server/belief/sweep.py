@@ -41,11 +41,17 @@ CANDIDATES: dict[str, ProjectionSettings] = {
     "lr0.01_logits_grad4": make_settings("paper", free_on_logits=True, occ_on_logits=True, box_grad_tau=4.0),
     "lr0.03_logits_grad4": make_settings("paper", lr=0.03, free_on_logits=True, occ_on_logits=True, box_grad_tau=4.0),
     "authors_grad4": make_settings("authors", box_grad_tau=4.0),
+    # L_free on probabilities as the paper has it (bounded: a voxel deep inside a wrong shape pushes no harder than
+    # one at its edge), with the contact term on logits or probabilities
+    "paper_grad2": make_settings("paper", box_grad_tau=2.0),
+    "occ_logits_grad2": make_settings("paper", occ_on_logits=True, box_grad_tau=2.0),
+    "occ_logits_grad4": make_settings("paper", occ_on_logits=True, box_grad_tau=4.0),
 }
 
-# (depth, width, height, offset (y, z), noise seed): none is the acceptance test's 32 × 20 × 20 noiseless box; the
-# last two are deeper than the aab prior reaches (its back-face contacts 8 or more voxels past every draw), as the
-# simulated deep_box is
+# (depth, width, height, offset (y, z), noise seed): none is the acceptance test's 32 × 20 × 20 noiseless box. Two
+# are deeper than the aab prior reaches (their back-face contacts 8 or more voxels past every draw), as the
+# simulated deep_box is; the last two are shallow (the paper's Shallow Cheezit), so the prior is far too deep and the
+# sweep behind the true back face must carve most of each particle away without emptying it
 HELD_OUT = [
     (24, 16, 16, (0, 0), 100),
     (28, 24, 12, (3, -2), 101),
@@ -55,6 +61,8 @@ HELD_OUT = [
     (40, 14, 14, (-2, -3), 105),
     (44, 18, 18, (1, -1), 106),
     (42, 22, 14, (-3, 2), 107),
+    (6, 16, 21, (0, 0), 108),
+    (8, 20, 14, (2, -1), 109),
 ]
 # (outer radius, height, handle major, handle minor, shift, noise seed): mugs of the training ranges
 HELD_OUT_MUGS = [
@@ -93,14 +101,17 @@ def evaluate(
         t0 = time.perf_counter()
         r = b.update([sc.sweep], [sc.contacts[0]])
         seconds = time.perf_counter() - t0
-        _, _, after = b.likelihood(truth)
+        # a survivor that decodes empty (a projection can carve a wrong shape away entirely) has no finite CD:
+        # it counts as lost, not as satisfied
+        cds = np.asarray(b.likelihood(truth)[1], dtype=np.float64) if r.particles_after else np.zeros(0)
+        shaped = cds[np.isfinite(cds)]
         rows.append(
             {
                 "scene": name,
-                "satisfied": r.particles_after / particles,
+                "satisfied": len(shaped) / particles,
                 "steps_mean": r.steps_mean,
                 "cd_before_cm": 100 * before,
-                "cd_after_cm": 100 * after if np.isfinite(after) else None,
+                "cd_after_cm": 100 * float(shaped.mean()) if len(shaped) else None,
                 "seconds": seconds,
             }
         )
