@@ -81,8 +81,8 @@ def train(
     network: str = typer.Option("pssnet", help="pssnet | vae_gan"),
     config: str = typer.Option(
         "cpu",
-        help="named config: tiny (tests), cpu (shipped aab), cpu_surface (shipped mug), cpu_box_noise (tried on aab),"
-        " cpu_moments (the encoder also reads the seen surface's moments), paper (authors' width)",
+        help="named config: tiny (tests), cpu_moments (shipped aab), cpu_surface (shipped mug), cpu (the narrow"
+        " base of both), cpu_box_noise (tried on aab), paper (authors' width)",
     ),
     name: str = typer.Option(None, help="output name (default: the dataset, or <dataset>_vae_gan)"),
     minutes: float = typer.Option(None, help="wall-clock budget; the learning-rate schedule follows elapsed time"),

@@ -75,16 +75,17 @@ class PSSNetConfig:
 CONFIGS: dict[str, PSSNetConfig] = {
     # trains in seconds: for tests only
     "tiny": PSSNetConfig(width=2, encoder_kernel=2, stem_stride=2, decoder_min_channels=2),
-    # the shipped CPU models: trains to useful accuracy in about an hour on one core
+    # the narrow CPU network: trains to useful accuracy in about an hour on one core (the previous shipped aab)
     "cpu": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0),
     # the shipped mug: the cpu config with the seen surface weighted 4× (aab trained this way recalled more of the
-    # seen face, 0.84 vs 0.78, but its latent projected far worse, so the shipped aab is the plain cpu config)
+    # seen face, 0.84 vs 0.78, but its latent projected far worse)
     "cpu_surface": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, surface_weight=4.0),
     # the cpu config with the decoder trained on a box as wrong as the encoder's (about ±1 voxel, measured on the
     # shipped aab, whose front face lands one voxel too deep on 22 % of held-out boxes and so misses the whole seen
     # face). Measured on aab (docs/MODELS.md): visible recall 0.78 -> 0.81 but best-of-10 IoU 0.82 -> 0.76; not shipped
     "cpu_box_noise": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, box_teacher_noise=1.0),
-    # the cpu config whose encoder head also reads the seen surface's moments (module docstring)
+    # the shipped aab: the cpu config whose encoder head also reads the seen surface's moments (module docstring);
+    # visible recall 0.78 -> 0.91 on aab
     "cpu_moments": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, surface_moments=True),
     # the authors' width (64-128-256-512 encoder, k=2): about 22.5M parameters, for GPUs
     "paper": PSSNetConfig(width=64, encoder_kernel=2, coord_channels=False, box_render=False, pos_weight=1.0),
