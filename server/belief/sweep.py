@@ -46,6 +46,11 @@ CANDIDATES: dict[str, ProjectionSettings] = {
     "paper_grad2": make_settings("paper", box_grad_tau=2.0),
     "occ_logits_grad2": make_settings("paper", occ_on_logits=True, box_grad_tau=2.0),
     "occ_logits_grad4": make_settings("paper", occ_on_logits=True, box_grad_tau=4.0),
+    # a larger step budget: carving a prior 20+ voxels too deep (shallow_box) or stretching one as far out hits the
+    # paper's 100 steps at lr 0.01; a bigger lr overshoots instead (lr0.3_logits), more steps only cost time
+    "occ_logits_grad4_steps200": make_settings("paper", occ_on_logits=True, box_grad_tau=4.0, max_steps=200),
+    "occ_logits_grad4_steps400": make_settings("paper", occ_on_logits=True, box_grad_tau=4.0, max_steps=400),
+    "authors_grad4_steps400": make_settings("authors", box_grad_tau=4.0, max_steps=400),
 }
 
 # (depth, width, height, offset (y, z), noise seed): none is the acceptance test's 32 × 20 × 20 noiseless box. Two
