@@ -7,6 +7,8 @@
 - `clasp_replenish`: `clasp`, then dead particles are replaced by fresh prior draws projected onto all
   constraints so far; slots still dead after that take a jittered copy of a surviving particle (a regularised
   particle filter's resampling move), projected too, so the belief keeps its size whenever anything survived;
+- every `clasp` kind but `clasp_ignore_prior`, when the model's settings ask for it (`rejuvenate_steps`): after
+  projecting, the particles that satisfy every constraint take prior-invariant moves (`_rejuvenate`);
 - `rejection`: never projects; particles violating any constraint are dropped;
 - `soft_rejection`: violators are kept, marked invalid; when all are invalid, those with the fewest violations
   are direct-edited (and stay edited onto later constraints);
@@ -23,6 +25,7 @@ voxel the particle occupies, "occupies" meaning W > δ, so a count of 0 is exact
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -47,7 +50,8 @@ class MethodSpec:
     replenish_jitter: float = 0.25  # a survivor copy's latent noise, in units of the prior's σ per dimension
 
     def settings(self, base: ProjectionSettings) -> ProjectionSettings:
-        return replace(base, prior_mode="none") if self.ignore_prior else base
+        # the ablation leaves the prior out of the update entirely: rejuvenation samples it
+        return replace(base, prior_mode="none", rejuvenate_steps=0) if self.ignore_prior else base
 
 
 METHODS: dict[str, MethodSpec] = {
@@ -114,6 +118,8 @@ def _clasp(spec: MethodSpec, ctx: Context, st: BeliefState, new_contacts: list[i
     failed |= _project_all(ctx, st, np.flatnonzero(st.alive), accept_failed=spec.accept_failed)
     if spec.replenish:
         _replenish(spec, ctx, st)
+    if ctx.settings.rejuvenate_steps:
+        _rejuvenate(ctx, st)
     st.valid = st.alive.copy()
     return int(failed.sum())
 
@@ -167,6 +173,36 @@ def _replenish(spec: MethodSpec, ctx: Context, st: BeliefState) -> None:
             st.assign[:, slots, :] = st.assign[:, src, :]
         st.alive[slots] = True
         _project_all(ctx, st, slots, accept_failed=False)
+
+
+def _rejuvenate(ctx: Context, st: BeliefState) -> None:
+    """Move the satisfying particles within what the observations allow: a particle filter's resample-move step.
+
+    A projection stops as soon as its particle satisfies the constraints, so the projected particles sit on their
+    boundary: a box stretched to a contact ends at it, while the true posterior (the visual prior restricted to
+    shapes that satisfy every constraint, of which rejection's survivors are exact draws) reaches past it. A
+    preconditioned Crank–Nicolson proposal ψ' = μ + ρ(ψ − μ) + √(1 − ρ²) σ ε leaves the prior N(μ, σ²) invariant,
+    so taking ψ' exactly when it still satisfies every constraint leaves that posterior invariant (Metropolis–
+    Hastings with a hard likelihood), in any latent dimension. Each move costs one decode of the constrained voxels.
+    Contact assignments stay fixed; a particle that does not satisfy (accept_failed's) is not moved.
+    """
+    s = ctx.settings
+    check = replace(s, max_steps=0)  # a projection allowed no step only tests satisfaction
+    spread = math.sqrt(1.0 - s.rejuvenate_rho**2)
+    for j in range(st.num_objects):
+        rows = np.flatnonzero(st.alive)
+        if rows.size == 0 or (ctx.free(j).size == 0 and not st.assign[:, rows, j].any()):
+            continue  # unconstrained: the particles are prior draws already
+        problem = ctx.problem(st, j, rows)
+        ok = project(ctx.model, ctx.latents(st, j, rows), problem, check).success
+        rows, problem = rows[ok], problem.rows(torch.as_tensor(np.flatnonzero(ok), device=ctx.device))
+        mean, sigma = st.prior_mean[j], np.exp(0.5 * st.prior_logvar[j])
+        for _ in range(s.rejuvenate_steps if rows.size else 0):
+            z = st.latents[j, rows]
+            eps = ctx.rng.standard_normal(z.shape)
+            proposal = (mean + s.rejuvenate_rho * (z - mean) + spread * sigma * eps).astype(np.float32)
+            take = project(ctx.model, torch.as_tensor(proposal, device=ctx.device), problem, check).success
+            st.latents[j, rows[take]] = proposal[take]
 
 
 # --- rejection, soft rejection, direct edit ---------------------------------------------------------------------

@@ -62,6 +62,9 @@ class ProjectionSettings:
     chunk: int = 64  # batched backend: rows decoded per forward/backward (bounds memory)
     box_grad_tau: float = 0.0  # voxels; > 0: the box render's backward pass also carries a step this wide, so a
     # contact far outside a particle's box still pulls its faces (server.nets.pssnet.box_step); values unchanged
+    rejuvenate_steps: int = 0  # after each CLASP update, this many prior-invariant moves per particle, each taken
+    # only if the moved shape still satisfies every constraint (server.belief.methods._rejuvenate); 0: the paper
+    rejuvenate_rho: float = 0.8  # a move's ψ' = μ + ρ(ψ − μ) + √(1 − ρ²) σ ε: smaller ρ, bigger moves
 
     def __post_init__(self) -> None:
         if self.prior_mode not in PRIOR_MODES:
@@ -70,6 +73,8 @@ class ProjectionSettings:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if not 0.0 < self.delta < 1.0 or not 0.0 < self.occ_threshold < 1.0:
             raise ValueError("delta and occ_threshold are probabilities in (0, 1)")
+        if not 0 <= self.rejuvenate_steps <= 1000 or not 0.0 < self.rejuvenate_rho < 1.0:
+            raise ValueError("rejuvenate_steps is in [0, 1000] and rejuvenate_rho in (0, 1)")
         if not 0.0 <= self.box_grad_tau <= 64.0:
             raise ValueError(f"box_grad_tau is a width in voxels in [0, 64], got {self.box_grad_tau}")
 

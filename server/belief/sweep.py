@@ -51,6 +51,11 @@ CANDIDATES: dict[str, ProjectionSettings] = {
     "occ_logits_grad4_steps200": make_settings("paper", occ_on_logits=True, box_grad_tau=4.0, max_steps=200),
     "occ_logits_grad4_steps400": make_settings("paper", occ_on_logits=True, box_grad_tau=4.0, max_steps=400),
     "authors_grad4_steps400": make_settings("authors", box_grad_tau=4.0, max_steps=400),
+    # resample-move after the projection (methods._rejuvenate): particles leave the constraint boundary
+    "occ_logits_grad4_steps400_rejuv20": make_settings(
+        "paper", occ_on_logits=True, box_grad_tau=4.0, max_steps=400, rejuvenate_steps=20
+    ),
+    "authors_grad4_steps400_rejuv20": make_settings("authors", box_grad_tau=4.0, max_steps=400, rejuvenate_steps=20),
 }
 
 # (depth, width, height, offset (y, z), noise seed): none is the acceptance test's 32 × 20 × 20 noiseless box. Two

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from server.eval.config import SCENE_MODELS, VARIANTS
-from server.eval.results import FINAL, Results, read_results, variant_of
+from server.eval.results import FINAL, Results, paired, read_results, variant_of
 
 CM = 100.0
 FULL_SCENES = set(SCENE_MODELS)
@@ -42,8 +42,16 @@ def _mean(results: Results, scene: str, variant: str, obs: int | str) -> float |
     return c.mean() if c else None
 
 
+def _vs(pair: tuple[float, float, int], a: str, b: str) -> str:
+    return f"{a} {_cm(pair[0])} vs {b} {_cm(pair[1])} cm over {pair[2]} trial(s)"
+
+
 def checks(results: Results, info: dict) -> list[Check]:
-    """The issue's acceptance criteria, each evaluated per scene where it applies."""
+    """The issue's acceptance criteria, each evaluated per scene where it applies.
+
+    A criterion comparing two methods uses `paired` trial means (the figure also gives the pooled means the tables
+    show); one about a single method's own course uses its pooled means.
+    """
     out: list[Check] = []
     lowest = "with ≥ 2 contacts CLASP's mean CD is the lowest of the paper's methods"
     for s in results.scenes():
@@ -54,40 +62,53 @@ def checks(results: Results, info: dict) -> list[Check]:
             if b is None:
                 ok = False
             out.append(Check("CLASP lowers the mean CD from obs 0 to the last", s, f"{_cm(a)} → {_cm(b)} cm", ok))
-            means = {v: results.pooled(s, v, 2).mean() for v in present}
-            reached = results.pooled(s, "clasp", 2).slots
-            if not reached:
+            mine = results.pooled(s, "clasp", 2)
+            if not mine.slots:
                 out.append(Check(lowest, s, "no trial reached 2", None))
             else:
                 # clasp_replenish is CLASP plus refilling, required below to be no worse than CLASP: the two
                 # criteria can only both hold if it is no rival here, so CLASP is ranked among the paper's methods
-                rivals = {v: m for v, m in means.items() if v not in ("clasp", "clasp_replenish") and m is not None}
-                best = min(rivals, key=rivals.get) if rivals else None
-                mine = means["clasp"]
-                ok = mine is not None and (best is None or mine <= rivals[best])
-                fig = f"CLASP {_cm(mine)} cm" + (f", best other {best} {_cm(rivals[best])} cm" if best else "")
+                pairs = {
+                    v: paired(mine, results.pooled(s, v, 2)) for v in present if v not in ("clasp", "clasp_replenish")
+                }
+                pairs = {v: pr for v, pr in pairs.items() if pr is not None}  # a method with nothing valid: no box
+                closest = min(pairs, key=lambda v: pairs[v][1] - pairs[v][0]) if pairs else None
+                ok = mine.mean() is not None and all(pr[0] <= pr[1] for pr in pairs.values())
+                fig = f"pooled CLASP {_cm(mine.mean())} cm"
+                if closest:
+                    fig = f"{_vs(pairs[closest], 'CLASP', closest)} (the closest rival); " + fig
+                    fig += f", {closest} {_cm(results.pooled(s, closest, 2).mean())} cm"
                 out.append(Check(lowest, s, fig, ok))
         if "ood" in present:
             a, b = _mean(results, s, "ood", 0), _mean(results, s, "ood", FINAL)
             ok = None if a is None or b is None else b > a
             out.append(Check("OOD is worse than vision alone (final vs obs 0)", s, f"{_cm(a)} → {_cm(b)} cm", ok))
         if "clasp_accept_failed" in present and "clasp" in present:
-            a, b = _mean(results, s, "clasp_accept_failed", FINAL), _mean(results, s, "clasp", FINAL)
             obs = results.observations(s)
             gaps = [
                 (_mean(results, s, "clasp_accept_failed", k) or np.nan) - (_mean(results, s, "clasp", k) or np.nan)
                 for k in obs
             ]
             trend = ", ".join("–" if np.isnan(g) else f"{g * CM:+.2f}" for g in gaps)
-            ok = None if a is None or b is None else a > b
             what = "accepting failed projections degrades (final CD above CLASP's)"
-            out.append(Check(what, s, f"gap to CLASP by obs: {trend} cm", ok))
+            final = results.cell(s, "clasp", FINAL)
+            pair = paired(results.cell(s, "clasp_accept_failed", FINAL), final)
+            if final is not None and final.survivors() == 1.0:
+                # the paper: "performed as well initially (when no projections fail)": here none ever failed
+                out.append(Check(what, s, f"no CLASP projection failed, identical by construction ({trend} cm)", None))
+            else:
+                ok = None if pair is None else pair[0] > pair[1]
+                fig = f"gap to CLASP by obs: {trend} cm"
+                fig += f"; final {_vs(pair, 'accept_failed', 'CLASP')}" if pair else ""
+                out.append(Check(what, s, fig, ok))
         if "clasp_replenish" in present and "clasp" in present:
             c = results.cell(s, "clasp_replenish", FINAL)
             kept = c.survivors() if c else 0.0
+            pair = paired(c, results.cell(s, "clasp", FINAL))
             a, b = _mean(results, s, "clasp_replenish", FINAL), _mean(results, s, "clasp", FINAL)
-            ok = kept >= 0.9 and a is not None and (b is None or a <= b)
-            fig = f"kept {kept:.0%}; final CD {_cm(a)} vs CLASP {_cm(b)} cm"
+            ok = kept >= 0.9 and a is not None and (pair is None or pair[0] <= pair[1])
+            fig = f"kept {kept:.0%}; final " + (_vs(pair, "replenish", "CLASP") + "; " if pair else "")
+            fig += f"pooled {_cm(a)} vs {_cm(b)} cm"
             out.append(Check("clasp_replenish keeps ≥ 90% and is no worse than CLASP", s, fig, ok))
     if "deep_box" in results.scenes() and "rejection" in results.variants("deep_box"):
         c = results.pooled("deep_box", "rejection", 2)
@@ -95,19 +116,24 @@ def checks(results: Results, info: dict) -> list[Check]:
             out.append(Check("rejection keeps no valid particle by 2 contacts", "deep_box", "no trial reached 2", None))
         else:
             n = sum(c.valid.values())
-            out.append(Check("rejection keeps no valid particle by 2 contacts", "deep_box", f"{n} valid", n == 0))
+            kept = {key[0] for key, valid in c.valid.items() if valid}  # pooled keys are (trial, observation)
+            fig = f"{n} valid (observations × particles), in {len(kept)} of {len({k[0] for k in c.slots})} trials"
+            out.append(Check("rejection keeps no valid particle by 2 contacts", "deep_box", fig, n == 0))
     if "multi" in results.scenes() and {"clasp", "clasp_no_disambiguation"} <= set(results.variants("multi")):
-        a, b = results.pooled("multi", "clasp", 2).mean(), results.pooled("multi", "clasp_no_disambiguation", 2).mean()
-        reached = bool(results.pooled("multi", "clasp", 2).slots)
-        ok = None if not reached else (a is not None and (b is None or a < b))
-        fig = f"CLASP {_cm(a)} vs no disambiguation {_cm(b)} cm" if reached else "no trial reached 2"
+        mine = results.pooled("multi", "clasp", 2)
+        pair = paired(mine, results.pooled("multi", "clasp_no_disambiguation", 2))
+        if not mine.slots:
+            ok, fig = None, "no trial reached 2"
+        else:
+            ok = pair is None or pair[0] < pair[1]
+            fig = _vs(pair, "CLASP", "no disambiguation") if pair else "no disambiguation kept nothing"
         out.append(Check("disambiguation beats clasp_no_disambiguation after 2 contacts", "multi", fig, ok))
     cfg = info.get("config", {})
-    minutes = info.get("span_seconds", info.get("seconds", 0)) / 60  # merged parts: first start to last finish
+    minutes = info.get("busy_seconds", info.get("seconds", 0)) / 60  # merged parts: while any part ran
     full = set(cfg.get("scenes", [])) >= FULL_SCENES and cfg.get("trials", 0) >= 5 and cfg.get("particles", 0) >= 100
     what = "full configuration" if full else "not the full configuration (5 scenes, ≥ 5 trials, 100 particles)"
-    if "span_seconds" in info:
-        what += f"; parts overlapped, their wall times sum to {info['seconds'] / 60:.1f} min"
+    if "busy_seconds" in info:
+        what += f"; the time any part was running (the parts' wall times sum to {info['seconds'] / 60:.1f} min)"
     out.append(Check("the full run takes ≤ 60 minutes", "all", f"{minutes:.1f} min, {what}", full and minutes <= 60))
     return out
 
@@ -217,8 +243,8 @@ def write_report(output: Path, prefix: str = "eval_") -> Path:
         f"- started {info['started']}, {'finished ' + info['finished'] if 'finished' in info else 'NOT FINISHED'}; "
         f"wall time {minutes:.1f} min"
         + (
-            f" summed over the parts, {info['span_seconds'] / 60:.1f} min from first start to last finish"
-            if "span_seconds" in info
+            f" summed over the parts, {info['busy_seconds'] / 60:.1f} min while any part was running"
+            if "busy_seconds" in info
             else ""
         )
         + f"; {done}",

@@ -1,7 +1,8 @@
 """results.csv read back and summarised: the statistics plots, tables and acceptance checks share.
 
 Statistics pool the valid particles of every trial at one observation index (the boxplots show exactly those
-samples); "final" is each trial's own last observation, since the IG strategy may stop a trial early. A valid
+samples); "final" is each trial's own last observation, since the IG strategy may stop a trial early. Comparisons
+between two methods (`paired`) average per-trial means over the trials where both have valid shapes. A valid
 particle that decoded to nothing has an infinite Chamfer distance: it counts as valid but is left out of means and
 boxes (the tables count such particles separately), and adds 0 to the likelihood.
 """
@@ -57,6 +58,13 @@ class Cell:
     def survivors(self) -> float:
         """Mean over trials of the fraction of particle slots that are valid."""
         return float(np.mean([self.valid[t] / self.slots[t] for t in self.slots])) if self.slots else 0.0
+
+    def trial_means(self) -> dict[int, float]:
+        """trial -> the mean CD of its valid shapes (a pooled cell's observations of one trial count together)."""
+        per: dict[int, list[float]] = defaultdict(list)
+        for key, cds in self.cds.items():
+            per[key[0] if isinstance(key, tuple) else key].extend(cds)
+        return {t: float(np.mean(v)) for t, v in per.items() if v}
 
     def empties(self) -> int:
         return int(sum(self.empty.values()))
@@ -119,6 +127,20 @@ class Results:
                 if n >= min_contacts:
                     out.add((t, obs), c, t)
         return out
+
+
+def paired(a: Cell | None, b: Cell | None) -> tuple[float, float, int] | None:
+    """(a's, b's mean over trials of the trial's mean CD, trials): only the trials where both have valid shapes.
+
+    Methods are compared on the same recorded data, each trial weighing alike. A pooled mean weighs a trial by its
+    survivors, so a method that loses its particles in a hard trial (rejection; CLASP where replenishment refills)
+    would look better for having less of the hard trial in its mean.
+    """
+    ma, mb = (a.trial_means() if a else {}), (b.trial_means() if b else {})
+    common = sorted(ma.keys() & mb.keys())
+    if not common:
+        return None
+    return float(np.mean([ma[t] for t in common])), float(np.mean([mb[t] for t in common])), len(common)
 
 
 def _truthy(value: str) -> bool:

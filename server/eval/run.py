@@ -9,8 +9,10 @@ single-threaded workers beat one two-threaded process on these small convolution
 
 from __future__ import annotations
 
+import calendar
 import csv
 import json
+import math
 import os
 import platform
 import queue
@@ -326,6 +328,24 @@ def _inputs(record: Path) -> list[str]:
     return keep
 
 
+def _busy_seconds(infos: list[dict]) -> float | None:
+    """How long at least one part was running: parts that overlapped count once, a pause between parts not at all
+    (None if a part has no finish time)."""
+
+    def seconds(stamp: str) -> int:
+        return calendar.timegm(time.strptime(stamp, "%Y-%m-%d %H:%M:%S UTC"))
+
+    try:
+        spans = sorted((seconds(i["started"]), seconds(i["finished"])) for i in infos)
+    except (KeyError, ValueError):
+        return None
+    total, end = 0.0, -math.inf
+    for a, b in spans:
+        total += max(0.0, b - max(a, end))
+        end = max(end, b)
+    return round(total, 1)
+
+
 def merge_runs(sources: list[Path], into: Path) -> dict:
     """Combine runs into `into`: the CSVs concatenated, run.json listing every command and summing wall times,
     so one RESULTS.md covers them all.
@@ -389,13 +409,9 @@ def merge_runs(sources: list[Path], into: Path) -> dict:
     else:
         merged.pop("finished", None)
     merged["seconds"] = round(sum(i.get("seconds", 0) for i in infos), 1)
-    if "finished" in merged:  # parts may overlap in time: the span from the first start to the last finish
-        fmt = "%Y-%m-%d %H:%M:%S UTC"
-        try:
-            end, start = time.strptime(merged["finished"], fmt), time.strptime(merged["started"], fmt)
-            merged["span_seconds"] = round(time.mktime(end) - time.mktime(start), 1)
-        except ValueError:
-            pass
+    busy = _busy_seconds(infos)
+    if busy is not None:
+        merged["busy_seconds"] = busy
     merged["units"] = sum(i.get("units", 0) for i in infos)
     merged["units_done"] = sum(i.get("units_done", 0) for i in infos)
     merged["parts"] = [{"command": i.get("command"), "seconds": i.get("seconds"), "jobs": i["config"]["jobs"],

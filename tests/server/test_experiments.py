@@ -324,7 +324,7 @@ def test_pruned_scene_chamfer_equals_the_engines(one_thread: None) -> None:
 
 def test_runs_over_different_scenes_merge_into_one_report(tmp_path: Path) -> None:
     from server.eval.report import write_report
-    from server.eval.run import merge_runs
+    from server.eval.run import _busy_seconds, merge_runs
 
     parts = []
     for k, scene in enumerate(("mug", "deep_box")):
@@ -341,7 +341,10 @@ def test_runs_over_different_scenes_merge_into_one_report(tmp_path: Path) -> Non
         parts.append(d)
     merged = merge_runs(parts, tmp_path / "all")
     assert merged["seconds"] == 180.0 and merged["config"]["scenes"] == ["mug", "deep_box"]
-    assert merged["span_seconds"] == 180.0
+    assert merged["busy_seconds"] == 180.0  # 00:00-00:02 and 00:01-00:03 overlap
+    gap = [json.loads((d / "run.json").read_text()) for d in parts]
+    gap[1]["started"], gap[1]["finished"] = "2026-01-01 00:10:00 UTC", "2026-01-01 00:11:30 UTC"
+    assert _busy_seconds(gap) == 120.0 + 90.0  # a pause between parts is not run time
     md = write_report(tmp_path / "all").read_text()
     assert "## mug" in md and "## deep_box" in md and "`clasp eval --scenes mug` (started" in md
     assert "| CLASP lowers the mean CD from obs 0 to the last | deep_box | 2.00 → 1.50 cm | met |" in md

@@ -61,6 +61,14 @@ def test_accept_failed_keeps_failures_and_rejection_drops_them() -> None:
     np.testing.assert_array_equal(rej._state.latents, latents)  # rejection never projects
 
 
+def test_rejuvenation_leaves_failed_projections_where_they_are() -> None:
+    tight = make_settings(SETTINGS, max_steps=2)
+    kept = [scene("clasp_accept_failed", settings=make_settings(tight, rejuvenate_steps=k)) for k in (0, 20)]
+    for s in kept:
+        assert s.update([FAR_FREE], [FAR_CONTACT]).projections_failed == 8
+    np.testing.assert_array_equal(kept[0]._state.latents, kept[1]._state.latents)
+
+
 def test_empty_belief_answers_every_query() -> None:
     s = scene("rejection")
     s.update([FAR_FREE], [FAR_CONTACT])
@@ -154,9 +162,29 @@ def test_replenish_keeps_the_belief_size() -> None:
 
 
 def test_ignore_prior_changes_the_settings() -> None:
-    s = scene("clasp_ignore_prior")
-    assert s.settings.prior_mode == "none"
+    s = scene("clasp_ignore_prior", settings=make_settings(SETTINGS, rejuvenate_steps=5))
+    assert s.settings.prior_mode == "none" and s.settings.rejuvenate_steps == 0
     assert s.summary()["settings"]["prior_mode"] == "none"
+
+
+def test_rejuvenation_samples_the_prior_restricted_to_the_constraints() -> None:
+    """One contact voxel at x = 10 needs the box's high x face hi = 8 + 2 z[3] past its centre 10.5: z[3] ≥ 1.25,
+    2.5 σ out in the prior N(0, 0.5²). The exact posterior is that normal truncated at 1.25, mean
+    0.5 φ(2.5) / (1 − Φ(2.5)) = 1.411 and std 0.148, and leaves z[0] (the low x face, 6 voxels off) at N(0, 0.5²).
+    Projection alone leaves every particle at the boundary, and its prior term shrinks z[0] towards the mean."""
+    contact = world([[10, 8, 8]])
+
+    def latents(steps: int) -> np.ndarray:
+        s = scene(n=64, settings=make_settings(SETTINGS, rejuvenate_steps=steps))
+        r = s.update([], [contact])
+        assert r.particles_after == 64
+        assert (grids(s) & s.voxelize("a", contact)).any(axis=(1, 2, 3)).all()  # every particle still explains it
+        return s._state.latents[0]
+
+    projected, moved = latents(0), latents(200)
+    assert projected[:, 3].min() >= 1.25 and projected[:, 3].mean() < 1.3 and projected[:, 0].std() < 0.2
+    assert moved[:, 3].min() >= 1.25 and 1.36 < moved[:, 3].mean() < 1.46 and 0.1 < moved[:, 3].std() < 0.2
+    assert 0.35 < moved[:, 0].std() < 0.65
 
 
 # --- multi-object assignment ------------------------------------------------------------------------------------
