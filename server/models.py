@@ -82,10 +82,10 @@ def build_net(network: str, config: dict | str) -> tuple[nn.Module, object]:
         return PSSNet(cfg), cfg
     if network == "vae_gan":
         from server.nets.pssnet import PSSNetConfig
-        from server.nets.vae_gan import VAE_GAN, get_config
+        from server.nets.vae_gan import GAN_CONFIGS, VAE_GAN, get_config
 
         cfg = get_config(config) if isinstance(config, str) else PSSNetConfig.from_dict(config)
-        return VAE_GAN(cfg), cfg
+        return VAE_GAN(cfg, GAN_CONFIGS.get(config) if isinstance(config, str) else None), cfg
     raise ValueError(f"unknown network {network!r}; known: pssnet, vae_gan")
 
 

@@ -25,6 +25,9 @@ class GANConfig:
     gradient_penalty: float = 1.0
     lr_g: float = 1e-4
     lr_d: float = 5e-5
+    # lazy regularisation (StyleGAN2, Karras et al. 2020): the penalty's double backward is most of a CPU critic
+    # step, so take it on every k-th step only, weighted k; 1 is the authors' every step
+    penalty_every: int = 1
 
 
 CONFIGS: dict[str, PSSNetConfig] = {
@@ -32,10 +35,14 @@ CONFIGS: dict[str, PSSNetConfig] = {
         width=2, encoder_kernel=2, stem_stride=2, decoder_min_channels=2, box_size=0, box_render=False
     ),
     "cpu": PSSNetConfig(width=8, stem_stride=2, box_size=0, box_render=False),
+    "cpu_lazy": PSSNetConfig(width=8, stem_stride=2, box_size=0, box_render=False),  # shipped: cpu + lazy penalty
     "paper": PSSNetConfig(
         width=64, encoder_kernel=2, box_size=0, coord_channels=False, box_render=False, pos_weight=1.0
     ),
 }
+
+
+GAN_CONFIGS: dict[str, GANConfig] = {"cpu_lazy": GANConfig(penalty_every=4)}
 
 
 def get_config(name: str) -> PSSNetConfig:
@@ -69,6 +76,7 @@ class VAE_GAN(nn.Module):
         self.gan = gan or GANConfig()
         self.vae = PSSNet(config)
         self.critic = Critic(self.gan.critic_channels)
+        self.critic_steps = 0  # picks the steps that carry the lazy penalty
 
     def encode(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """(B, 2, R, R, R) -> mean, logvar (B, L)."""
@@ -89,17 +97,23 @@ class VAE_GAN(nn.Module):
         losses["loss"] = losses["loss"] + adv
         return logits, losses
 
-    def critic_loss(self, x: Tensor, fake_occupancy: Tensor, real_occupancy: Tensor) -> dict[str, Tensor]:
-        """x (B, 2, R, R, R); occupancies (B, R, R, R) in [0, 1]. WGAN-style loss with a gradient penalty."""
+    def critic_loss(
+        self, x: Tensor, fake_occupancy: Tensor, real_occupancy: Tensor, penalty: bool = True
+    ) -> dict[str, Tensor]:
+        """x (B, 2, R, R, R); occupancies (B, R, R, R) in [0, 1]. WGAN-style loss, with the gradient penalty (times
+        `penalty_every`) when `penalty`."""
         fake = torch.cat([x, fake_occupancy[:, None]], 1).detach()
         real = torch.cat([x, real_occupancy[:, None].to(x.dtype)], 1)
         d_fake, d_real = self.critic(fake), self.critic(real)
-        a = torch.rand(x.shape[0], 1, 1, 1, 1, device=x.device, dtype=x.dtype)
-        mix = (a * real + (1 - a) * fake).requires_grad_(True)
-        (grad,) = torch.autograd.grad(self.critic(mix).sum(), mix, create_graph=True)
-        gp = (grad.flatten(1).norm(dim=1) - 1).pow(2).mean()
-        loss = 1 + (d_fake - d_real).mean() + self.gan.gradient_penalty * gp
-        return {"critic": loss, "gp": gp, "d_real": d_real.mean(), "d_fake": d_fake.mean()}
+        loss = 1 + (d_fake - d_real).mean()
+        out = {"d_real": d_real.mean(), "d_fake": d_fake.mean()}
+        if penalty:
+            a = torch.rand(x.shape[0], 1, 1, 1, 1, device=x.device, dtype=x.dtype)
+            mix = (a * real + (1 - a) * fake).requires_grad_(True)
+            (grad,) = torch.autograd.grad(self.critic(mix).sum(), mix, create_graph=True)
+            out["gp"] = (grad.flatten(1).norm(dim=1) - 1).pow(2).mean()
+            loss = loss + self.gan.gradient_penalty * self.gan.penalty_every * out["gp"]
+        return {"critic": loss, **out}
 
 
 def make_optimizers(net: VAE_GAN, args) -> dict[str, torch.optim.Optimizer]:
@@ -124,7 +138,10 @@ def train_step(net: VAE_GAN, opts: dict, batch, args, lr: float) -> dict[str, fl
     opts["g"].zero_grad(set_to_none=True)
     losses["loss"].backward()
     opts["g"].step()
-    crit = net.critic_loss(x, torch.sigmoid(logits.detach()), batch.occupied)
+    crit = net.critic_loss(
+        x, torch.sigmoid(logits.detach()), batch.occupied, penalty=net.critic_steps % net.gan.penalty_every == 0
+    )
+    net.critic_steps += 1
     opts["d"].zero_grad(set_to_none=True)
     crit["critic"].backward()
     opts["d"].step()
