@@ -20,7 +20,7 @@ from server.belief.metrics import chamfer_paper
 from server.eval.config import SCENE_MODELS, VAE_GAN_VARIANT, VARIANTS, EvalConfig, quick_config
 from server.eval.networks import resolve
 from server.eval.replay import COLUMNS, chamfer_paper_scene
-from server.eval.results import FINAL, read_results, variant_of
+from server.eval.results import FINAL, paired, read_results, variant_of
 from shared.geometry import Frame
 
 REPO = Path(__file__).resolve().parents[2]
@@ -218,6 +218,21 @@ def test_results_pool_valid_particles_and_keep_empties_out_of_means(tmp_path: Pa
     assert fin.survivors() == pytest.approx((0.5 + 1.0) / 2)
     assert r.pooled("deep_box", "clasp", 1).values() == [0.01]
     assert r.contacts_label("deep_box", FINAL) == "0–1"
+
+
+def test_paired_means_weigh_trials_alike_where_pooling_weighs_survivors(tmp_path: Path) -> None:
+    """`few` keeps 1 particle of the hard trial (CD 4 cm) and all of the easy one (1 cm); `all` keeps every one,
+    at the same distances. Pooled, `few` looks better only for having less of the hard trial in its mean."""
+    rows = []
+    for method, hard_kept in (("few", 1), ("all", 4)):
+        for trial, cd, kept in ((0, 0.04, hard_kept), (1, 0.01, 4)):
+            rows += [("deep_box", trial, method, "aab", 0, 0, i, cd, cd, int(i < kept)) for i in range(4)]
+    _csv(tmp_path / "results.csv", rows)
+    r = read_results(tmp_path / "results.csv")
+    few, every = r.cell("deep_box", "few", 0), r.cell("deep_box", "all", 0)
+    assert few.mean() == pytest.approx((0.04 + 4 * 0.01) / 5) and every.mean() == pytest.approx(0.025)
+    assert paired(few, every) == pytest.approx((0.025, 0.025, 2))
+    assert paired(few, None) is None
 
 
 def test_eval_help_does_not_import_torch() -> None:
@@ -447,3 +462,29 @@ def test_ambiguity_report_lists_candidates_feasible_objects_and_assignments(one_
     assert "| 1 | 0 | sweep* | a, b | a, b |" in table and "1 of 2 contacts had more than one feasible object" in table
     ablation = contact_ambiguity(trial, _BoxModel(), "clasp_no_disambiguation", particles=12)[0]
     assert ablation.ambiguous and ablation.assigned == {"a": ablation.particles_after, "b": ablation.particles_after}
+
+
+def test_reach_is_the_share_of_vision_only_draws_explaining_each_contact(one_thread: None) -> None:
+    """`server.eval.reach` on the box model (x faces lo = 4 + 2 z0, hi = 8 + 2 z3, z ~ N(0, 0.5²)): voxel x = 6 needs
+    hi ≥ 6.5 (z3 ≥ −0.75, 93 % of draws, and lo ≤ 6.5, 99 %); voxel x = 9 needs z3 ≥ 0.75 (7 %)."""
+    from server.belief import ObjectInput
+    from server.eval.reach import contact_reach, markdown
+    from server.eval.replay import Step, Trial
+
+    f = Frame((0.0, 0.0, 0.0), 0.01, (16, 16, 16))
+    empty = np.zeros((16, 16, 16), dtype=bool)
+    near, far = (f.to_world(np.array([[x, 8, 8]])) for x in (6, 9))
+    trial = Trial(
+        "deep_box",
+        0,
+        1,
+        [ObjectInput("box", f, empty, empty)],
+        {},
+        [Step([], [near], None), Step([], [far], None)],
+        ["goal*"] * 2,
+    )
+    first, second = contact_reach(trial, _BoxModel(), particles=400)
+    assert (first.observation, first.contact, second.observation, second.contact) == (1, 0, 2, 1)
+    assert 0.87 < first.reach < 0.97 and first.all_so_far == first.reach
+    assert 0.03 < second.reach < 0.12 and second.all_so_far <= second.reach
+    assert "| 2 | 1 | goal* |" in markdown([first, second], "synthetic")

@@ -1,0 +1,105 @@
+"""How far past the visual prior each contact of a recorded trial lies: the share of vision-only draws that already
+explain it.
+
+Rejection sampling keeps a draw only if it explains every contact (and clears all free space), so its survival
+after a contact is bounded by how many vision-only draws reach that contact; CLASP's projection has to carry the
+rest there. This replays a record (`sim_driver.record`, as `clasp eval` writes them under `records/`) into a fresh
+belief and reports, per contact:
+
+- reach: the share of draws with W ≥ 0.5 on some voxel of its CHS, in some object (the CHS as applied, after that
+  observation's free space);
+- all so far: the share explaining it and every earlier contact (free space not counted).
+
+    python -m server.eval.reach runs/eval-boxes/records/deep_box_trial*.jsonl --particles 100
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from server.eval.config import SCENE_MODELS
+from server.eval.replay import Trial, load_trial
+
+
+@dataclass(frozen=True)
+class ContactReach:
+    """One contact of a replayed trial (see the module docstring)."""
+
+    observation: int  # 1-based, as in results.csv
+    contact: int  # scene-wide contact index, 0-based
+    motion: str  # goal | information | sweep, with "*" for a contact
+    reach: float
+    all_so_far: float
+
+
+def contact_reach(trial: Trial, model: Any, particles: int = 100, chunk: int = 25) -> list[ContactReach]:
+    """Draw `particles` vision-only shapes for `trial` and measure every contact against them."""
+    import torch
+
+    from server.belief import SceneBelief
+
+    # direct_edit never projects or drops a particle: the replay is only for the constraints it builds
+    belief = SceneBelief(model, "direct_edit", trial.objects, particles, seed=trial.seed)
+    latents = belief.state_dict()["latents"]
+    occupied = {}  # object id -> (particles, voxels) bool: W ≥ 0.5 of the vision-only draws
+    with torch.no_grad():
+        for j, oid in enumerate(belief.object_ids):
+            parts = [
+                torch.sigmoid(model.decode(torch.as_tensor(latents[j, s : s + chunk])))
+                for s in range(0, particles, chunk)
+            ]
+            occupied[oid] = (torch.cat(parts).reshape(particles, -1) >= 0.5).numpy()
+    explains_all = np.ones(particles, dtype=bool)
+    out: list[ContactReach] = []
+    k = 0
+    for obs, step in enumerate(trial.steps, start=1):
+        belief.update(step.free, step.contacts, step.true_contacts)
+        for _ in step.contacts:
+            explains = np.zeros(particles, dtype=bool)
+            for oid, occ in occupied.items():
+                chs = np.flatnonzero(belief.constraints(oid).chs(k).ravel())
+                explains |= occ[:, chs].any(1)
+            explains_all &= explains
+            motion = trial.motions[obs - 1] if obs - 1 < len(trial.motions) else "?"
+            out.append(ContactReach(obs, k, motion, float(explains.mean()), float(explains_all.mean())))
+            k += 1
+    return out
+
+
+def markdown(rows: Sequence[ContactReach], label: str) -> str:
+    """A table of `rows` headed by `label` (record and particle count)."""
+    lines = [f"### {label}", "", "| obs | contact | motion | reach | all so far |", "|---:|---:|---|---:|---:|"]
+    lines += [f"| {r.observation} | {r.contact} | {r.motion} | {r.reach:.0%} | {r.all_so_far:.0%} |" for r in rows]
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Print the reach table of each record."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("records", nargs="+", type=Path, help="sim driver records (clasp eval's records/*.jsonl)")
+    parser.add_argument("--particles", type=int, default=100)
+    parser.add_argument("--model", help="network (default: the scene's PSSNet in server/eval/config.py)")
+    args = parser.parse_args(argv)
+    import torch
+
+    from server.eval.networks import load
+    from sim_driver.record import read_record
+
+    torch.set_num_threads(1)
+    for path in args.records:
+        meta = read_record(path).meta
+        scene = str(meta.get("scene", path.stem.split("_trial")[0]))
+        trial = load_trial(path, scene, int(meta.get("seed", 0)))
+        rows = contact_reach(trial, load(args.model or SCENE_MODELS[scene][0]), args.particles)
+        print(markdown(rows, f"{path.name}: {args.particles} vision-only draws"), end="\n\n", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
