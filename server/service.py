@@ -433,9 +433,11 @@ class BeliefService:
             settings = engine.make_settings(base, **fields)
         except (ValueError, TypeError, KeyError) as exc:
             raise InvalidInput(f"invalid projection settings: {exc}", code="invalid_request") from exc
-        if not 1 <= settings.max_steps <= self._settings.max_projection_steps:
+        bound = self._settings.max_projection_steps  # each step of either is a decode of every particle
+        if not 1 <= settings.max_steps <= bound or settings.rejuvenate_steps > bound:
             raise InvalidInput(
-                f"projection max_steps {settings.max_steps}, at most {self._settings.max_projection_steps} here",
+                f"projection max_steps {settings.max_steps} and rejuvenate_steps {settings.rejuvenate_steps}: at most"
+                f" {bound} each here (max_steps at least 1)",
                 code="too_large_request",
             )
         return settings

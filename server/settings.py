@@ -43,7 +43,9 @@ class Settings(BaseSettings):
     max_scenes: int = Field(256, ge=1, description="scenes held at once; creation beyond it is refused")
     max_particles: int = Field(MAX_PARTICLES, ge=1, le=MAX_PARTICLES, description="num_particles of one scene")
     max_samples: int = Field(MAX_SAMPLES, ge=1, le=MAX_SAMPLES, description="n of one samples request")
-    max_projection_steps: int = Field(1000, ge=1, description="bound on a scene's projection max_steps override")
+    max_projection_steps: int = Field(
+        1000, ge=1, description="bound on a scene's projection max_steps and rejuvenate_steps overrides"
+    )
     max_concurrent_updates: int = Field(
         2, ge=1, description="updates projecting at once (each holds hundreds of MB of activations); others queue"
     )

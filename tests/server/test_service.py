@@ -228,11 +228,12 @@ def test_create_get_list_delete(make) -> None:
         ({"num_particles": 50}, "too_large_request"),
         ({"projection": {"nope": 1}}, "invalid_request"),
         ({"projection": {"max_steps": 10**6}}, "too_large_request"),
+        ({"projection": {"rejuvenate_steps": 600}}, "too_large_request"),
         ({"projection": {"preset": "nope"}}, "invalid_request"),
     ],
 )
 def test_create_rejections(make, change: dict, code: str) -> None:
-    svc = make(max_particles=40)
+    svc = make(max_particles=40, max_projection_steps=500)
     req = _create().model_copy(update=change)
     with pytest.raises(InvalidInput) as err:
         svc.create_scene(req)
