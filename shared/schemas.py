@@ -495,9 +495,10 @@ class SceneCreate(BaseModel):
 
     Two forms: objects as ObjectViews (grids in each object's frame), or objects as LabelledObjects with a
     `depth_image` and a `segmentation` (then the server builds each object's frame around its visible points,
-    with `voxel_size`). `projection` overrides the model's projection settings (lr, steps, delta, prior_mode, …);
-    the server validates its keys. `support_height` (depth form) is the world z of the table top the objects rest
-    on: the frames put it on a voxel boundary and the voxels below it are known free (`shared.geometry.object_view`).
+    with `voxel_size`). `projection` overrides the model's projection settings (lr, max_steps, delta, prior_mode,
+    rejuvenate_steps, …); the server validates its keys. `support_height` (depth form) is the world z of the table
+    top the objects rest on: the frames put it on a voxel boundary and the voxels below it are known free
+    (`shared.geometry.object_view`).
     """
 
     model_config = _REQUEST
