@@ -100,7 +100,10 @@ def reference_queries(belief, scene) -> dict[str, Any]:
         "decode_s": t2 - t1,
         "decode_voxels_differing": int((ref_grid != fast).sum()),
         "likelihood_reference_s": t4 - t3,
-        "likelihood_max_rel_diff": float(np.max(np.abs(a - b)[finite] / b[finite], initial=0.0)),
+        # a particle can match the truth exactly (CD 0): relative to the voxel size there
+        "likelihood_max_rel_diff": float(
+            np.max(np.abs(a - b)[finite] / np.maximum(b[finite], belief.frames[0].voxel_size), initial=0.0)
+        ),
     }
 
 
