@@ -30,12 +30,13 @@ class GANConfig:
     penalty_every: int = 1
 
 
+CPU = PSSNetConfig(width=8, stem_stride=2, box_size=0, box_render=False)
 CONFIGS: dict[str, PSSNetConfig] = {
     "tiny": PSSNetConfig(
         width=2, encoder_kernel=2, stem_stride=2, decoder_min_channels=2, box_size=0, box_render=False
     ),
-    "cpu": PSSNetConfig(width=8, stem_stride=2, box_size=0, box_render=False),
-    "cpu_lazy": PSSNetConfig(width=8, stem_stride=2, box_size=0, box_render=False),  # shipped: cpu + lazy penalty
+    "cpu": CPU,
+    "cpu_lazy": CPU,  # shipped: the cpu generator and critic, trained with GAN_CONFIGS' lazy penalty
     "paper": PSSNetConfig(
         width=64, encoder_kernel=2, box_size=0, coord_channels=False, box_render=False, pos_weight=1.0
     ),
