@@ -283,7 +283,10 @@ def write_report(output: Path, prefix: str = "eval_") -> Path:
         "world metres at full resolution (shown in cm); obs 0 is vision only; `final` is each trial's last "
         "observation; statistics pool the valid particles of all trials (valid: surviving, and for soft rejection "
         "not marked invalid). Boxes: mean (diamond), quartiles, whiskers without outliers; no box where no valid "
-        "particle is left. Likelihood: mean over particles of 1/CD, averaged over trials (0 with no particle).",
+        "particle is left. Likelihood: mean over particles of 1/CD, averaged over trials (0 with no particle). "
+        "A check that compares two methods averages each trial's mean CD over the trials where both have valid "
+        "shapes, so every trial weighs alike: pooled, a method that loses its particles in a hard trial looks "
+        "better for having less of that trial in its mean.",
         "",
         "## Acceptance checks",
         "",
