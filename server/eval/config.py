@@ -9,7 +9,7 @@ Which network a scene uses (one network serves every object of a scene, as `Scen
 |---|---|---|---|
 | shallow_box, deep_box | aab | aab_vae_gan | the paper's Cheezit scenes used AAB-trained networks (deep_box: 6 |
 | | | | boxes, 36 cm along the view, beyond the depths the aab prior draws for its face) |
-| mug, pybullet_mug | mug | mug_vae_gan | the mug networks; no mug VAE_GAN is trained here, so that row is absent |
+| mug, pybullet_mug | mug | mug_vae_gan | the mug networks |
 | multi | aab | aab_vae_gan | box + mug 3 cm apart (so a contact can be either's): the paper used its all-of-YCB |
 | | | | network, which has no counterpart here; |
 | | | | the box is the larger object and the disambiguation this scene tests needs both objects explainable |

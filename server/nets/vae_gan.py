@@ -9,7 +9,7 @@ Adam 1e-4 (G) and 5e-5 (D). Only the generator ships (`ShapeModel.net` is the in
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
@@ -36,14 +36,23 @@ CONFIGS: dict[str, PSSNetConfig] = {
         width=2, encoder_kernel=2, stem_stride=2, decoder_min_channels=2, box_size=0, box_render=False
     ),
     "cpu": CPU,
-    "cpu_lazy": CPU,  # shipped: the cpu generator and critic, trained with GAN_CONFIGS' lazy penalty
+    "cpu_lazy": CPU,  # shipped aab_vae_gan: the cpu generator and critic, trained with GAN_CONFIGS' lazy penalty
+    # the authors' pos_weight 1: under PSSNet's 3 a near-deterministic generator fills every voxel occupied with
+    # probability > 1/4, so the occluded side overshoots. Tried on aab (docs/MODELS.md): the overshoot fell, the
+    # mean-decode IoU too (0.574 -> 0.536); not shipped
+    "cpu_balanced": replace(CPU, pos_weight=1.0),
+    # shipped mug_vae_gan: the mug PSSNet's surface weighting (cpu_surface); a mug's few voxels are mostly its seen
+    # surface, and the plain cpu_lazy recalled half of it (docs/MODELS.md)
+    "cpu_lazy_surface": replace(CPU, surface_weight=4.0),
     "paper": PSSNetConfig(
         width=64, encoder_kernel=2, box_size=0, coord_channels=False, box_render=False, pos_weight=1.0
     ),
 }
 
 
-GAN_CONFIGS: dict[str, GANConfig] = {"cpu_lazy": GANConfig(penalty_every=4)}
+GAN_CONFIGS: dict[str, GANConfig] = {
+    name: GANConfig(penalty_every=4) for name in ("cpu_lazy", "cpu_balanced", "cpu_lazy_surface")
+}
 
 
 def get_config(name: str) -> PSSNetConfig:
