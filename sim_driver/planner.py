@@ -10,7 +10,10 @@ Two strategies produce motions (a `Motion` is a list of joint-space waypoints at
 - `IGStrategy` (the paper's): goal = a TSR 10 cm behind each sampled completion (DESIGN §6: max x + 0.1 m, centroid
   y, z; half-widths ±0.04/±0.1/±0.05 m). If the flange is in some but not all TSRs, take the outgoing roadmap edge
   with the highest information gain from the server; otherwise add IK goal configurations and follow the roadmap
-  towards the nearest. When it is in every TSR the task is done.
+  towards the nearest. When it is in every TSR the task is done. Each goal configuration is entered along −x from
+  a standoff `STANDOFF` behind it (the robot stands on the objects' hidden side), which the current configuration
+  joins directly where that edge is free: the hand reaches in behind the object, so an object deeper than believed
+  is met at its back, far from anything vision's draws explain, as in the paper's deep box.
 - `ScriptedStrategy` (tests, and a fallback with no belief): sweeps of the flange, tool down, across the occluded
   region along −y at the height of the visible surface's centre, at depths `SWEEP_DEPTHS` behind the visible face
   (median x of the seen points), each entered from above the object's top; farthest first, so the first sweeps
@@ -34,6 +37,7 @@ from sim_driver.world import World
 STEP = 0.02  # radians between consecutive waypoints of an edge (paper's interpolation step)
 TSR_HALF_WIDTHS = (0.04, 0.10, 0.05)  # metres, x / y / z
 GOAL_BEHIND = 0.10  # metres behind the completion's max x
+STANDOFF = 0.12  # metres on the robot's side (+x) of a goal, from where the goal is entered along −x
 CLEARANCE = 0.01  # metres kept from the table, floor and seen surfaces
 SWEEP_DEPTHS = (0.15, 0.09, 0.06, 0.04, 0.12, 0.07)  # metres behind the visible face, in the order tried
 HOME = np.zeros(7)
@@ -148,11 +152,7 @@ class Roadmap:
             for j in np.argsort(d):
                 if d[j] > self.max_edge or joined >= self.k:
                     break
-                wp = interpolate(self.nodes[j], q)
-                if self.obstacles.path_free(wp[1:-1]):
-                    self.edges[(int(j), i)] = wp
-                    self.edges[(i, int(j))] = wp[::-1]
-                    joined += 1
+                joined += self.connect(int(j), i)
         return i
 
     def component(self, start: int) -> set[int]:
@@ -165,17 +165,20 @@ class Roadmap:
                     stack.append(b)
         return seen
 
+    def connect(self, a: int, b: int) -> bool:
+        """Join nodes a and b by their interpolated edge if it is free; True on success."""
+        wp = interpolate(self.nodes[a], self.nodes[b])
+        if not self.obstacles.path_free(wp[1:-1]):
+            return False
+        self.edges[(a, b)] = wp
+        self.edges[(b, a)] = wp[::-1]
+        return True
+
     def join(self, i: int, targets: set[int], tries: int = 6) -> bool:
         """Join node i to the nearest of `targets` by a free edge of any length (the k-nearest joins are capped at
         `max_edge`, which can leave home, whose joints are all zero, or a goal alone); True on success."""
         order = sorted(targets - {i}, key=lambda j: float(np.abs(self.nodes[j] - self.nodes[i]).max()))
-        for j in order[:tries]:
-            wp = interpolate(self.nodes[j], self.nodes[i])
-            if self.obstacles.path_free(wp[1:-1]):
-                self.edges[(j, i)] = wp
-                self.edges[(i, j)] = wp[::-1]
-                return True
-        return False
+        return any(self.connect(j, i) for j in order[:tries])
 
     def neighbours(self, i: int) -> list[int]:
         return sorted(b for (a, b) in self.edges if a == i)
@@ -424,22 +427,37 @@ class IGStrategy:
         return Motion(roadmap.edges[(self.node, b)], "information", [(self.node, b)], float(gains[best]))
 
     def _towards_goal(self, ctx: Context, roadmap: Roadmap, tsrs: list[TSR]) -> Motion | None:
-        goals = {i for i, q in enumerate(roadmap.nodes) if any(t.contains(ctx.robot.end_effector(q)) for t in tsrs)}
-        if not goals - {self.node}:
-            for t in tsrs:
-                for _ in range(self.goals_per_tsr):
-                    q = ik(ctx.world, ctx.robot, t.sample(self.rng), rest=roadmap.nodes[self.node])
-                    if q is not None:
-                        i = roadmap.add(q)
-                        if i is not None and (
-                            i in roadmap.component(self.node) or roadmap.join(i, roadmap.component(self.node))
-                        ):
-                            goals.add(i)
-        path = roadmap.shortest_path(self.node, goals - {self.node})
+        """Sample goal configurations from the current TSRs (they move with the belief) and follow the roadmap to
+        the nearest; fall back to a sweep when none is reachable."""
+        reachable = roadmap.component(self.node)
+        goals = set()
+        for t in tsrs:
+            for _ in range(self.goals_per_tsr):
+                i = self._add_goal(ctx, roadmap, t.sample(self.rng), reachable)
+                if i is not None:
+                    goals.add(i)
+        path = roadmap.shortest_path(self.node, goals)
         if path is None:
             return self.fallback.next_motion(ctx)
         edges = list(itertools.pairwise(path))
         return Motion(roadmap.path_waypoints(path), "goal", edges)
+
+    def _add_goal(self, ctx: Context, roadmap: Roadmap, target: np.ndarray, reachable: set[int]) -> int | None:
+        """A goal node at flange position `target`, joined only to its standoff node `STANDOFF` further along +x,
+        which joins the roadmap: the hand enters the goal along −x, as it reaches in behind an object. Without
+        this, joint-space edges swung the arm down onto an object's top on their way to a goal, and a contact
+        there lies near the visible face, where vision's draws already reach."""
+        q_off = ik(ctx.world, ctx.robot, target + np.array([STANDOFF, 0.0, 0.0]), rest=roadmap.nodes[self.node])
+        q_goal = None if q_off is None else ik(ctx.world, ctx.robot, target, rest=q_off)
+        if q_goal is None:
+            return None
+        a = roadmap.add(q_off, connect=False)
+        if a is None or not (roadmap.connect(self.node, a) or roadmap.join(a, reachable)):
+            return None
+        b = roadmap.add(q_goal, connect=False)
+        if b is None or not roadmap.connect(a, b):
+            return None
+        return b
 
     def finished(self, motion: Motion, reached: int, contact: bool) -> np.ndarray:
         """Where the arm is after `motion` executed up to waypoint `reached`: always a roadmap node.

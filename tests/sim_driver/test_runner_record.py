@@ -9,7 +9,17 @@ import pybullet as p
 import pytest
 
 from sim_driver.camera import see
-from sim_driver.planner import STEP, Obstacles, build_roadmap, workspace_box
+from sim_driver.planner import (
+    HOME,
+    STANDOFF,
+    STEP,
+    Context,
+    IGStrategy,
+    Obstacles,
+    build_roadmap,
+    goal_tsr,
+    workspace_box,
+)
 from sim_driver.record import Recorder, read_record, replay
 from sim_driver.robot import Robot
 from sim_driver.runner import SimConfig, Simulation
@@ -92,6 +102,28 @@ def test_roadmap_edges_avoid_the_table_floor_and_seen_surfaces() -> None:
                 world.set_configuration(q)
                 assert not p.getClosestPoints(world.robot, world.table, 0.0, physicsClientId=world.cid)
                 assert robot.signed_distance(q, known).min() > 0.0
+
+
+@pytest.mark.timeout(120)
+def test_a_goal_is_entered_along_minus_x_from_its_standoff() -> None:
+    """Documented in sim_driver.planner: the goal node's one edge comes from a node STANDOFF further along +x, so
+    the hand reaches in behind the object rather than swinging down onto it."""
+    with World("deep_box", seed=0) as world:
+        robot = Robot(world)
+        _, views = see(world, None)
+        known = np.concatenate([v.frame.to_world(np.argwhere(v.known_occupied)) for v in views])
+        completion = known + np.array([0.10, 0.0, 0.0])  # a belief 10 cm deeper than the seen face
+        ctx = Context(world, robot, [views[0].frame], known, HOME, samples=lambda n: [[completion]] * n)
+        ig = IGStrategy(np.random.default_rng(0), n_samples=2, n_nodes=8)
+        motion = ig.next_motion(ctx)
+        assert motion is not None and motion.kind == "goal"
+        roadmap = ig.roadmap
+        a, b = motion.edges[-1]
+        assert roadmap.neighbours(b) == [a]
+        flange_a, flange_b = robot.end_effector(roadmap.nodes[a]), robot.end_effector(roadmap.nodes[b])
+        assert goal_tsr(completion).contains(flange_b)
+        assert np.allclose(flange_a - flange_b, [STANDOFF, 0.0, 0.0], atol=0.02)
+        assert np.allclose(motion.waypoints[-1], roadmap.nodes[b])
 
 
 @pytest.mark.timeout(120)
