@@ -8,7 +8,9 @@ belief and reports, per contact:
 
 - reach: the share of draws with W ≥ 0.5 on some voxel of its CHS, in some object (the CHS as applied, after that
   observation's free space);
-- all so far: the share explaining it and every earlier contact (free space not counted).
+- all so far: the share explaining it and every earlier contact (free space not counted);
+- behind: how far the CHS's nearest voxel lies behind the object's seen face (the median x of vision's occupied
+  voxels), in voxels along the view: what a draw must reach to explain it (the least over objects).
 
     python -m server.eval.reach runs/eval-boxes/records/deep_box_trial*.jsonl --particles 100
 """
@@ -36,6 +38,7 @@ class ContactReach:
     motion: str  # goal | information | sweep, with "*" for a contact
     reach: float
     all_so_far: float
+    behind: float | None = None  # voxels; None when no object has both a seen face and CHS voxels
 
 
 def contact_reach(trial: Trial, model: Any, particles: int = 100, chunk: int = 25) -> list[ContactReach]:
@@ -62,20 +65,31 @@ def contact_reach(trial: Trial, model: Any, particles: int = 100, chunk: int = 2
         belief.update(step.free, step.contacts, step.true_contacts)
         for _ in step.contacts:
             explains = np.zeros(particles, dtype=bool)
+            depths = []
             for oid, occ in occupied.items():
-                chs = np.flatnonzero(belief.constraints(oid).chs(k).ravel())
-                explains |= occ[:, chs].any(1)
+                c = belief.constraints(oid)
+                chs = c.chs(k)
+                explains |= occ[:, np.flatnonzero(chs.ravel())].any(1)
+                if chs.any() and c.vision_occupied.any():
+                    depths.append(float(np.argwhere(chs)[:, 0].min() - np.median(np.argwhere(c.vision_occupied)[:, 0])))
             explains_all &= explains
             motion = trial.motions[obs - 1] if obs - 1 < len(trial.motions) else "?"
-            out.append(ContactReach(obs, k, motion, float(explains.mean()), float(explains_all.mean())))
+            behind = min(depths) if depths else None
+            out.append(ContactReach(obs, k, motion, float(explains.mean()), float(explains_all.mean()), behind))
             k += 1
     return out
 
 
 def markdown(rows: Sequence[ContactReach], label: str) -> str:
     """A table of `rows` headed by `label` (record and particle count)."""
-    lines = [f"### {label}", "", "| obs | contact | motion | reach | all so far |", "|---:|---:|---|---:|---:|"]
-    lines += [f"| {r.observation} | {r.contact} | {r.motion} | {r.reach:.0%} | {r.all_so_far:.0%} |" for r in rows]
+    lines = [f"### {label}", "", "| obs | contact | motion | reach | all so far | behind the face (voxels) |"]
+    lines.append("|---:|---:|---|---:|---:|---:|")
+    lines += [
+        f"| {r.observation} | {r.contact} | {r.motion} | {r.reach:.0%} | {r.all_so_far:.0%} | "
+        + ("–" if r.behind is None else f"{r.behind:.0f}")
+        + " |"
+        for r in rows
+    ]
     return "\n".join(lines)
 
 

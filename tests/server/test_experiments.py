@@ -473,12 +473,14 @@ def test_reach_is_the_share_of_vision_only_draws_explaining_each_contact(one_thr
 
     f = Frame((0.0, 0.0, 0.0), 0.01, (16, 16, 16))
     empty = np.zeros((16, 16, 16), dtype=bool)
+    seen = empty.copy()
+    seen[4, 4:12, 4:12] = True  # the box model's front face; the model ignores it, the depth column does not
     near, far = (f.to_world(np.array([[x, 8, 8]])) for x in (6, 9))
     trial = Trial(
         "deep_box",
         0,
         1,
-        [ObjectInput("box", f, empty, empty)],
+        [ObjectInput("box", f, seen, empty)],
         {},
         [Step([], [near], None), Step([], [far], None)],
         ["goal*"] * 2,
@@ -487,4 +489,6 @@ def test_reach_is_the_share_of_vision_only_draws_explaining_each_contact(one_thr
     assert (first.observation, first.contact, second.observation, second.contact) == (1, 0, 2, 1)
     assert 0.87 < first.reach < 0.97 and first.all_so_far == first.reach
     assert 0.03 < second.reach < 0.12 and second.all_so_far <= second.reach
-    assert "| 2 | 1 | goal* |" in markdown([first, second], "synthetic")
+    assert (first.behind, second.behind) == (2.0, 5.0)
+    assert "| 2 | 1 | goal* | " in markdown([first, second], "synthetic")
+    assert markdown([first, second], "synthetic").splitlines()[-1].endswith("| 5 |")
