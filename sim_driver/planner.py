@@ -11,10 +11,12 @@ Two strategies produce motions (a `Motion` is a list of joint-space waypoints at
   y, z; half-widths ±0.04/±0.1/±0.05 m). If the flange is in some but not all TSRs, take the outgoing roadmap edge
   with the highest information gain from the server; otherwise add IK goal configurations and follow the roadmap
   towards the nearest. When it is in every TSR the task is done. Each goal configuration is entered along −x from
-  a standoff (`STANDOFFS`) behind it (the robot stands on the objects' hidden side), which the current configuration
+  a standoff `STANDOFF` behind it (the robot stands on the objects' hidden side), which the current configuration
   joins directly where that edge is free: the hand reaches in behind the object, so an object deeper than believed
   is met at its back, beyond what vision's draws explain (deep_box, from the second contact on; the first move
-  from home, arm upright, still lays the forearm on the box top).
+  from home, arm upright, still lays the forearm on the box top). A goal whose standoff IK cannot reach (near the
+  arm's base) is dropped, and with none left the strategy sweeps: shorter standoffs (8, 4 cm) were tried, and
+  they start the approach inside the space a deeper object fills, where the arm again lands on its top.
 - `ScriptedStrategy` (tests, and a fallback with no belief): sweeps of the flange, tool down, across the occluded
   region along −y at the height of the visible surface's centre, at depths `SWEEP_DEPTHS` behind the visible face
   (median x of the seen points), each entered from above the object's top; farthest first, so the first sweeps
@@ -38,9 +40,7 @@ from sim_driver.world import World
 STEP = 0.02  # radians between consecutive waypoints of an edge (paper's interpolation step)
 TSR_HALF_WIDTHS = (0.04, 0.10, 0.05)  # metres, x / y / z
 GOAL_BEHIND = 0.10  # metres behind the completion's max x
-# metres on the robot's side (+x) of a goal from where the goal is entered along −x, longest first: a goal near
-# the arm's base leaves its standoff out of reach
-STANDOFFS = (0.12, 0.08, 0.04)
+STANDOFF = 0.12  # metres on the robot's side (+x) of a goal, from where the goal is entered along −x
 CLEARANCE = 0.01  # metres kept from the table, floor and seen surfaces
 SWEEP_DEPTHS = (0.15, 0.09, 0.06, 0.04, 0.12, 0.07)  # metres behind the visible face, in the order tried
 HOME = np.zeros(7)
@@ -446,16 +446,13 @@ class IGStrategy:
         return Motion(roadmap.path_waypoints(path), "goal", edges)
 
     def _add_goal(self, ctx: Context, roadmap: Roadmap, target: np.ndarray, reachable: set[int]) -> int | None:
-        """A goal node at flange position `target`, joined only to its standoff node (the longest of `STANDOFFS`
-        IK reaches) further along +x, which joins the current node directly (else the roadmap): the hand enters
-        the goal along −x. Paths through the random nodes instead mostly laid the forearm on an object's top, near
-        the visible face, where vision's draws already reach."""
-        for standoff in STANDOFFS:
-            q_off = ik(ctx.world, ctx.robot, target + np.array([standoff, 0.0, 0.0]), rest=roadmap.nodes[self.node])
-            q_goal = None if q_off is None else ik(ctx.world, ctx.robot, target, rest=q_off)
-            if q_goal is not None:
-                break
-        else:
+        """A goal node at flange position `target`, joined only to its standoff node `STANDOFF` further along +x,
+        which joins the current node directly (else the roadmap): the hand enters the goal along −x. Paths through
+        the random nodes instead mostly laid the forearm on an object's top, near the visible face, where vision's
+        draws already reach."""
+        q_off = ik(ctx.world, ctx.robot, target + np.array([STANDOFF, 0.0, 0.0]), rest=roadmap.nodes[self.node])
+        q_goal = None if q_off is None else ik(ctx.world, ctx.robot, target, rest=q_off)
+        if q_goal is None:
             return None
         a = roadmap.add(q_off, connect=False)
         if a is None or not (roadmap.connect(self.node, a) or roadmap.join(a, reachable)):

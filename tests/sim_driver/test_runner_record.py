@@ -11,7 +11,7 @@ import pytest
 from sim_driver.camera import see
 from sim_driver.planner import (
     HOME,
-    STANDOFFS,
+    STANDOFF,
     STEP,
     Context,
     IGStrategy,
@@ -106,7 +106,7 @@ def test_roadmap_edges_avoid_the_table_floor_and_seen_surfaces() -> None:
 
 @pytest.mark.timeout(120)
 def test_a_goal_is_entered_along_minus_x_from_its_standoff() -> None:
-    """Documented in sim_driver.planner: the goal node's one edge comes from a node STANDOFFS[0] further along +x, so
+    """Documented in sim_driver.planner: the goal node's one edge comes from a node STANDOFF further along +x, so
     the hand reaches in behind the object rather than swinging down onto it."""
     with World("deep_box", seed=0) as world:
         robot = Robot(world)
@@ -122,7 +122,7 @@ def test_a_goal_is_entered_along_minus_x_from_its_standoff() -> None:
         assert roadmap.neighbours(b) == [a]
         flange_a, flange_b = robot.end_effector(roadmap.nodes[a]), robot.end_effector(roadmap.nodes[b])
         assert goal_tsr(completion).contains(flange_b)
-        assert np.allclose(flange_a - flange_b, [STANDOFFS[0], 0.0, 0.0], atol=0.02)  # reachable here
+        assert np.allclose(flange_a - flange_b, [STANDOFF, 0.0, 0.0], atol=0.02)
         assert np.allclose(motion.waypoints[-1], roadmap.nodes[b])
 
 
