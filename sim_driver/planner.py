@@ -11,12 +11,13 @@ Two strategies produce motions (a `Motion` is a list of joint-space waypoints at
   y, z; half-widths ±0.04/±0.1/±0.05 m). If the flange is in some but not all TSRs, take the outgoing roadmap edge
   with the highest information gain from the server; otherwise add IK goal configurations and follow the roadmap
   towards the nearest. When it is in every TSR the task is done. Each goal configuration is entered along −x from
-  a standoff `STANDOFF` behind it (the robot stands on the objects' hidden side), which the current configuration
-  joins directly where that edge is free: the hand reaches in behind the object, so an object deeper than believed
-  is met at its back, beyond what vision's draws explain (deep_box, from the second contact on; the first move
-  from home, arm upright, still lays the forearm on the box top). A goal whose standoff IK cannot reach (near the
-  arm's base) is dropped, and with none left the strategy sweeps: shorter standoffs (8, 4 cm) were tried, and
-  they start the approach inside the space a deeper object fills, where the arm again lands on its top.
+  a standoff `STANDOFF` behind it (the robot stands on the objects' hidden side), and the standoff from above:
+  the current configuration joins a node `APPROACH_ABOVE` over the seen top directly where that edge is free,
+  which descends to the standoff. The hand reaches in behind the object, so an object deeper than believed is met
+  at its back, beyond what vision's draws explain (deep_box). Without the node above, the first move from home
+  (arm upright) swung the forearm down onto the box top near the seen face. A goal whose standoff IK cannot reach
+  (near the arm's base) is dropped, and with none left the strategy sweeps: shorter standoffs (8, 4 cm) were
+  tried, and they start the approach inside the space a deeper object fills, where the arm again lands on its top.
 - `ScriptedStrategy` (tests, and a fallback with no belief): sweeps of the flange, tool down, across the occluded
   region along −y at the height of the visible surface's centre, at depths `SWEEP_DEPTHS` behind the visible face
   (median x of the seen points), each entered from above the object's top; farthest first, so the first sweeps
@@ -447,15 +448,23 @@ class IGStrategy:
 
     def _add_goal(self, ctx: Context, roadmap: Roadmap, target: np.ndarray, reachable: set[int]) -> int | None:
         """A goal node at flange position `target`, joined only to its standoff node `STANDOFF` further along +x,
-        which joins the current node directly (else the roadmap): the hand enters the goal along −x. Paths through
-        the random nodes instead mostly laid the forearm on an object's top, near the visible face, where vision's
-        draws already reach."""
-        q_off = ik(ctx.world, ctx.robot, target + np.array([STANDOFF, 0.0, 0.0]), rest=roadmap.nodes[self.node])
+        which is joined only to a node above it (`APPROACH_ABOVE` over the seen top), which joins the current node
+        directly (else the roadmap): the hand comes down behind the object and enters the goal along −x. Paths
+        through the random nodes, or straight from home to the standoff, instead laid the forearm on an object's
+        top near the visible face, where vision's draws already reach."""
+        standoff = target + np.array([STANDOFF, 0.0, 0.0])
+        above = standoff.copy()
+        above[2] = max(above[2], float(ctx.known_occupied[:, 2].max()) + APPROACH_ABOVE)
+        q_up = ik(ctx.world, ctx.robot, above, rest=roadmap.nodes[self.node])
+        q_off = None if q_up is None else ik(ctx.world, ctx.robot, standoff, rest=q_up)
         q_goal = None if q_off is None else ik(ctx.world, ctx.robot, target, rest=q_off)
         if q_goal is None:
             return None
+        u = roadmap.add(q_up, connect=False)
+        if u is None or not (roadmap.connect(self.node, u) or roadmap.join(u, reachable)):
+            return None
         a = roadmap.add(q_off, connect=False)
-        if a is None or not (roadmap.connect(self.node, a) or roadmap.join(a, reachable)):
+        if a is None or not roadmap.connect(u, a):
             return None
         b = roadmap.add(q_goal, connect=False)
         if b is None or not roadmap.connect(a, b):

@@ -10,6 +10,7 @@ import pytest
 
 from sim_driver.camera import see
 from sim_driver.planner import (
+    APPROACH_ABOVE,
     HOME,
     STANDOFF,
     STEP,
@@ -106,8 +107,9 @@ def test_roadmap_edges_avoid_the_table_floor_and_seen_surfaces() -> None:
 
 @pytest.mark.timeout(120)
 def test_a_goal_is_entered_along_minus_x_from_its_standoff() -> None:
-    """Documented in sim_driver.planner: the goal node's one edge comes from a node STANDOFF further along +x, so
-    the hand reaches in behind the object rather than swinging down onto it."""
+    """Documented in sim_driver.planner: the goal node's one edge comes from a node STANDOFF further along +x, whose
+    other edge comes from a node above the seen top, joined to home: the hand comes down behind the object and
+    reaches in, rather than swinging down onto it."""
     with World("deep_box", seed=0) as world:
         robot = Robot(world)
         _, views = see(world, None)
@@ -124,6 +126,12 @@ def test_a_goal_is_entered_along_minus_x_from_its_standoff() -> None:
         assert goal_tsr(completion).contains(flange_b)
         assert np.allclose(flange_a - flange_b, [STANDOFF, 0.0, 0.0], atol=0.02)
         assert np.allclose(motion.waypoints[-1], roadmap.nodes[b])
+        u, a2 = motion.edges[-2]
+        assert a2 == a and sorted(roadmap.neighbours(a)) == sorted([u, b])
+        flange_u = robot.end_effector(roadmap.nodes[u])
+        assert np.allclose(flange_u[:2], flange_a[:2], atol=0.02)
+        assert flange_u[2] >= known[:, 2].max() + APPROACH_ABOVE - 0.02 > flange_a[2]
+        assert motion.edges[0][0] == 0 and len(motion.edges) == 3  # home -> above -> standoff -> goal
 
 
 @pytest.mark.timeout(120)
