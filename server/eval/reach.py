@@ -12,7 +12,7 @@ belief and reports, per contact:
 - behind: how far the CHS's nearest voxel lies behind the object's seen face (the median x of vision's occupied
   voxels), in voxels along the view: what a draw must reach to explain it (the least over objects).
 
-    python -m server.eval.reach runs/eval-s7/records/deep_box_trial*.jsonl --particles 100
+    python -m server.eval.reach runs/eval-s8/records/deep_box_trial*.jsonl --particles 100
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from server.eval.config import SCENE_MODELS, VARIANTS
-from server.eval.results import FINAL, Results, paired, read_results, variant_of
+from server.eval.results import FINAL, Pair, Results, paired, read_results, variant_of
 
 CM = 100.0
 FULL_SCENES = set(SCENE_MODELS)
@@ -42,8 +42,14 @@ def _mean(results: Results, scene: str, variant: str, obs: int | str) -> float |
     return c.mean() if c else None
 
 
-def _vs(pair: tuple[float, float, int], a: str, b: str) -> str:
-    return f"{a} {_cm(pair[0])} vs {b} {_cm(pair[1])} cm over {pair[2]} trial(s)"
+def _vs(pair: Pair, a: str, b: str) -> str:
+    lower, same, higher = pair.signs()
+    d = np.asarray(pair.diffs) * CM
+    return (
+        f"{a} {_cm(pair.a)} vs {b} {_cm(pair.b)} cm over {pair.trials} trial(s)"
+        f" (per trial {a} − {b}: {d.min():+.3f} … {d.max():+.3f} cm; lower in {lower}, same in {same},"
+        f" higher in {higher})"
+    )
 
 
 def checks(results: Results, info: dict) -> list[Check]:
@@ -72,11 +78,11 @@ def checks(results: Results, info: dict) -> list[Check]:
                     v: paired(mine, results.pooled(s, v, 2)) for v in present if v not in ("clasp", "clasp_replenish")
                 }
                 pairs = {v: pr for v, pr in pairs.items() if pr is not None}  # a method with nothing valid: no box
-                closest = min(pairs, key=lambda v: pairs[v][1] - pairs[v][0]) if pairs else None
-                ok = mine.mean() is not None and all(pr[0] <= pr[1] for pr in pairs.values())
+                closest = min(pairs, key=lambda v: pairs[v].b - pairs[v].a) if pairs else None
+                ok = mine.mean() is not None and all(pr.a <= pr.b for pr in pairs.values())
                 fig = f"pooled CLASP {_cm(mine.mean())} cm"
                 if closest:
-                    fig = f"{_vs(pairs[closest], 'CLASP', closest)} (the closest rival); " + fig
+                    fig = f"closest rival: {_vs(pairs[closest], 'CLASP', closest)}; " + fig
                     fig += f", {closest} {_cm(results.pooled(s, closest, 2).mean())} cm"
                 out.append(Check(lowest, s, fig, ok))
         if "ood" in present:
@@ -97,7 +103,7 @@ def checks(results: Results, info: dict) -> list[Check]:
                 # the paper: "performed as well initially (when no projections fail)": here none ever failed
                 out.append(Check(what, s, f"no CLASP projection failed, identical by construction ({trend} cm)", None))
             else:
-                ok = None if pair is None else pair[0] > pair[1]
+                ok = None if pair is None else pair.a > pair.b
                 fig = f"gap to CLASP by obs: {trend} cm"
                 fig += f"; final {_vs(pair, 'accept_failed', 'CLASP')}" if pair else ""
                 out.append(Check(what, s, fig, ok))
@@ -106,7 +112,7 @@ def checks(results: Results, info: dict) -> list[Check]:
             kept = c.survivors() if c else 0.0
             pair = paired(c, results.cell(s, "clasp", FINAL))
             a, b = _mean(results, s, "clasp_replenish", FINAL), _mean(results, s, "clasp", FINAL)
-            ok = kept >= 0.9 and a is not None and (pair is None or pair[0] <= pair[1])
+            ok = kept >= 0.9 and a is not None and (pair is None or pair.a <= pair.b)
             fig = f"kept {kept:.0%}; final " + (_vs(pair, "replenish", "CLASP") + "; " if pair else "")
             fig += f"pooled {_cm(a)} vs {_cm(b)} cm"
             out.append(Check("clasp_replenish keeps ≥ 90% and is no worse than CLASP", s, fig, ok))
@@ -125,7 +131,7 @@ def checks(results: Results, info: dict) -> list[Check]:
         if not mine.slots:
             ok, fig = None, "no trial reached 2"
         else:
-            ok = pair is None or pair[0] < pair[1]
+            ok = pair is None or pair.a < pair.b
             fig = _vs(pair, "CLASP", "no disambiguation") if pair else "no disambiguation kept nothing"
         out.append(Check("disambiguation beats clasp_no_disambiguation after 2 contacts", "multi", fig, ok))
     cfg = info.get("config", {})

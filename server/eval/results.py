@@ -129,18 +129,42 @@ class Results:
         return out
 
 
-def paired(a: Cell | None, b: Cell | None) -> tuple[float, float, int] | None:
-    """(a's, b's mean over trials of the trial's mean CD, trials): only the trials where both have valid shapes.
+@dataclass(frozen=True)
+class Pair:
+    """Two methods' mean CDs over the trials where both have valid shapes, and each trial's difference a − b.
 
-    Methods are compared on the same recorded data, each trial weighing alike. A pooled mean weighs a trial by its
-    survivors, so a method that loses its particles in a hard trial (rejection; CLASP where replenishment refills)
-    would look better for having less of the hard trial in its mean.
+    Five trials cannot resolve differences of a few thousandths of a voxel: the per-trial differences and how many
+    go each way let a reader tell a tie from a gap.
+    """
+
+    a: float
+    b: float
+    diffs: tuple[float, ...]
+
+    @property
+    def trials(self) -> int:
+        return len(self.diffs)
+
+    def signs(self) -> tuple[int, int, int]:
+        """(trials where a is lower, the same, higher): "the same" is identical shapes, not a rounding."""
+        d = np.asarray(self.diffs)
+        same = np.abs(d) < 1e-9
+        return int(np.sum((d < 0) & ~same)), int(np.sum(same)), int(np.sum((d > 0) & ~same))
+
+
+def paired(a: Cell | None, b: Cell | None) -> Pair | None:
+    """`a` and `b` compared trial by trial: only the trials where both have valid shapes, each weighing alike.
+
+    Methods are compared on the same recorded data. A pooled mean weighs a trial by its survivors, so a method that
+    loses its particles in a hard trial (rejection; CLASP where replenishment refills) would look better for having
+    less of the hard trial in its mean.
     """
     ma, mb = (a.trial_means() if a else {}), (b.trial_means() if b else {})
     common = sorted(ma.keys() & mb.keys())
     if not common:
         return None
-    return float(np.mean([ma[t] for t in common])), float(np.mean([mb[t] for t in common])), len(common)
+    diffs = tuple(ma[t] - mb[t] for t in common)
+    return Pair(float(np.mean([ma[t] for t in common])), float(np.mean([mb[t] for t in common])), diffs)
 
 
 def _truthy(value: str) -> bool:

@@ -20,7 +20,7 @@ from server.belief.metrics import chamfer_paper
 from server.eval.config import SCENE_MODELS, VAE_GAN_VARIANT, VARIANTS, EvalConfig, quick_config
 from server.eval.networks import resolve
 from server.eval.replay import COLUMNS, chamfer_paper_scene
-from server.eval.results import FINAL, paired, read_results, variant_of
+from server.eval.results import FINAL, Pair, paired, read_results, variant_of
 from shared.geometry import Frame
 
 REPO = Path(__file__).resolve().parents[2]
@@ -231,7 +231,10 @@ def test_paired_means_weigh_trials_alike_where_pooling_weighs_survivors(tmp_path
     r = read_results(tmp_path / "results.csv")
     few, every = r.cell("deep_box", "few", 0), r.cell("deep_box", "all", 0)
     assert few.mean() == pytest.approx((0.04 + 4 * 0.01) / 5) and every.mean() == pytest.approx(0.025)
-    assert paired(few, every) == pytest.approx((0.025, 0.025, 2))
+    pair = paired(few, every)
+    assert (pair.a, pair.b, pair.trials) == pytest.approx((0.025, 0.025, 2))
+    assert pair.signs() == (0, 2, 0)  # the same shapes in both trials: a tie, not a gap
+    assert Pair(0.0, 0.0, (-1e-4, 0.0, 2e-4, 3e-4)).signs() == (1, 1, 2)
     assert paired(few, None) is None
 
 
