@@ -15,15 +15,13 @@ never ambiguous cannot show what disambiguation is for. This replays a record (`
 
 from __future__ import annotations
 
-import argparse
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from server.eval.config import SCENE_MODELS
-from server.eval.replay import Trial, load_trial
+from server.eval.replay import Trial, load_record, record_parser
 
 
 @dataclass(frozen=True)
@@ -95,23 +93,16 @@ def markdown(rows: Sequence[ContactAmbiguity], label: str) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Print the ambiguity table of each record for each method."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("records", nargs="+", type=Path, help="sim driver records (clasp eval's records/*.jsonl)")
-    parser.add_argument("--method", action="append", help="engine method (repeatable; default clasp)")
-    parser.add_argument("--particles", type=int, default=30)
-    parser.add_argument("--model", help="network (default: the scene's PSSNet in server/eval/config.py)")
+    parser = record_parser(__doc__, 30, methods=True)
     args = parser.parse_args(argv)
     import torch
 
     from server.eval.networks import load
-    from sim_driver.record import read_record
 
     torch.set_num_threads(1)  # as the eval runs: tiny convolutions on a shared 2-core machine
     for path in args.records:
-        meta = read_record(path).meta
-        scene = str(meta.get("scene", path.stem.split("_trial")[0]))
-        trial = load_trial(path, scene, int(meta.get("seed", 0)))
-        model = load(args.model or SCENE_MODELS[scene][0])
+        trial = load_record(path)
+        model = load(args.model or SCENE_MODELS[trial.scene][0])
         for method in args.method or ["clasp"]:
             rows = contact_ambiguity(trial, model, method, args.particles)
             print(markdown(rows, f"{path.name}: {method}, {args.particles} particles"), end="\n\n", flush=True)

@@ -17,16 +17,14 @@ belief and reports, per contact:
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from server.eval.config import SCENE_MODELS
-from server.eval.replay import Trial, load_trial
+from server.eval.replay import Trial, load_record, record_parser
 
 
 @dataclass(frozen=True)
@@ -95,22 +93,16 @@ def markdown(rows: Sequence[ContactReach], label: str) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Print the reach table of each record."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("records", nargs="+", type=Path, help="sim driver records (clasp eval's records/*.jsonl)")
-    parser.add_argument("--particles", type=int, default=100)
-    parser.add_argument("--model", help="network (default: the scene's PSSNet in server/eval/config.py)")
+    parser = record_parser(__doc__, 100, methods=False)
     args = parser.parse_args(argv)
     import torch
 
     from server.eval.networks import load
-    from sim_driver.record import read_record
 
     torch.set_num_threads(1)
     for path in args.records:
-        meta = read_record(path).meta
-        scene = str(meta.get("scene", path.stem.split("_trial")[0]))
-        trial = load_trial(path, scene, int(meta.get("seed", 0)))
-        rows = contact_reach(trial, load(args.model or SCENE_MODELS[scene][0]), args.particles)
+        trial = load_record(path)
+        rows = contact_reach(trial, load(args.model or SCENE_MODELS[trial.scene][0]), args.particles)
         print(markdown(rows, f"{path.name}: {args.particles} vision-only draws"), end="\n\n", flush=True)
     return 0
 

@@ -12,6 +12,8 @@ particles bit for bit; those are measured once per trial (checked equal, not ass
 
 from __future__ import annotations
 
+import argparse
+import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -84,6 +86,26 @@ def load_trial(path: Path, scene: str, trial: int) -> Trial:
     ]
     motions = [f"{i.get('motion', '?')}{'*' if i.get('contact') else ''}" for i in rec.observation_info]
     return Trial(scene, trial, int(rec.meta.get("seed", rec.create.seed or 0)), objects, truth, steps, motions)
+
+
+def load_record(path: Path) -> Trial:
+    """A record as `clasp eval` writes them (records/SCENE_trialN.jsonl): scene from its header, trial from its name."""
+    from sim_driver.record import read_record
+
+    scene = str(read_record(path).meta.get("scene", path.stem.split("_trial")[0]))
+    match = re.search(r"_trial(\d+)$", path.stem)
+    return load_trial(path, scene, int(match.group(1)) if match else 0)
+
+
+def record_parser(doc: str, particles: int, methods: bool = False) -> argparse.ArgumentParser:
+    """The command line the diagnostics on records share (`course`, `reach`, `ambiguity`)."""
+    parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    parser.add_argument("records", nargs="+", type=Path, help="sim driver records (clasp eval's records/*.jsonl)")
+    if methods:
+        parser.add_argument("--method", action="append", help="engine method (repeatable; default clasp)")
+    parser.add_argument("--particles", type=int, default=particles)
+    parser.add_argument("--model", help="network (default: the scene's PSSNet in server/eval/config.py)")
+    return parser
 
 
 def chamfer_paper_scene(parts: list[tuple[np.ndarray, Frame]], truth: list[tuple[np.ndarray, Frame]]) -> float:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import struct
 import subprocess
 import sys
@@ -264,6 +265,32 @@ class _BoxModel:
         lo, hi = torch.tensor([4.0, 4, 4]) + 2 * z[:, :3], torch.tensor([8.0, 12, 12]) + 2 * z[:, 3:]
         d = torch.minimum(u[None, None] - lo[:, :, None], hi[:, :, None] - u[None, None])  # (B, 3, R)
         return 4 * torch.minimum(torch.minimum(d[:, 0, :, None, None], d[:, 1, None, :, None]), d[:, 2, None, None])
+
+
+def test_course_replays_a_record_to_the_eval_figures(
+    quick_run: tuple[Path, float], one_thread: None, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`python -m server.eval.course` on the quick run's record prints, per observation, the mean CD and valid count
+    that the run wrote to results.csv for the same methods (same record, seed, particles and one torch thread)."""
+    from server.eval.course import main
+
+    out, _ = quick_run
+    particles = quick_config().particles
+    record = out / "records" / "deep_box_trial0.jsonl"
+    assert main([str(record), "--method", "clasp", "--method", "rejection", "--particles", str(particles)]) == 0
+    table = [line for line in capsys.readouterr().out.splitlines() if re.match(r"\| \d+ \|", line)]
+    assert table, "one row per observation"
+    with (out / "results.csv").open(newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["network"] == "aab"]
+    for line in table:
+        obs, contacts, *cells = (c.strip() for c in line.strip("|").split("|"))
+        for method, cell in zip(("clasp", "rejection"), cells, strict=True):
+            at = [r for r in rows if r["method"] == method and r["observation"] == obs]
+            valid = [float(r["chamfer"]) for r in at if r["valid"] == "1"]
+            assert {r["contacts"] for r in at} == {contacts}
+            cd, n = cell.split(", ")
+            assert int(n) == len(valid)
+            assert cd == ("–" if not valid else f"{100 * np.mean(valid):.4f}")
 
 
 @pytest.fixture
