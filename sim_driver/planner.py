@@ -454,7 +454,8 @@ class IGStrategy:
         top near the visible face, where vision's draws already reach."""
         standoff = target + np.array([STANDOFF, 0.0, 0.0])
         above = standoff.copy()
-        above[2] = max(above[2], float(ctx.known_occupied[:, 2].max()) + APPROACH_ABOVE)
+        top = float(ctx.known_occupied[:, 2].max()) if len(ctx.known_occupied) else standoff[2]
+        above[2] = max(above[2], top + APPROACH_ABOVE)
         q_up = ik(ctx.world, ctx.robot, above, rest=roadmap.nodes[self.node])
         q_off = None if q_up is None else ik(ctx.world, ctx.robot, standoff, rest=q_up)
         q_goal = None if q_off is None else ik(ctx.world, ctx.robot, target, rest=q_off)
