@@ -292,7 +292,9 @@ def write_report(output: Path, prefix: str = "eval_") -> Path:
         "particle is left. Likelihood: mean over particles of 1/CD, averaged over trials (0 with no particle). "
         "A check that compares two methods averages each trial's mean CD over the trials where both have valid "
         "shapes, so every trial weighs alike: pooled, a method that loses its particles in a hard trial looks "
-        "better for having less of that trial in its mean.",
+        "better for having less of that trial in its mean; it also gives the per-trial differences and how many "
+        "trials go each way. One trial's course for any methods, replayed from its record: `python -m "
+        "server.eval.course RUN/records/SCENE_trialN.jsonl --method clasp --method …`.",
         "",
         "## Acceptance checks",
         "",
