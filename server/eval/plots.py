@@ -71,7 +71,10 @@ def _panel(ax: plt.Axes, results: Results, scene: str, variants: list[str], titl
     ax.set_ylabel("Chamfer distance (cm)")
     ax.set_title(title, fontsize=10)
     ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    if variants:
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    else:  # a run of some methods only (`--methods`): say so rather than leave an empty frame
+        ax.text(0.5, 0.5, "none of these methods was run", transform=ax.transAxes, ha="center", color="grey")
 
 
 def boxplot(results: Results, scene: str, path: Path, subtitle: str = "") -> Path:

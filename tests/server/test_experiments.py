@@ -239,6 +239,21 @@ def test_paired_means_weigh_trials_alike_where_pooling_weighs_survivors(tmp_path
     assert paired(few, None) is None
 
 
+def test_a_run_of_baselines_only_draws_its_boxes_without_warnings(tmp_path: Path) -> None:
+    """`clasp eval --methods rejection`: the ablations panel has nothing to show and says so (an empty legend is a
+    matplotlib warning on every run)."""
+    import warnings
+
+    from server.eval.plots import boxplot
+
+    rows = [("deep_box", 0, "rejection", "aab", k, 0, i, 0.01 * (i + 1), 0.01, 1) for k in (0, 1) for i in range(3)]
+    _csv(tmp_path / "results.csv", rows)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        path = boxplot(read_results(tmp_path / "results.csv"), "deep_box", tmp_path / "cd.png")
+    assert png_size(path)[0] > 0
+
+
 def test_eval_help_does_not_import_torch() -> None:
     code = (
         "import sys; from typer.testing import CliRunner; from server.cli import app; "
