@@ -63,12 +63,13 @@ class Trial:
         return {oid: f.to_world(np.argwhere(g)) for oid, (g, f) in self.truth.items()}
 
 
-def load_trial(path: Path, scene: str, trial: int) -> Trial:
-    """Parse a sim driver record (grids form of SceneCreate) into engine inputs."""
+def load_trial(path: Path, scene: str | None, trial: int) -> Trial:
+    """Parse a sim driver record (grids form of SceneCreate) into engine inputs; `scene` None: the record's own."""
     from server.belief import ObjectInput
     from sim_driver.record import read_record
 
     rec = read_record(path)
+    scene = scene or str(rec.meta.get("scene", path.stem.split("_trial")[0]))
     if rec.create is None or rec.create.labelled:
         raise ValueError(f"{path}: needs a grids-form creation request (the eval records with create_from=grids)")
     objects = [
@@ -90,11 +91,8 @@ def load_trial(path: Path, scene: str, trial: int) -> Trial:
 
 def load_record(path: Path) -> Trial:
     """A record as `clasp eval` writes them (records/SCENE_trialN.jsonl): scene from its header, trial from its name."""
-    from sim_driver.record import read_record
-
-    scene = str(read_record(path).meta.get("scene", path.stem.split("_trial")[0]))
     match = re.search(r"_trial(\d+)$", path.stem)
-    return load_trial(path, scene, int(match.group(1)) if match else 0)
+    return load_trial(path, None, int(match.group(1)) if match else 0)
 
 
 def record_parser(doc: str, particles: int, methods: bool = False) -> argparse.ArgumentParser:
