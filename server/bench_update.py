@@ -78,9 +78,10 @@ def reference_queries(belief, scene) -> dict[str, Any]:
     z = torch.as_tensor(belief._state.latents[0, rows], device=belief.device)
     t0 = time.perf_counter()
     with torch.no_grad():
-        dense = [belief.model.decode(z[s : s + 32]).reshape(len(z[s : s + 32]), -1) > 0 for s in range(0, len(z), 32)]
+        model = belief.models[0]
+        dense = [model.decode(z[s : s + 32]).reshape(len(z[s : s + 32]), -1) > 0 for s in range(0, len(z), 32)]
     t1 = time.perf_counter()
-    fast = occupied(belief.model, z)
+    fast = occupied(belief.models[0], z)
     t2 = time.perf_counter()
     ref_grid = torch.cat(dense) if dense else fast
     truth = {oid: scene.truth_points() for oid in belief.object_ids}

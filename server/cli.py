@@ -211,7 +211,9 @@ def sim(
     record: str | None = typer.Option(None, help="write the run as JSONL here (for exact replay)"),
     output: str | None = typer.Option(None, help="directory for summary.json and the PNGs"),
     strategy: str = typer.Option("ig", help="ig (roadmap + information gain) | scripted (sweeps)"),
-    model: str | None = typer.Option(None, help="network [default: aab for boxes and multi, mug for mugs]"),
+    model: str | None = typer.Option(
+        None, help="network of every object [default: aab for boxes, mug for mugs; multi: aab, mug for its mug]"
+    ),
     method: str = typer.Option("clasp", help="belief update method of the scene"),
     particles: int = typer.Option(100, help="particles of the scene"),
     noise: bool = typer.Option(True, "--noise/--no-noise", help="the paper's depth noise on the camera image"),
@@ -262,7 +264,9 @@ def demo(
     seed: int = typer.Option(0, help="scene placement, camera noise and planner seed"),
     max_observations: int = typer.Option(4, help="motions after the vision-only step"),
     strategy: str = typer.Option("scripted", help="scripted (sweeps, default: quick and sure to touch) | ig"),
-    model: str | None = typer.Option(None, help="network [default: aab for boxes and multi, mug for mugs]"),
+    model: str | None = typer.Option(
+        None, help="network of every object [default: aab for boxes, mug for mugs; multi: aab, mug for its mug]"
+    ),
     particles: int = typer.Option(30, help="particles of the scene (few, so it runs in minutes on a CPU)"),
 ) -> None:
     """Start a server and the simulated robot, and show the belief improving (table, summary.json, PNGs)."""

@@ -169,10 +169,10 @@ class BeliefService:
     def _from_store(self, stored: StoredScene) -> _Scene:
         record = json.loads(stored.request)
         request = SceneCreate.model_validate(record["request"])
-        model = self._model(request.model)
+        models = self._models_of(request)
         state = decode_state(stored.state)
         state["device"] = self._settings.device  # a scene created on a GPU server restores on a CPU one, and back
-        belief = _engine().SceneBelief.from_state(model, state)
+        belief = _engine().SceneBelief.from_state(models, state)
         frames = [(f["object_id"], SceneObject.model_validate(f).frame()) for f in record["frames"]]
         return _Scene(
             scene_id=stored.scene_id,
@@ -191,7 +191,7 @@ class BeliefService:
 
     def create_scene(self, req: SceneCreate) -> SceneSummary:
         """Build the initial belief from vision, persist it, and hold it; 409 scene_exists if the id is taken."""
-        model = self._model(req.model)
+        models = self._models_of(req)
         if req.num_particles > self._settings.max_particles:
             raise InvalidInput(
                 f"num_particles {req.num_particles}, this server allows at most {self._settings.max_particles}",
@@ -204,12 +204,12 @@ class BeliefService:
             self._check_free(scene_id)
         if self.create_guard is not None:
             self.create_guard(scene_id)
-        objects = self._object_inputs(request, model)
+        objects = self._object_inputs(request, models)
         engine = _engine()
-        projection = self._projection(model, request.projection)
+        projection = [self._projection(m, request.projection) for m in models] if request.projection else None
         try:
             belief = engine.SceneBelief(
-                model,
+                models,
                 request.method,
                 objects,
                 request.num_particles,
@@ -327,7 +327,7 @@ class BeliefService:
         """An independent belief to update: built from a deep copy of the state, exactly as a restart would."""
         with scene.lock:
             state = copy.deepcopy(scene.belief.state_dict())
-        return _engine().SceneBelief.from_state(self._model(scene.request.model), state)
+        return _engine().SceneBelief.from_state(self._models_of(scene.request), state)
 
     def _notify(self, result: ObservationResult) -> None:
         with self._lock:
@@ -421,10 +421,18 @@ class BeliefService:
             )
         return model
 
-    def _projection(self, model: Any, overrides: dict[str, Any] | None) -> Any:
+    def _models_of(self, req: SceneCreate) -> list[Any]:
+        """The network of each object of a creation (unknown_model for a name this server lacks), checked to share
+        the latent size a particle's block of latents needs."""
+        names = req.object_models()
+        models = [self._model(n) for n in names]
+        sizes = {n: int(getattr(m, "latent_size", 0)) for n, m in zip(names, models, strict=True)}
+        if len(set(sizes.values())) > 1:
+            raise InvalidInput(f"the objects' models must share a latent size, got {sizes}", code="incompatible_models")
+        return models
+
+    def _projection(self, model: Any, overrides: dict[str, Any]) -> Any:
         """The model's projection settings with the scene's overrides (an optional "preset" plus fields), bounded."""
-        if not overrides:
-            return None
         fields = dict(overrides)
         preset = fields.pop("preset", None)
         engine = _engine()
@@ -473,25 +481,30 @@ class BeliefService:
                 particles_alive=int(belief.particles_alive),
                 observations=len(scene.results),
                 belief_version=int(belief.version),
-                objects=[SceneObject.from_frame(oid, fr) for oid, fr in scene.frames],
-                projection=_projection_settings(belief),
+                objects=[
+                    SceneObject.from_frame(oid, fr).model_copy(update={"model": name, "projection": settings})
+                    for (oid, fr), name, settings in zip(
+                        scene.frames, scene.request.object_models(), _projection_settings(belief), strict=True
+                    )
+                ],
+                projection=_projection_settings(belief)[0],
                 created_at=scene.created_at,
                 owner=self.owner,
             )
 
-    def _object_inputs(self, req: SceneCreate, model: Any) -> list[Any]:
-        """The creation's objects as engine inputs; the depth-image form is carved with `shared.geometry`."""
+    def _object_inputs(self, req: SceneCreate, models: list[Any]) -> list[Any]:
+        """The creation's objects as engine inputs; the depth-image form is carved with `shared.geometry`, each
+        object at its own network's resolution."""
         engine = _engine()
-        resolution = int(getattr(model, "resolution", 64))
-        expected = (resolution, resolution, resolution)
+        resolutions = [int(getattr(m, "resolution", 64)) for m in models]
         if not req.labelled:
             out = []
-            for view in req.objects:
+            for view, name, resolution in zip(req.objects, req.object_models(), resolutions, strict=True):
                 frame = view.frame()
-                if tuple(frame.shape) != expected:
+                if tuple(frame.shape) != (resolution,) * 3:
                     raise InvalidInput(
-                        f"object {view.object_id!r}: grid shape {list(frame.shape)}, model {req.model!r} "
-                        f"needs {list(expected)}",
+                        f"object {view.object_id!r}: grid shape {list(frame.shape)}, model {name!r} "
+                        f"needs {[resolution] * 3}",
                         code="invalid_shape",
                     )
                 out.append(
@@ -505,7 +518,7 @@ class BeliefService:
         depth = req.depth_image.to_array().astype(np.float64)
         labels = req.segmentation.to_array(req.depth_image.height, req.depth_image.width)
         out = []
-        for obj in req.objects:
+        for obj, resolution in zip(req.objects, resolutions, strict=True):
             mask = labels == obj.label
             if not camera.backproject(depth, mask).size:
                 raise InvalidInput(
@@ -556,15 +569,9 @@ def _model_info(name: str, model: Any) -> ModelInfo:
     return ModelInfo.model_validate(row)
 
 
-def _projection_settings(belief: Any) -> dict[str, Any]:
-    settings = getattr(belief, "settings", None)
-    if settings is None:
-        return {}
-    if hasattr(settings, "asdict"):
-        return dict(settings.asdict())
-    if isinstance(settings, dict):
-        return dict(settings)
-    return {}
+def _projection_settings(belief: Any) -> list[dict[str, Any]]:
+    """Each object's projection settings (the engine keeps one per object, as each object has its network)."""
+    return [dict(s.asdict()) if hasattr(s, "asdict") else dict(s) for s in belief.settings]
 
 
 def _observation_result(scene_id: str, seq: int, belief: Any, update: Any, seconds: float) -> ObservationResult:

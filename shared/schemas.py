@@ -341,6 +341,9 @@ class ObjectView(BaseModel):
     object_id: Name
     known_occupied: VoxelGrid
     known_free: VoxelGrid
+    model: Name | None = Field(
+        None, description="this object's network (a mug beside a box); None: the scene's `model`"
+    )
 
     @model_validator(mode="after")
     def _same_frame(self) -> ObjectView:
@@ -474,6 +477,9 @@ class LabelledObject(BaseModel):
 
     object_id: Name
     label: Annotated[int, Field(ge=-(2**31), le=2**31 - 1)]
+    model: Name | None = Field(
+        None, description="this object's network (a mug beside a box); None: the scene's `model`"
+    )
 
 
 def _objects_kind(value: Any) -> str:
@@ -576,17 +582,24 @@ class SceneCreate(BaseModel):
         """True for the depth-image form."""
         return bool(self.objects) and isinstance(self.objects[0], LabelledObject)
 
+    def object_models(self) -> list[str]:
+        """Each object's network, in object order: its own `model`, else the scene's."""
+        return [o.model or self.model for o in self.objects]
+
 
 # ---------------------------------------------------------------------------------------------- scene state
 
 
 class SceneObject(BaseModel):
-    """One object of a scene and the frame its grids are in."""
+    """One object of a scene and the frame its grids are in; in summaries also its network and the projection
+    settings its particles use."""
 
     object_id: str
     origin: tuple[float, float, float]
     voxel_size: float
     shape: Shape3
+    model: str | None = None
+    projection: dict[str, Any] | None = None
 
     def frame(self) -> Frame:
         return Frame(origin=tuple(self.origin), voxel_size=self.voxel_size, shape=tuple(self.shape))
@@ -600,7 +613,8 @@ class SceneSummary(BaseModel):
     """``GET /v1/scenes/{id}``, the ``info`` queryable and the 201 body of a creation.
 
     `observations` counts the updates applied; `belief_version` increases with every change of the particles;
-    `projection` is the projection settings in use (the model's, with the scene's overrides applied).
+    `projection` is the projection settings in use (the model's, with the scene's overrides applied): those of
+    the first object, as each object's network has its own (`objects[].model`, `objects[].projection`).
     """
 
     scene_id: str

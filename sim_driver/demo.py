@@ -59,7 +59,7 @@ def run_sim(
     try:
         with Simulation(config, client, recorder) as sim:
             echo(
-                f"scene {config.scene} (seed {config.seed}), model {config.model_name()}, method {config.method}, "
+                f"scene {config.scene} (seed {config.seed}), model {_models_text(config)}, method {config.method}, "
                 f"strategy {config.strategy}"
             )
             echo(report.HEADER)
@@ -97,7 +97,12 @@ def demo(config: SimConfig, output: Path, echo: Callable[[str], None] = print) -
     # the user's own environment (CLASP_DEVICE, …) applies; SIGINT is how a user would stop it by hand
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     server = ServerProcess.serve(
-        "--models", config.model_name(), log_path=log_path, env=env, ready_timeout=600.0, stop_signal=signal.SIGINT
+        "--models",
+        ",".join(config.model_names()),
+        log_path=log_path,
+        env=env,
+        ready_timeout=600.0,
+        stop_signal=signal.SIGINT,
     )
     echo(f"starting the server (log: {log_path}) …")
     started = time.monotonic()
@@ -105,8 +110,14 @@ def demo(config: SimConfig, output: Path, echo: Callable[[str], None] = print) -
         with BeliefClient(server.http_url) as http:
             names = {m.name for m in http.models()}
         echo(f"server ready in {time.monotonic() - started:.1f} s; models: {', '.join(sorted(names))}")
-        if config.model_name() not in names:
-            raise RuntimeError(f"model {config.model_name()!r} is not loaded (have: {', '.join(sorted(names))})")
+        missing = [n for n in config.model_names() if n not in names]
+        if missing:
+            raise RuntimeError(f"models {missing} are not loaded (have: {', '.join(sorted(names))})")
         with ZenohBeliefClient(connect=[server.zenoh_endpoint], timeout=300.0) as zc:
             zc.servers(wait=True)
             return run_sim(config, zc, output, output / "run.jsonl", echo)
+
+
+def _models_text(config: SimConfig) -> str:
+    own = config.object_model_names()
+    return config.model_name() + "".join(f", {oid}: {name}" for oid, name in own.items())

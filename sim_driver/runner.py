@@ -48,6 +48,7 @@ from sim_driver.robot import Robot, frame_grids, frame_points, grid_points
 from sim_driver.world import TABLE_TOP, World
 
 DEFAULT_MODELS = {"shallow_box": "aab", "deep_box": "aab", "mug": "mug", "pybullet_mug": "mug", "multi": "aab"}
+DEFAULT_OBJECT_MODELS = {"multi": {"mug": "mug"}}  # objects completed by another network than their scene's
 STRATEGIES = ("ig", "scripted")
 IG_BATCH_POINTS = 1_500_000  # points per information-gain request (12 bytes each, base64 adds a third)
 
@@ -68,11 +69,13 @@ class BeliefAPI(Protocol):
 
 @dataclass
 class SimConfig:
-    """One run. `model` defaults per scene (aab for boxes and multi, mug for mugs)."""
+    """One run. `model` defaults per scene (aab for boxes and multi, mug for mugs), and with it multi's mug gets the
+    mug network; `object_models` (object id -> network) names networks for single objects instead."""
 
     scene: str = "shallow_box"
     seed: int = 0
     model: str | None = None
+    object_models: dict[str, str] | None = None
     method: str = "clasp"
     num_particles: int = 100
     max_observations: int = 5
@@ -88,6 +91,16 @@ class SimConfig:
 
     def model_name(self) -> str:
         return self.model or DEFAULT_MODELS[self.scene]
+
+    def object_model_names(self) -> dict[str, str]:
+        """The objects whose network is not the scene's: the given ones, else the defaults unless `model` is."""
+        if self.object_models is not None:
+            return dict(self.object_models)
+        return {} if self.model else dict(DEFAULT_OBJECT_MODELS.get(self.scene, {}))
+
+    def model_names(self) -> list[str]:
+        """Every network the run needs (what a server must load)."""
+        return sorted({self.model_name(), *self.object_model_names().values()})
 
 
 @dataclass
@@ -107,11 +120,13 @@ class Step:
 
 def creation_request(config: SimConfig, views: list[SimView]) -> SceneCreate:
     """The SceneCreate of DESIGN §4 from the simulator's views (grids in each object's frame)."""
+    own = config.object_model_names()
     objects = [
         ObjectView(
             object_id=v.object_id,
             known_occupied=VoxelGrid.from_frame(v.frame, v.known_occupied),
             known_free=VoxelGrid.from_frame(v.frame, v.known_free),
+            model=own.get(v.object_id),
         )
         for v in views
     ]
@@ -136,7 +151,9 @@ def depth_request(
         method=config.method,
         num_particles=config.num_particles,
         seed=config.seed,
-        objects=[LabelledObject(object_id=k, label=v) for k, v in labels.items()],
+        objects=[
+            LabelledObject(object_id=k, label=v, model=config.object_model_names().get(k)) for k, v in labels.items()
+        ],
         depth_image=DepthImage.from_array(image.depth, image.camera),
         segmentation=Segmentation.from_array(image.segmentation),
         support_height=support_height,

@@ -42,7 +42,7 @@ def disambiguate(
     ok = np.zeros((len(rows), len(ctx.objects)), dtype=bool)
     projected: dict[int, np.ndarray] = {}
     for j in cands:
-        res = project(ctx.model, ctx.latents(st, j, rows), ctx.problem(st, j, rows, extra=k), ctx.settings)
+        res = project(ctx.models[j], ctx.latents(st, j, rows), ctx.problem(st, j, rows, extra=k), ctx.settings[j])
         ok[:, j] = res.success
         ctx.steps.extend(int(x) for x in res.steps)
         projected[j] = res.z.detach().cpu().numpy()

@@ -118,7 +118,7 @@ def _clasp(spec: MethodSpec, ctx: Context, st: BeliefState, new_contacts: list[i
     failed |= _project_all(ctx, st, np.flatnonzero(st.alive), accept_failed=spec.accept_failed)
     if spec.replenish:
         _replenish(spec, ctx, st)
-    if ctx.settings.rejuvenate_steps:
+    if any(s.rejuvenate_steps for s in ctx.settings):
         _rejuvenate(ctx, st)
     st.valid = st.alive.copy()
     return int(failed.sum())
@@ -133,7 +133,7 @@ def _project_all(ctx: Context, st: BeliefState, rows: np.ndarray, accept_failed:
             break
         if ctx.free(j).size == 0 and not st.assign[:, rows, j].any():
             continue  # nothing constrains this object: every particle is satisfied as it is
-        res = project(ctx.model, ctx.latents(st, j, rows), ctx.problem(st, j, rows), ctx.settings)
+        res = project(ctx.models[j], ctx.latents(st, j, rows), ctx.problem(st, j, rows), ctx.settings[j])
         ctx.steps.extend(int(x) for x in res.steps)
         st.latents[j, rows] = res.z.detach().cpu().numpy()
         bad = rows[~res.success]
@@ -186,22 +186,22 @@ def _rejuvenate(ctx: Context, st: BeliefState) -> None:
     Hastings with a hard likelihood), in any latent dimension. Each move costs one decode of the constrained voxels.
     Contact assignments stay fixed; a particle that does not satisfy (accept_failed's) is not moved.
     """
-    s = ctx.settings
-    check = replace(s, max_steps=0)  # a projection allowed no step only tests satisfaction
-    spread = math.sqrt(1.0 - s.rejuvenate_rho**2)
     for j in range(st.num_objects):
+        s, model = ctx.settings[j], ctx.models[j]
         rows = np.flatnonzero(st.alive)
-        if rows.size == 0 or (ctx.free(j).size == 0 and not st.assign[:, rows, j].any()):
-            continue  # unconstrained: the particles are prior draws already
+        if not s.rejuvenate_steps or rows.size == 0 or (ctx.free(j).size == 0 and not st.assign[:, rows, j].any()):
+            continue  # no moves asked for this network, or unconstrained: the particles are prior draws already
+        check = replace(s, max_steps=0)  # a projection allowed no step only tests satisfaction
+        spread = math.sqrt(1.0 - s.rejuvenate_rho**2)
         problem = ctx.problem(st, j, rows)
-        ok = project(ctx.model, ctx.latents(st, j, rows), problem, check).success
+        ok = project(model, ctx.latents(st, j, rows), problem, check).success
         rows, problem = rows[ok], problem.rows(torch.as_tensor(np.flatnonzero(ok), device=ctx.device))
         mean, sigma = st.prior_mean[j], np.exp(0.5 * st.prior_logvar[j])
         for _ in range(s.rejuvenate_steps if rows.size else 0):
             z = st.latents[j, rows]
             eps = ctx.rng.standard_normal(z.shape)
             proposal = (mean + s.rejuvenate_rho * (z - mean) + spread * sigma * eps).astype(np.float32)
-            take = project(ctx.model, torch.as_tensor(proposal, device=ctx.device), problem, check).success
+            take = project(model, torch.as_tensor(proposal, device=ctx.device), problem, check).success
             st.latents[j, rows[take]] = proposal[take]
 
 
@@ -217,7 +217,7 @@ def particle_grids(ctx: Context, st: BeliefState, j: int, rows: np.ndarray, chun
     for s in range(0, rows.size, chunk):
         r = rows[s : s + chunk]
         with torch.no_grad():
-            w = torch.sigmoid(ctx.model.decode(ctx.latents(st, j, r)).reshape(r.size, -1)).cpu().numpy()
+            w = torch.sigmoid(ctx.models[j].decode(ctx.latents(st, j, r)).reshape(r.size, -1)).cpu().numpy()
         for b, i in enumerate(r):
             if st.edited[j, i]:
                 g = (w[b] > 0.5) & ~free
@@ -231,18 +231,17 @@ def violations(ctx: Context, st: BeliefState, rows: np.ndarray, record: bool = T
 
     With `record`, each explained contact is assigned (uniformly) to one of the objects that explain it.
     """
-    delta = ctx.settings.delta
     n_contacts = st.assign.shape[0]
     count = np.zeros(rows.size, dtype=np.int64)
     explains = np.zeros((n_contacts, rows.size, st.num_objects), dtype=bool)
     for j in range(st.num_objects):
-        free, chs = ctx.free(j), ctx.chs(j)
+        free, chs, delta = ctx.free(j), ctx.chs(j), ctx.settings[j].delta
         for r, w in particle_grids(ctx, st, j, rows):
             pos = np.searchsorted(rows, r)
             count[pos] += (w[:, free] > delta).sum(1)
             for k in range(n_contacts):
                 if chs[k].size:
-                    explains[k, pos, j] = w[:, chs[k]].max(1) >= ctx.settings.occ_threshold
+                    explains[k, pos, j] = w[:, chs[k]].max(1) >= ctx.settings[j].occ_threshold
     for k in range(n_contacts):
         if not any(ctx.chs(j)[k].size for j in range(st.num_objects)):
             continue  # no object's grid holds this contact: nothing can explain it, nothing is counted
@@ -326,7 +325,7 @@ def _ood(ctx: Context, st: BeliefState) -> None:
             occ |= obj.true_contact(k)
         free = obj.known_free & ~occ
         with torch.no_grad():
-            mean, logvar = ctx.model.encode(
+            mean, logvar = ctx.models[j].encode(
                 torch.as_tensor(occ[None], dtype=torch.float32, device=ctx.device),
                 torch.as_tensor(free[None], dtype=torch.float32, device=ctx.device),
             )

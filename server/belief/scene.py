@@ -1,7 +1,9 @@
 """SceneBelief: one scene's particle filter over object shapes, and every query a planner asks of it.
 
-Each particle is one latent per object of the scene's shape network; the initial belief draws every object's
-latent independently from its visual prior N(μ, σ²) = encoder(known_occupied, known_free). Each `update` maps
+Each particle is one latent per object; every object has a shape network (one for the whole scene, or its own,
+so a mug beside a box is completed by the mug network), and the networks share one latent size. The initial
+belief draws every object's latent independently from its visual prior N(μ, σ²) = encoder(known_occupied,
+known_free), with that object's network and projection settings. Each `update` maps
 the robot's world-frame point sets into every object's grid and lets the scene's method (methods.py) re-project
 or filter the particles against all constraints so far. The belief holds latents and packed bits only; decoded
 grids are cached per belief version, so queries between updates do not decode again.
@@ -13,8 +15,9 @@ that raises leaves the belief exactly as it was.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -30,6 +33,16 @@ from server.belief.state import BeliefState, Context
 from shared.geometry import Frame
 
 STATE_FORMAT = 1
+T = TypeVar("T")
+
+
+def per_object(value: T | Sequence[T], n: int, name: str) -> list[T]:
+    """One value for every object, or a list with exactly one per object."""
+    if isinstance(value, list | tuple):
+        if len(value) != n:
+            raise ValueError(f"{len(value)} {name}s for {n} objects: give one, or one per object")
+        return list(value)
+    return [value] * n
 
 
 @dataclass
@@ -80,24 +93,26 @@ class SceneBelief:
 
     def __init__(
         self,
-        model: Any,
+        model: Any | Sequence[Any],
         method: str,
         objects: list[ObjectInput],
         num_particles: int = 100,
         seed: int | None = None,
-        settings: ProjectionSettings | None = None,
+        settings: ProjectionSettings | Sequence[ProjectionSettings] | None = None,
         device: str | torch.device = "cpu",
     ) -> None:
-        self.model = model
+        """`model` and `settings`: one for every object, or a list with one per object (settings None: each
+        object's network's shipped settings)."""
         self.method = method
         self.spec = get_method(method)
         self.device = torch.device(device)
-        base = settings if settings is not None else settings_for_model(model)
-        self.settings = self.spec.settings(base)
         if num_particles < 1:
             raise ValueError("num_particles must be at least 1")
         if not objects:
             raise ValueError("a scene needs at least one object")
+        self.models = per_object(model, len(objects), "model")
+        base = [settings_for_model(m) for m in self.models] if settings is None else settings
+        self.settings = [self.spec.settings(s) for s in per_object(base, len(objects), "settings")]
         ids = [o.object_id for o in objects]
         if len(set(ids)) != len(ids):
             raise ValueError(f"object ids must be unique, got {ids}")
@@ -122,13 +137,15 @@ class SceneBelief:
     def _initial_state(self) -> BeliefState:
         means, logvars = [], []
         with torch.no_grad():
-            for o in self._objects:
-                mean, logvar = self.model.encode(
+            for m, o in zip(self.models, self._objects, strict=True):
+                mean, logvar = m.encode(
                     torch.as_tensor(o.vision_occupied[None], dtype=torch.float32, device=self.device),
                     torch.as_tensor(o.vision_free[None], dtype=torch.float32, device=self.device),
                 )
                 means.append(mean.reshape(-1).cpu().numpy().astype(np.float32))
                 logvars.append(logvar.reshape(-1).cpu().numpy().astype(np.float32))
+        if len({len(m) for m in means}) > 1:  # a particle is one (J, L) block of latents
+            raise ValueError(f"the objects' networks must share a latent size, got {[len(m) for m in means]}")
         j, n, latent = len(self._objects), self.num_particles, len(means[0])
         st = BeliefState(
             latents=np.zeros((j, n, latent), dtype=np.float32),
@@ -146,7 +163,7 @@ class SceneBelief:
         return st
 
     def _context(self, objects: list[ObjectConstraints], true_given: bool = False) -> Context:
-        return Context(self.model, self.settings, self.rng, self.device, objects, true_given)
+        return Context(self.models, self.settings, self.rng, self.device, objects, true_given)
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to restore this belief exactly: numpy arrays and JSON-able values."""
@@ -159,7 +176,7 @@ class SceneBelief:
             "method": self.method,
             "num_particles": self.num_particles,
             "seed": self.seed,
-            "settings": self.settings.asdict(),
+            "settings": [s.asdict() for s in self.settings],
             "device": str(self.device),
             "version": self.version,
             "observations": self.observations,
@@ -190,17 +207,23 @@ class SceneBelief:
         }
 
     @classmethod
-    def from_state(cls, model: Any, state: dict[str, Any]) -> SceneBelief:
-        """Rebuild a belief from `state_dict()` output; later samples and updates are identical to the original's."""
+    def from_state(cls, model: Any | Sequence[Any], state: dict[str, Any]) -> SceneBelief:
+        """Rebuild a belief from `state_dict()` output (`model` as for the constructor); later samples and updates
+        are identical to the original's."""
         if int(state["format"]) != STATE_FORMAT:
             raise ValueError(f"unknown belief state format {state['format']}")
         self = cls.__new__(cls)
-        self.model = model
         self.method = state["method"]
         self.spec = get_method(self.method)
         self.device = torch.device(state.get("device", "cpu"))
+        n = len(state["objects"])
+        self.models = per_object(model, n, "model")
         known = set(ProjectionSettings.__dataclass_fields__)
-        self.settings = ProjectionSettings(**{k: v for k, v in state["settings"].items() if k in known})
+        stored = state["settings"]  # one dict for all objects in states written before per-object networks
+        self.settings = [
+            ProjectionSettings(**{k: v for k, v in s.items() if k in known})
+            for s in per_object(stored if isinstance(stored, list) else dict(stored), n, "settings")
+        ]
         self.num_particles = int(state["num_particles"])
         self.seed = int(state["seed"])
         self.rng = np.random.default_rng()
@@ -319,7 +342,7 @@ class SceneBelief:
                 packed.append(np.zeros((0, (int(np.prod(o.frame.shape)) + 7) // 8), dtype=np.uint8))
                 continue
             z = torch.as_tensor(st.latents[j, rows], device=self.device)
-            grid = occupied(self.model, z).cpu().numpy()  # (P, V) bool
+            grid = occupied(self.models[j], z).cpu().numpy()  # (P, V) bool
             free = o.robot_free.ravel()
             for b in np.flatnonzero(st.edited[j, rows]):
                 grid[b] &= ~free
@@ -398,10 +421,15 @@ class SceneBelief:
             "particles_alive": self.particles_alive,
             "observations": self.observations,
             "belief_version": self.version,
-            "settings": asdict(self.settings),
             "objects": [
-                {"object_id": oid, "origin": list(f.origin), "voxel_size": f.voxel_size, "shape": list(f.shape)}
-                for oid, f in self._id_frames()
+                {
+                    "object_id": oid,
+                    "origin": list(f.origin),
+                    "voxel_size": f.voxel_size,
+                    "shape": list(f.shape),
+                    "settings": asdict(s),
+                }
+                for (oid, f), s in zip(self._id_frames(), self.settings, strict=True)
             ],
         }
 

@@ -55,10 +55,11 @@ class BeliefState:
 
 @dataclass
 class Context:
-    """What one update works with: the model, settings, RNG, and the constraints *after* this observation."""
+    """What one update works with: per object its network and projection settings, the RNG, and the constraints
+    *after* this observation."""
 
-    model: object
-    settings: ProjectionSettings
+    models: list[object]
+    settings: list[ProjectionSettings]
     rng: np.random.Generator
     device: torch.device
     objects: list[ObjectConstraints]

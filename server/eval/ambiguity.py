@@ -20,8 +20,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from server.eval.config import SCENE_MODELS
-from server.eval.replay import Trial, load_record, record_parser
+from server.eval.replay import Trial, load_record, record_networks, record_parser
 
 
 @dataclass(frozen=True)
@@ -97,12 +96,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     import torch
 
-    from server.eval.networks import load
-
     torch.set_num_threads(1)  # as the eval runs: tiny convolutions on a shared 2-core machine
     for path in args.records:
         trial = load_record(path)
-        model = load(args.model or SCENE_MODELS[trial.scene][0])
+        model = record_networks(trial, args.model)[0]
         for method in args.method or ["clasp"]:
             rows = contact_ambiguity(trial, model, method, args.particles)
             print(markdown(rows, f"{path.name}: {method}, {args.particles} particles"), end="\n\n", flush=True)

@@ -3,17 +3,16 @@
 A *variant* is one row of the paper's figures: a belief-update method over a network family. Every method runs
 on the scene's PSSNet; CLASP also runs on the scene's VAE_GAN (paper §5, "CLASP on two network architectures").
 
-Which network a scene uses (one network serves every object of a scene, as `SceneBelief` takes one model):
+Which network each object of a scene is completed by (`SceneBelief` takes one per object):
 
 | scene | PSSNet | VAE_GAN | why |
 |---|---|---|---|
 | shallow_box, deep_box | aab | aab_vae_gan | the paper's Cheezit scenes used AAB-trained networks (deep_box: 6 |
 | | | | boxes, 36 cm along the view, beyond the depths the aab prior draws for its face) |
 | mug, pybullet_mug | mug | mug_vae_gan | the mug networks |
-| multi | aab | aab_vae_gan | box + mug 3 cm apart (so a contact can be either's): the paper used its all-of-YCB |
-| | | | network, which has no counterpart here; |
-| | | | the box is the larger object and the disambiguation this scene tests needs both objects explainable |
-| | | | by *some* shape, which box completions of the mug are (a mug network would complete the box as a mug) |
+| multi | box: aab, | box: aab_vae_gan, | box + mug 3 cm apart (so a contact can be either's): the paper |
+| | mug: mug | mug: mug_vae_gan | used its all-of-YCB network, which has no counterpart here, so each |
+| | | | object gets the network of its own kind (`OBJECT_MODELS`) |
 
 A name that is not shipped in `server/weights` falls back (in `--quick` runs only, and said so in RESULTS.md) to
 the untrained `tiny` network of the same family, so CI needs no trained weights.
@@ -34,6 +33,8 @@ SCENE_MODELS: dict[str, tuple[str, str]] = {
     "pybullet_mug": ("mug", "mug_vae_gan"),
     "multi": ("aab", "aab_vae_gan"),
 }
+# scene -> object id -> (PSSNet, VAE_GAN) for the objects whose network is not the scene's
+OBJECT_MODELS: dict[str, dict[str, tuple[str, str]]] = {"multi": {"mug": ("mug", "mug_vae_gan")}}
 UNTRAINED = {"pssnet": "tiny", "vae_gan": "tiny_vae_gan"}  # untrained stand-ins (quick runs without weights)
 VAE_GAN_VARIANT = "clasp_vae_gan"  # the --methods name of CLASP over the scene's VAE_GAN
 
@@ -83,8 +84,8 @@ class EvalConfig:
     strategy: str = "ig+sweeps"  # how the robot moves while recording (server.eval.recording.STRATEGIES)
     seed: int = 0  # trial t uses seed + t for the scene placement, camera noise, planner and belief draws
     jobs: int = 1  # worker processes, one (scene, trial) each
-    pssnet_model: str | None = None  # override SCENE_MODELS' PSSNet for every scene
-    vae_gan_model: str | None = None  # override SCENE_MODELS' VAE_GAN for every scene
+    pssnet_model: str | None = None  # override the tables' PSSNet for every object of every scene
+    vae_gan_model: str | None = None  # override the tables' VAE_GAN for every object of every scene
     allow_untrained: bool = False  # fall back to the untrained tiny networks when weights are missing
     quick: bool = False
     extra: dict[str, Any] = field(default_factory=dict)  # free-form facts for RESULTS.md (command line, ...)
@@ -110,6 +111,13 @@ class EvalConfig:
         if family == "pssnet":
             return self.pssnet_model or pssnet
         return self.vae_gan_model or vae_gan
+
+    def object_models_for(self, scene: str, family: str) -> dict[str, str]:
+        """The objects of `scene` whose `family` network is not the scene's (none under an override)."""
+        if (self.pssnet_model if family == "pssnet" else self.vae_gan_model) is not None:
+            return {}
+        index = 0 if family == "pssnet" else 1
+        return {oid: names[index] for oid, names in OBJECT_MODELS.get(scene, {}).items()}
 
     def asdict(self) -> dict[str, Any]:
         return asdict(self)

@@ -13,8 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from server.eval.config import SCENE_MODELS
-from server.eval.replay import Replayer, load_record, record_parser
+from server.eval.replay import Replayer, load_record, record_networks, record_parser
 
 
 def course(rows: list[dict]) -> dict[int, tuple[int, int, float | None]]:
@@ -34,15 +33,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     import torch
 
-    from server.eval.networks import load
-
     torch.set_num_threads(args.threads)
     methods = args.method or ["clasp"]
     for path in args.records:
         trial = load_record(path)
-        network = args.model or SCENE_MODELS[trial.scene][0]
-        model, replayer = load(network), Replayer(trial, args.particles)
-        courses = [course(replayer.run(m, model, network)[0]) for m in methods]
+        models, network = record_networks(trial, args.model)
+        replayer = Replayer(trial, args.particles)
+        courses = [course(replayer.run(m, models, network)[0]) for m in methods]
         print(f"### {path.name}: {network}, {args.particles} particles, {args.threads} thread(s)\n")
         print("| obs | contacts | " + " | ".join(f"{m}: mean CD (cm), valid" for m in methods) + " |")
         print("|---:|---:|" + "---:|" * len(methods))

@@ -1,9 +1,9 @@
-"""Which loaded network a variant gets on a scene: the shipped one from `SCENE_MODELS`, an untrained stand-in,
-or none (that variant is then missing for the scene, and RESULTS.md says so)."""
+"""Which loaded networks a variant gets on a scene: the shipped ones from `SCENE_MODELS` and `OBJECT_MODELS`, an
+untrained stand-in, or none (that variant is then missing for the scene, and RESULTS.md says so)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cache
 from typing import Any
 
@@ -12,11 +12,28 @@ from server.eval.config import UNTRAINED, EvalConfig
 
 @dataclass(frozen=True)
 class Resolved:
-    """The network a (scene, family) is evaluated with; `wanted` is what the table asked for."""
+    """The networks a (scene, family) is evaluated with: `name` for the scene, `objects` (object id, network) for
+    the objects that have their own; `wanted` is what the table asked for."""
 
     name: str
     wanted: str
     untrained: bool
+    objects: tuple[tuple[str, str], ...] = ()
+
+    @property
+    def label(self) -> str:
+        """How results.csv names it: the scene's network, then the other networks, "+"-joined (aab+mug)."""
+        others = [n for _, n in self.objects if n != self.name]
+        return "+".join([self.name, *dict.fromkeys(others)])
+
+    @property
+    def names(self) -> set[str]:
+        return {self.name, *(n for _, n in self.objects)}
+
+    def for_objects(self, object_ids: list[str]) -> list[str]:
+        """The network of each of `object_ids`, in order."""
+        own = dict(self.objects)
+        return [own.get(oid, self.name) for oid in object_ids]
 
 
 def shipped() -> set[str]:
@@ -29,11 +46,12 @@ def resolve(config: EvalConfig, scene: str, family: str, available: set[str] | N
     """The network for `family` on `scene`; None when it is neither shipped nor allowed to fall back."""
     have = shipped() if available is None else available
     wanted = config.model_for(scene, family)
-    if wanted in have:
-        return Resolved(wanted, wanted, False)
-    if wanted in UNTRAINED.values():
-        return Resolved(wanted, wanted, True)
-    if config.allow_untrained:
+    trained = Resolved(wanted, wanted, False, tuple(config.object_models_for(scene, family).items()))
+    if trained.names <= have:
+        return trained
+    if trained.names <= set(UNTRAINED.values()):
+        return replace(trained, untrained=True)
+    if config.allow_untrained:  # one stand-in for every object: a partly trained scene would mislead more
         return Resolved(UNTRAINED[family], wanted, True)
     return None
 

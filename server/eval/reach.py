@@ -23,8 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from server.eval.config import SCENE_MODELS
-from server.eval.replay import Trial, load_record, record_parser
+from server.eval.replay import Trial, load_record, record_networks, record_parser
 
 
 @dataclass(frozen=True)
@@ -40,7 +39,8 @@ class ContactReach:
 
 
 def contact_reach(trial: Trial, model: Any, particles: int = 100, chunk: int = 25) -> list[ContactReach]:
-    """Draw `particles` vision-only shapes for `trial` and measure every contact against them."""
+    """Draw `particles` vision-only shapes for `trial` (`model`: one network, or one per object) and measure every
+    contact against them."""
     import torch
 
     from server.belief import SceneBelief
@@ -52,7 +52,7 @@ def contact_reach(trial: Trial, model: Any, particles: int = 100, chunk: int = 2
     with torch.no_grad():
         for j, oid in enumerate(belief.object_ids):
             parts = [
-                torch.sigmoid(model.decode(torch.as_tensor(latents[j, s : s + chunk])))
+                torch.sigmoid(belief.models[j].decode(torch.as_tensor(latents[j, s : s + chunk])))
                 for s in range(0, particles, chunk)
             ]
             occupied[oid] = (torch.cat(parts).reshape(particles, -1) >= 0.5).numpy()
@@ -97,12 +97,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     import torch
 
-    from server.eval.networks import load
-
     torch.set_num_threads(1)
     for path in args.records:
         trial = load_record(path)
-        rows = contact_reach(trial, load(args.model or SCENE_MODELS[trial.scene][0]), args.particles)
+        rows = contact_reach(trial, record_networks(trial, args.model)[0], args.particles)
         print(markdown(rows, f"{path.name}: {args.particles} vision-only draws"), end="\n\n", flush=True)
     return 0
 

@@ -61,8 +61,10 @@ def record_trial(
     observations: int,
     tick: Callable[[int], None] | None = None,
     strategy: str = "ig+sweeps",
+    object_models: dict[str, str] | None = None,
 ) -> Path:
-    """Run the robot on `scene` with a CLASP belief over `model` and write the record to `path`; returns `path`.
+    """Run the robot on `scene` with a CLASP belief over `model` (and `object_models`, object id -> network, for
+    the objects that have their own) and write the record to `path`; returns `path`.
 
     `tick(1)` is called after every step (vision, then each motion), for the progress bar.
     """
@@ -76,6 +78,7 @@ def record_trial(
         scene=scene,
         seed=seed,
         model=model,
+        object_models=object_models or {},
         method="clasp",
         num_particles=particles,
         max_observations=observations,
@@ -86,7 +89,8 @@ def record_trial(
         raise ValueError(f"unknown recording strategy {strategy!r}; one of {', '.join(STRATEGIES)}")
     store = SceneStore(":memory:")
     try:
-        service = BeliefService(Settings(models=[model]), {model: load(model)}, store)
+        names = config.model_names()
+        service = BeliefService(Settings(models=names), {n: load(n) for n in names}, store)
         path.parent.mkdir(parents=True, exist_ok=True)
         with Recorder(path) as recorder, Simulation(config, service, recorder) as sim:
             if strategy == "ig+sweeps":

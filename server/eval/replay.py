@@ -50,6 +50,7 @@ class Trial:
     truth: dict[str, tuple[np.ndarray, Frame]]  # object id -> (bool grid, its frame)
     steps: list[Step]
     motions: list[str] = field(default_factory=list)  # per observation: goal | information | sweep (+ "*" = contact)
+    models: list[str] = field(default_factory=list)  # per object, the network the recording's belief used
 
     @property
     def contacts(self) -> list[int]:
@@ -86,7 +87,8 @@ def load_trial(path: Path, scene: str | None, trial: int) -> Trial:
         for o in rec.observations
     ]
     motions = [f"{i.get('motion', '?')}{'*' if i.get('contact') else ''}" for i in rec.observation_info]
-    return Trial(scene, trial, int(rec.meta.get("seed", rec.create.seed or 0)), objects, truth, steps, motions)
+    seed = int(rec.meta.get("seed", rec.create.seed or 0))
+    return Trial(scene, trial, seed, objects, truth, steps, motions, rec.create.object_models())
 
 
 def load_record(path: Path) -> Trial:
@@ -102,8 +104,19 @@ def record_parser(doc: str, particles: int, methods: bool = False) -> argparse.A
     if methods:
         parser.add_argument("--method", action="append", help="engine method (repeatable; default clasp)")
     parser.add_argument("--particles", type=int, default=particles)
-    parser.add_argument("--model", help="network (default: the scene's PSSNet in server/eval/config.py)")
+    parser.add_argument(
+        "--model", help="network of every object (default: the record's own, as the eval's PSSNet variants use them)"
+    )
     return parser
+
+
+def record_networks(trial: Trial, override: str | None = None) -> tuple[list[Any], str]:
+    """(one network per object, their name) to replay `trial` with: `override` for every object, else the
+    networks its recording used."""
+    from server.eval.networks import load
+
+    names = [override] * len(trial.objects) if override else trial.models
+    return [load(n) for n in names], "+".join(dict.fromkeys(names))
 
 
 def chamfer_paper_scene(parts: list[tuple[np.ndarray, Frame]], truth: list[tuple[np.ndarray, Frame]]) -> float:
@@ -253,7 +266,7 @@ class Measure:
             with torch.no_grad():
                 for j, oid in enumerate(belief.object_ids):
                     z = torch.as_tensor(latents[j, r], device=belief.device)
-                    grids[oid] = (belief.model.decode(z) > 0).cpu().numpy()
+                    grids[oid] = (belief.models[j].decode(z) > 0).cpu().numpy()
             yield [(row, {oid: g[b] for oid, g in grids.items()}) for b, row in enumerate(r)]
 
 

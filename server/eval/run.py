@@ -35,13 +35,13 @@ TRIAL_COLUMNS = ("scene", "trial", "seed", "observations", "contacts", "motions"
 
 @dataclass(frozen=True)
 class Unit:
-    """One (scene, trial): its seed and the network every variant runs on there (None: variant missing)."""
+    """One (scene, trial): its seed and the networks every variant runs on there (None: variant missing)."""
 
     scene: str
     trial: int
     seed: int
-    record_model: str
-    networks: dict[str, str | None]  # variant -> network name
+    record: Resolved  # the PSSNet family's networks, which the recording's belief uses
+    networks: dict[str, Resolved | None]  # variant -> its networks
 
 
 def plan(config: EvalConfig, available: set[str] | None = None) -> tuple[list[Unit], dict[str, dict[str, Any]]]:
@@ -59,15 +59,7 @@ def plan(config: EvalConfig, available: set[str] | None = None) -> tuple[list[Un
     for trial in range(config.trials):
         for scene in config.scenes:
             nets = {v: resolved[scene][VARIANTS[v].family] for v in config.variants}
-            units.append(
-                Unit(
-                    scene,
-                    trial,
-                    config.seed + trial,
-                    resolved[scene]["pssnet"].name,
-                    {v: r.name if r else None for v, r in nets.items()},
-                )
-            )
+            units.append(Unit(scene, trial, config.seed + trial, resolved[scene]["pssnet"], nets))
     info = {scene: {fam: (r.__dict__ if r else None) for fam, r in fams.items()} for scene, fams in resolved.items()}
     return units, info
 
@@ -91,12 +83,13 @@ def run_unit(
     record_trial(
         unit.scene,
         unit.seed,
-        unit.record_model,
+        unit.record.name,
         path,
         config.record_particles,
         config.observations,
         tick,
         config.strategy,
+        dict(unit.record.objects),
     )
     trial = load_trial(path, unit.scene, unit.trial)
     if tick:  # a recording that stopped early (the strategy had nothing left) skips its remaining steps
@@ -104,10 +97,12 @@ def run_unit(
     replayer = Replayer(trial, config.particles)
     rows: list[dict] = []
     updates: list[dict] = []
+    ids = [o.object_id for o in trial.objects]
     for variant, network in unit.networks.items():
         if network is None:
             continue
-        r, u = replayer.run(VARIANTS[variant].method, load(network), network, tick)
+        models = [load(n) for n in network.for_objects(ids)]
+        r, u = replayer.run(VARIANTS[variant].method, models, network.label, tick)
         rows += r
         updates += u
         if tick:
@@ -231,7 +226,7 @@ def evaluate(
         "command": command,
         "config": config.asdict(),
         "networks": networks,
-        "models": model_facts({n for u in units for n in u.networks.values() if n}),
+        "models": model_facts({n for u in units for r in u.networks.values() if r for n in r.names}),
         "commit": commit(),
         "machine": machine(),
         "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),

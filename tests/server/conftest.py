@@ -33,13 +33,14 @@ class HttpServer(ServerProcess):
         return httpx.Client(base_url=self.http_url, headers=headers, timeout=timeout)
 
 
-def tiny_server(state_dir: Path, token: str | None = None, **env: str) -> HttpServer:
-    """The tiny network, Zenoh off, one thread; `env` adds CLASP_* settings, `token` turns auth on."""
+def tiny_server(state_dir: Path, token: str | None = None, models: str = "tiny", **env: str) -> HttpServer:
+    """The tiny network (or `models`, comma-separated), Zenoh off, one thread; `env` adds CLASP_* settings, `token`
+    turns auth on."""
     settings = {"CLASP_TORCH_THREADS": "1", "OMP_NUM_THREADS": "1", **env}
     if token:
         settings["CLASP_API_TOKEN"] = token
     server = HttpServer.serve(
-        *["--models", "tiny", "--log-level", "warning"],
+        *["--models", models, "--log-level", "warning"],
         state_dir=state_dir,
         log_path=state_dir / "server.log",
         zenoh=False,

@@ -134,6 +134,17 @@ def test_networks_resolve_shipped_then_fallback_else_missing() -> None:
     assert resolve(EvalConfig(pssnet_model="tiny"), "mug", "pssnet", set()).name == "tiny"
 
 
+def test_multi_resolves_each_object_to_its_own_kind_of_network() -> None:
+    full = EvalConfig()
+    pssnet = resolve(full, "multi", "pssnet", {"aab", "mug"})
+    assert pssnet.label == "aab+mug" and pssnet.for_objects(["box", "mug"]) == ["aab", "mug"]
+    vae_gan = resolve(full, "multi", "vae_gan", {"aab_vae_gan", "mug_vae_gan"})
+    assert vae_gan.label == "aab_vae_gan+mug_vae_gan" and variant_of("clasp", vae_gan.label) == VAE_GAN_VARIANT
+    assert resolve(full, "multi", "pssnet", {"aab"}) is None, "the mug's network is missing: so is the row"
+    one = resolve(EvalConfig(pssnet_model="aab"), "multi", "pssnet", {"aab"})
+    assert one.label == "aab" and one.for_objects(["box", "mug"]) == ["aab", "aab"], "an override names every object's"
+
+
 def test_a_full_run_without_weights_refuses_instead_of_measuring_noise() -> None:
     from server.eval.run import plan
 

@@ -349,7 +349,8 @@ def test_every_route(api: httpx.Client, bodies: Any) -> None:
     s = created.json()
     assert (s["scene_id"], s["model"], s["method"], s["num_particles"]) == ("walk", "tiny", "clasp_accept_failed", 3)
     assert (s["particles_alive"], s["observations"], s["belief_version"]) == (3, 0, 0)
-    assert s["objects"] == [{"object_id": "box", "origin": [0.0, 0.0, 0.0], "voxel_size": 0.01, "shape": [64, 64, 64]}]
+    box = {"object_id": "box", "origin": [0.0, 0.0, 0.0], "voxel_size": 0.01, "shape": [64, 64, 64], "model": "tiny"}
+    assert s["objects"] == [{**box, "projection": s["projection"]}]
     assert s["projection"]["max_steps"] == 1
 
     auto = api.post("/v1/scenes", json=bodies.box_scene(None)).json()["scene_id"]
@@ -526,3 +527,27 @@ def test_not_ready_until_the_lifespan_has_run(tmp_path: Path) -> None:
     with TestClient(app) as running:
         assert running.get("/readyz").status_code == 200
     assert client.get("/readyz").status_code == 503, "not ready again once shut down"
+
+
+def test_each_object_keeps_its_own_network_over_a_restart(launch: Any, tmp_path: Path, bodies: Any) -> None:
+    """A box and a mug in one scene, completed by the shipped aab and mug networks: the summary names each object's
+    network, a name the server lacks is refused, and after kill -9 the scene comes back with each object's own
+    network (the mug decoded by aab would give other samples)."""
+    body = bodies.box_scene("pair", model="aab", particles=2)
+    box = body["objects"][0]
+    moved = {k: {**box[k], "origin": [0.3, 0.0, 0.0]} for k in ("known_occupied", "known_free")}
+    body["objects"].append({**box, **moved, "object_id": "mug", "model": "mug"})
+    state_dir = tmp_path / "state"
+    server = launch(state_dir, models="aab,mug")
+    with server.client() as api:
+        created = api.post("/v1/scenes", json=body)
+        assert created.status_code == 201, created.text
+        assert [(o["object_id"], o["model"]) for o in created.json()["objects"]] == [("box", "aab"), ("mug", "mug")]
+        unknown = {**body, "scene_id": "bad", "objects": [box, {**body["objects"][1], "model": "nope"}]}
+        refused = api.post("/v1/scenes", json=unknown)
+        assert (refused.status_code, refused.json()["code"]) == (422, "unknown_model")
+        assert api.post("/v1/scenes/pair/observations", json=bodies.sweep(1)).status_code == 200
+        before = snapshot(api, "pair")
+    server.kill9()
+    with launch(state_dir, models="aab,mug").client() as api:
+        assert snapshot(api, "pair") == before

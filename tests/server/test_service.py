@@ -52,6 +52,10 @@ class FakeModel:
         }
 
 
+class WideModel(FakeModel):
+    latent_size = 4
+
+
 class FakeBelief:
     """Particles are 3-vectors; an update kills the particles whose first coordinate is below the free points' mean x
     (so outcomes depend on the input and on the seeded RNG); a point with x > 1e6 makes the update raise."""
@@ -60,12 +64,13 @@ class FakeBelief:
     gate.set()
 
     def __init__(self, model: Any, method: str, objects: list, num_particles: int, seed: int, settings=None, device=""):
+        self.models = model
         self.objects = [o.object_id for o in objects]
         self.frames = [o.frame for o in objects]
         self.rng = np.random.default_rng(seed)
         self.z = self.rng.normal(size=(num_particles, 3))
         self.version = 0
-        self.settings = {"lr": 0.1} if settings is None else settings.asdict()
+        self.settings = [{"lr": 0.1} if settings is None else s.asdict() for s in (settings or objects)]
         self.occupied_counts = [int(o.known_occupied.sum()) for o in objects]
         self.free_counts = [int(o.known_free.sum()) for o in objects]
 
@@ -133,13 +138,14 @@ class FakeBelief:
         from shared.geometry import Frame
 
         self = cls.__new__(cls)
+        self.models = model
         self.objects = list(state["objects"])
         self.frames = [Frame(origin=tuple(o), voxel_size=v, shape=tuple(s)) for o, v, s in state["frames"]]
         self.rng = np.random.default_rng()
         self.rng.bit_generator.state = state["rng"]
         self.z = np.array(state["z"])
         self.version = state["version"]
-        self.settings = dict(state["settings"])
+        self.settings = list(state["settings"])
         self.occupied_counts = list(state["occ"])
         return self
 
@@ -171,7 +177,8 @@ def make(tmp_path: Path):
     def build(**kw: Any) -> BeliefService:
         store = SceneStore(tmp_path / "clasp.sqlite3")
         opened.append(store)
-        return BeliefService(_settings(tmp_path, **kw), {"fake": FakeModel()}, store, metrics=ServiceMetrics())
+        models = {"fake": FakeModel(), "mugs": FakeModel(), "wide": WideModel()}
+        return BeliefService(_settings(tmp_path, **kw), models, store, metrics=ServiceMetrics())
 
     yield build
     for s in opened:
@@ -189,10 +196,13 @@ def _dense(occ: list[tuple[int, int, int]]) -> np.ndarray:
     return g
 
 
+def _view(object_id: str = "box") -> dict:
+    return {"object_id": object_id, "known_occupied": _grid([(3, 3, 3)]), "known_free": _grid([(0, 3, 3), (1, 3, 3)])}
+
+
 def _create(scene_id: str | None = "s1", seed: int | None = 1, n: int = 20, **kw: Any) -> SceneCreate:
-    obj = {"object_id": "box", "known_occupied": _grid([(3, 3, 3)]), "known_free": _grid([(0, 3, 3), (1, 3, 3)])}
     return SceneCreate.model_validate(
-        {"scene_id": scene_id, "model": "fake", "num_particles": n, "seed": seed, "objects": [obj], **kw}
+        {"scene_id": scene_id, "model": "fake", "num_particles": n, "seed": seed, "objects": [_view()], **kw}
     )
 
 
@@ -225,6 +235,8 @@ def test_create_get_list_delete(make) -> None:
     ("change", "code"),
     [
         ({"model": "nope"}, "unknown_model"),
+        ({"objects": [{**_view(), "model": "nope"}]}, "unknown_model"),
+        ({"objects": [_view(), {**_view("mug"), "model": "wide"}]}, "incompatible_models"),
         ({"num_particles": 50}, "too_large_request"),
         ({"projection": {"nope": 1}}, "invalid_request"),
         ({"projection": {"max_steps": 10**6}}, "too_large_request"),
@@ -234,9 +246,8 @@ def test_create_get_list_delete(make) -> None:
 )
 def test_create_rejections(make, change: dict, code: str) -> None:
     svc = make(max_particles=40, max_projection_steps=500)
-    req = _create().model_copy(update=change)
     with pytest.raises(InvalidInput) as err:
-        svc.create_scene(req)
+        svc.create_scene(_create(**change))
     assert err.value.code == code
     assert svc.list_scenes().scenes == []
 
@@ -332,6 +343,21 @@ def test_restore_gives_back_scenes_and_log(make) -> None:
     with pytest.raises(SeqConflict):
         back.observe("s1", _obs(3 - 3))
     assert back.observe("s1", _obs(4)).belief_version == 4
+
+
+def test_each_object_gets_its_own_network_at_creation_and_after_restore(make) -> None:
+    svc = make()
+    s = svc.create_scene(_create(objects=[_view(), {**_view("mug"), "model": "mugs"}]))
+    assert [(o.object_id, o.model) for o in s.objects] == [("box", "fake"), ("mug", "mugs")]
+    assert [o.projection for o in s.objects] == [s.projection] * 2
+    models = svc._models
+    assert svc._scenes["s1"].belief.models == [models["fake"], models["mugs"]]
+    svc.observe("s1", _obs(1, x=-1.0))
+    assert svc._scenes["s1"].belief.models == [models["fake"], models["mugs"]], "updates keep them"
+    svc._store.close()
+    back = make()
+    assert back.get_scene("s1").objects == svc.get_scene("s1").objects
+    assert back._scenes["s1"].belief.models == [back._models["fake"], back._models["mugs"]]
 
 
 def test_scene_of_unloaded_model_is_unavailable_not_lost(make, tmp_path: Path) -> None:

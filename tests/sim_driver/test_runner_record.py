@@ -164,6 +164,19 @@ def test_multi_object_free_space_is_consistent_in_every_frame() -> None:
         assert not t.occupied[idx[:, 0], idx[:, 1], idx[:, 2]].any(), t.obj.object_id
 
 
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize(("model", "own"), [(None, [None, "mug"]), ("aab", [None, None])])
+def test_multi_asks_for_the_mug_network_for_its_mug(model: str | None, own: list[str | None]) -> None:
+    """By default multi's scene network is aab and its mug names the mug network; `--model` names every object's."""
+    fake = FakeBelief(n_particles=2)
+    with Simulation(SimConfig(scene="multi", seed=0, model=model, max_observations=0), fake) as sim:
+        sim.start()
+        assert sim.config.model_names() == (["aab", "mug"] if model is None else ["aab"])
+    (req,) = fake.created
+    assert req.model == "aab" and [o.object_id for o in req.objects] == ["box", "mug"]
+    assert [o.model for o in req.objects] == own
+
+
 def test_depth_creation_request_carries_the_image_labels_and_table(world: World) -> None:
     """`create_from="depth"`: the server gets the raw image, the labels and the table top, and builds the same frame
     and grids with shared.geometry.object_view as the robot's own view."""

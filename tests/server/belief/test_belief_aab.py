@@ -50,7 +50,7 @@ def test_deep_box_clasp_update(aab, scene) -> None:
     z = torch.as_tensor(b._state.latents[0, b._state.valid])
     with torch.no_grad():
         w = torch.sigmoid(aab.decode(z)).reshape(len(z), -1).numpy()
-    assert (w[:, free].max(1) <= b.settings.delta).all()
+    assert (w[:, free].max(1) <= b.settings[0].delta).all()
     assert (w[:, chs].max(1) >= 0.5).all()
     # deterministic: the same seed gives the same result
     again = belief(aab, scene)

@@ -110,7 +110,7 @@ def test_soft_rejection_selects_only_the_fewest_violations() -> None:
     # free space through the prior box's centre line: particles differ in how many free voxels they occupy
     free = world(block(range(0, R), [8], [8]))
     with torch.no_grad():
-        w = torch.sigmoid(s.model.decode(torch.as_tensor(s._state.latents[0]))).numpy()
+        w = torch.sigmoid(s.models[0].decode(torch.as_tensor(s._state.latents[0]))).numpy()
     mask = s.voxelize("a", free) | s.voxelize("a", FAR_FREE)
     before = {i: int((w[i][mask] > 0.4).sum()) for i in range(12)}  # "occupies" = W > δ
     r = s.update([free, FAR_FREE], [FAR_CONTACT], true_contacts=[TRUE_VOXELS])
@@ -163,8 +163,8 @@ def test_replenish_keeps_the_belief_size() -> None:
 
 def test_ignore_prior_changes_the_settings() -> None:
     s = scene("clasp_ignore_prior", settings=make_settings(SETTINGS, rejuvenate_steps=5))
-    assert s.settings.prior_mode == "none" and s.settings.rejuvenate_steps == 0
-    assert s.summary()["settings"]["prior_mode"] == "none"
+    assert s.settings[0].prior_mode == "none" and s.settings[0].rejuvenate_steps == 0
+    assert s.summary()["objects"][0]["settings"]["prior_mode"] == "none"
 
 
 def test_rejuvenation_samples_the_prior_restricted_to_the_constraints() -> None:
@@ -330,3 +330,45 @@ def test_a_chs_emptied_by_later_free_space_stops_constraining() -> None:
     s.update([FAR_FREE], [FAR_CONTACT])
     r = s.update([FAR_CONTACT], [])  # the robot later swept right through where it had felt the contact
     assert r.particles_after == 8 and not s.constraints("a").chs(0).any()
+
+
+# --- a network per object -----------------------------------------------------------------------------------------
+
+
+def small_box(**kw):
+    """Another network: its prior box spans x ∈ [2, 5) of its object's grid (the default's [4, 8))."""
+    return box_model(lo=(2, 2, 2), hi=(5, 8, 8), sharp=1.5, **kw)
+
+
+def own_networks(settings=None, n: int = 6) -> SceneBelief:
+    return SceneBelief(
+        [box_model(sharp=1.5), small_box()], "clasp", [obj("a", 0.0), obj("b", 0.08)], n, seed=0, settings=settings
+    )
+
+
+def test_each_object_is_completed_by_its_own_network() -> None:
+    s = own_networks(SETTINGS)
+    x = {oid: np.concatenate([np.argwhere(g[oid]) for _, g in s.samples()])[:, 0].mean() for oid in ("a", "b")}
+    assert x["a"] > 5.0 and x["b"] < 4.0, x
+    state = s.state_dict()
+    t = SceneBelief.from_state([box_model(sharp=1.5), small_box()], state)
+    for (_, g), (_, h) in zip(s.samples(), t.samples(), strict=True):
+        assert all(np.array_equal(g[o], h[o]) for o in ("a", "b"))
+
+
+def test_each_object_projects_with_its_own_settings() -> None:
+    # b's voxels 8-9 (world x 0.16-0.18) lie outside a's grid and 3-4 voxels past b's prior box: only b can explain it
+    contact = world(block(range(8, 10), range(3, 5), range(3, 5)), 0.08)
+    tight = make_settings(SETTINGS, max_steps=2)
+    assert own_networks([SETTINGS, tight]).update([], [contact]).particles_after == 0
+    r = own_networks([tight, SETTINGS]).update([], [contact])
+    assert r.particles_after == 6 and r.assignments == [["b"] * 6]
+
+
+def test_networks_of_one_scene_must_share_a_latent_size() -> None:
+    wide = box_model(sharp=1.5)
+    wide.encode = lambda occ, free: (torch.zeros(1, 7), torch.zeros(1, 7))
+    with pytest.raises(ValueError, match="latent size"):
+        SceneBelief([box_model(), wide], "clasp", [obj("a", 0.0), obj("b", 0.08)], 4, seed=0)
+    with pytest.raises(ValueError, match="one per object"):
+        SceneBelief([box_model()], "clasp", [obj("a", 0.0), obj("b", 0.08)], 4, seed=0)
