@@ -1,12 +1,12 @@
 """SceneBelief: one scene's particle filter over object shapes, and every query a planner asks of it.
 
-Each particle is one latent per object; every object has a shape network (one for the whole scene, or its own,
-so a mug beside a box is completed by the mug network), and the networks share one latent size. The initial
-belief draws every object's latent independently from its visual prior N(μ, σ²) = encoder(known_occupied,
-known_free), with that object's network and projection settings. Each `update` maps
-the robot's world-frame point sets into every object's grid and lets the scene's method (methods.py) re-project
-or filter the particles against all constraints so far. The belief holds latents and packed bits only; decoded
-grids are cached per belief version, so queries between updates do not decode again.
+Each particle is one latent per object. Every object has a shape network and projection settings: one for the
+whole scene, or its own, so a mug beside a box is completed by the mug network; the networks share one latent
+size. The initial belief draws every object's latent independently from its visual prior N(μ, σ²) =
+encoder(known_occupied, known_free). Each `update` maps the robot's world-frame point sets into every object's
+grid and lets the scene's method (methods.py) re-project or filter the particles against all constraints so far.
+The belief holds latents and packed bits only; decoded grids are cached per belief version, so queries between
+updates do not decode again.
 
 An update is all or nothing: it is computed on copies and committed at the end (the RNG included), so an input
 that raises leaves the belief exactly as it was.

@@ -259,7 +259,7 @@ def write_report(output: Path, prefix: str = "eval_") -> Path:
         f"{cfg['seed'] + cfg['trials'] - 1}; recording strategy `{cfg.get('strategy', 'ig')}`; jobs {cfg['jobs']}",
         "",
         *([f"**Note:** {info['note']}", ""] if info.get("note") else []),
-        "Networks (`server/eval/config.py` SCENE_MODELS):",
+        "Networks (`server/eval/config.py` SCENE_MODELS, and in brackets OBJECT_MODELS' objects with their own):",
         "",
         "| scene | PSSNet | VAE_GAN |",
         "|---|---|---|",
@@ -275,7 +275,8 @@ def write_report(output: Path, prefix: str = "eval_") -> Path:
                 untrained = True
                 cells.append(f"`{r['name']}` **untrained** (stand-in for `{r['wanted']}`)")
             else:
-                cells.append(f"`{r['name']}`")
+                own = ", ".join(f"{oid}: `{name}`" for oid, name in r.get("objects", ()))
+                cells.append(f"`{r['name']}`" + (f" ({own})" if own else ""))
         lines.append(f"| {scene} | {cells[0]} | {cells[1]} |")
     if info.get("failed"):
         lines.append("")
