@@ -3,6 +3,7 @@ untrained stand-in, or none (that variant is then missing for the scene, and RES
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from functools import cache
 from typing import Any
@@ -22,9 +23,7 @@ class Resolved:
 
     @property
     def label(self) -> str:
-        """How results.csv names it: the scene's network, then the other networks, "+"-joined (aab+mug)."""
-        others = [n for _, n in self.objects if n != self.name]
-        return "+".join([self.name, *dict.fromkeys(others)])
+        return label([self.name, *(n for _, n in self.objects)])
 
     @property
     def names(self) -> set[str]:
@@ -34,6 +33,11 @@ class Resolved:
         """The network of each of `object_ids`, in order."""
         own = dict(self.objects)
         return [own.get(oid, self.name) for oid in object_ids]
+
+
+def label(names: Iterable[str]) -> str:
+    """How results.csv names the networks of a scene's objects: each once, in order, "+"-joined (aab+mug)."""
+    return "+".join(dict.fromkeys(names))
 
 
 def shipped() -> set[str]:

@@ -113,10 +113,10 @@ def record_parser(doc: str, particles: int, methods: bool = False) -> argparse.A
 def record_networks(trial: Trial, override: str | None = None) -> tuple[list[Any], str]:
     """(one network per object, their name) to replay `trial` with: `override` for every object, else the
     networks its recording used."""
-    from server.eval.networks import load
+    from server.eval.networks import label, load
 
     names = [override] * len(trial.objects) if override else trial.models
-    return [load(n) for n in names], "+".join(dict.fromkeys(names))
+    return [load(n) for n in names], label(names)
 
 
 def chamfer_paper_scene(parts: list[tuple[np.ndarray, Frame]], truth: list[tuple[np.ndarray, Frame]]) -> float:
