@@ -183,7 +183,10 @@ def models(
     Console().print(table)
 
 
-def _sim_config(**kw: object) -> object:
+OBJECT_MODEL_HELP = "ID=NETWORK: this object's own network (repeatable), e.g. mug=mug_vae_gan; others: the scene's"
+
+
+def _sim_config(object_model: list[str] | None = None, **kw: object) -> object:
     from sim_driver.runner import STRATEGIES, SimConfig
     from sim_driver.world import SCENES
 
@@ -193,7 +196,10 @@ def _sim_config(**kw: object) -> object:
         raise typer.BadParameter(f"one of {', '.join(STRATEGIES)}", param_hint="--strategy")
     if kw.get("create_from", "grids") not in ("grids", "depth"):
         raise typer.BadParameter("grids or depth", param_hint="--create-from")
-    return SimConfig(**kw)
+    pairs = [item.split("=", 1) for item in object_model or []]
+    if any(len(p) != 2 or not p[0] or not p[1] for p in pairs):
+        raise typer.BadParameter("each is ID=NETWORK, e.g. mug=mug", param_hint="--object-model")
+    return SimConfig(**kw, object_models=dict(pairs) if pairs else None)
 
 
 @app.command()
@@ -214,6 +220,7 @@ def sim(
     model: str | None = typer.Option(
         None, help="network of every object [default: aab for boxes, mug for mugs; multi: aab, mug for its mug]"
     ),
+    object_model: list[str] | None = typer.Option(None, "--object-model", help=OBJECT_MODEL_HELP),
     method: str = typer.Option("clasp", help="belief update method of the scene"),
     particles: int = typer.Option(100, help="particles of the scene"),
     noise: bool = typer.Option(True, "--noise/--no-noise", help="the paper's depth noise on the camera image"),
@@ -231,6 +238,7 @@ def sim(
         scene=scene,
         seed=seed,
         model=model,
+        object_model=object_model,
         method=method,
         num_particles=particles,
         max_observations=max_observations,
@@ -267,6 +275,7 @@ def demo(
     model: str | None = typer.Option(
         None, help="network of every object [default: aab for boxes, mug for mugs; multi: aab, mug for its mug]"
     ),
+    object_model: list[str] | None = typer.Option(None, "--object-model", help=OBJECT_MODEL_HELP),
     particles: int = typer.Option(30, help="particles of the scene (few, so it runs in minutes on a CPU)"),
 ) -> None:
     """Start a server and the simulated robot, and show the belief improving (table, summary.json, PNGs)."""
@@ -278,6 +287,7 @@ def demo(
         scene=scene,
         seed=seed,
         model=model,
+        object_model=object_model,
         method="clasp",
         num_particles=particles,
         max_observations=max_observations,

@@ -249,6 +249,10 @@ class Simulation:
             support_height=support,
             columns=self.config.columns_free and grids,
         )
+        unknown = set(self.config.object_model_names()) - {o.object_id for o in self.world.objects}
+        if unknown:
+            known = ", ".join(o.object_id for o in self.world.objects)
+            raise ValueError(f"object_models names objects {sorted(unknown)} that {self.config.scene} lacks ({known})")
         if self.config.create_from == "depth":
             labels = {o.object_id: o.body for o in self.world.objects}
             request = depth_request(self.config, image, labels, support)

@@ -165,16 +165,29 @@ def test_multi_object_free_space_is_consistent_in_every_frame() -> None:
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize(("model", "own"), [(None, [None, "mug"]), ("aab", [None, None])])
-def test_multi_asks_for_the_mug_network_for_its_mug(model: str | None, own: list[str | None]) -> None:
-    """By default multi's scene network is aab and its mug names the mug network; `--model` names every object's."""
+@pytest.mark.parametrize(
+    ("model", "objects", "own"),
+    [(None, None, [None, "mug"]), ("aab", None, [None, None]), (None, {"mug": "mug_vae_gan"}, [None, "mug_vae_gan"])],
+)
+def test_multi_asks_for_the_mug_network_for_its_mug(model: str | None, objects: dict | None, own: list) -> None:
+    """By default multi's scene network is aab and its mug names the mug network; `--model` names every object's,
+    `--object-model` single objects'."""
     fake = FakeBelief(n_particles=2)
-    with Simulation(SimConfig(scene="multi", seed=0, model=model, max_observations=0), fake) as sim:
+    config = SimConfig(scene="multi", seed=0, model=model, object_models=objects, max_observations=0)
+    with Simulation(config, fake) as sim:
         sim.start()
-        assert sim.config.model_names() == (["aab", "mug"] if model is None else ["aab"])
+        assert sim.config.model_names() == sorted({"aab", *(n for n in own if n)})
     (req,) = fake.created
     assert req.model == "aab" and [o.object_id for o in req.objects] == ["box", "mug"]
     assert [o.model for o in req.objects] == own
+
+
+def test_a_network_for_an_object_the_scene_lacks_is_refused() -> None:
+    fake = FakeBelief(n_particles=2)
+    config = SimConfig(scene="shallow_box", object_models={"mug": "mug"})
+    with Simulation(config, fake) as sim, pytest.raises(ValueError, match=r"names objects \['mug'\] that shallow_box"):
+        sim.start()
+    assert not fake.created
 
 
 def test_depth_creation_request_carries_the_image_labels_and_table(world: World) -> None:
