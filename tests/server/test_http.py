@@ -406,22 +406,28 @@ def test_every_route(api: httpx.Client, bodies: Any) -> None:
     assert 'clasp_projection_failures_total{scene="walk"}' in metrics
 
 
-def test_depth_image_creation(api: httpx.Client) -> None:
+def depth_scene(scene_id: str, model: str = "tiny", b_model: str | None = None) -> dict:
+    """Two objects in a 24 × 24 depth image looking along +x: `a` (label 3) at 0.6 m, `b` (label 4, with its own
+    network `b_model` if given) at 0.7 m."""
     h = w = 24
     depth = np.full((h, w), np.inf, dtype=np.float32)
     labels = np.zeros((h, w), dtype=np.int32)
     depth[6:14, 6:14], labels[6:14, 6:14] = 0.6, 3
     depth[15:20, 14:20], labels[15:20, 14:20] = 0.7, 4
-    cam = Camera(w, h, 30.0, 30.0, 12.0, 12.0, (0.0, 0.0, 0.0), (0.5, -0.5, 0.5, -0.5))  # looking along +x
-    body = {
-        "scene_id": "depth",
-        "model": "tiny",
+    cam = Camera(w, h, 30.0, 30.0, 12.0, 12.0, (0.0, 0.0, 0.0), (0.5, -0.5, 0.5, -0.5))
+    return {
+        "scene_id": scene_id,
+        "model": model,
         "num_particles": 1,
         "seed": 1,
-        "objects": [{"object_id": "a", "label": 3}, {"object_id": "b", "label": 4}],
+        "objects": [{"object_id": "a", "label": 3}, {"object_id": "b", "label": 4, "model": b_model}],
         "depth_image": DepthImage.from_array(depth, cam).model_dump(),
         "segmentation": Segmentation.from_array(labels).model_dump(),
     }
+
+
+def test_depth_image_creation(api: httpx.Client) -> None:
+    body = depth_scene("depth")
     r = api.post("/v1/scenes", json=body)
     assert r.status_code == 201, r.text
     objs = r.json()["objects"]
@@ -547,6 +553,9 @@ def test_each_object_keeps_its_own_network_over_a_restart(launch: Any, tmp_path:
         refused = api.post("/v1/scenes", json=unknown)
         assert (refused.status_code, refused.json()["code"]) == (422, "unknown_model")
         assert api.post("/v1/scenes/pair/observations", json=bodies.sweep(1)).status_code == 200
+        depth = api.post("/v1/scenes", json=depth_scene("depth", model="aab", b_model="mug"))
+        assert depth.status_code == 201, depth.text
+        assert [o["model"] for o in depth.json()["objects"]] == ["aab", "mug"], "the depth-image form too"
         before = snapshot(api, "pair")
     server.kill9()
     with launch(state_dir, models="aab,mug").client() as api:
