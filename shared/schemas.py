@@ -333,6 +333,11 @@ Occupied = Annotated[
 # ---------------------------------------------------------------------------------------------- scene creation
 
 
+ObjectNetwork = Annotated[
+    Name | None, Field(description="this object's network (a mug beside a box); None: the scene's `model`")
+]
+
+
 class ObjectView(BaseModel):
     """One object's 2.5-D view in its own frame; both grids must share that frame."""
 
@@ -341,9 +346,7 @@ class ObjectView(BaseModel):
     object_id: Name
     known_occupied: VoxelGrid
     known_free: VoxelGrid
-    model: Name | None = Field(
-        None, description="this object's network (a mug beside a box); None: the scene's `model`"
-    )
+    model: ObjectNetwork = None
 
     @model_validator(mode="after")
     def _same_frame(self) -> ObjectView:
@@ -477,9 +480,7 @@ class LabelledObject(BaseModel):
 
     object_id: Name
     label: Annotated[int, Field(ge=-(2**31), le=2**31 - 1)]
-    model: Name | None = Field(
-        None, description="this object's network (a mug beside a box); None: the scene's `model`"
-    )
+    model: ObjectNetwork = None
 
 
 def _objects_kind(value: Any) -> str:
