@@ -69,8 +69,8 @@ class BeliefAPI(Protocol):
 
 @dataclass
 class SimConfig:
-    """One run. `model` defaults per scene (aab for boxes and multi, mug for mugs), and with it multi's mug gets the
-    mug network; `object_models` (object id -> network) names networks for single objects instead."""
+    """One run. `model` (every object's network) defaults per scene: aab for boxes and multi, mug for mugs, and
+    then multi's mug gets the mug network. `object_models` (object id -> network) names single objects' instead."""
 
     scene: str = "shallow_box"
     seed: int = 0
@@ -239,6 +239,10 @@ class Simulation:
     def start(self) -> Step:
         """See the scene, create it on the server, record the request and truth; step 0 (vision only)."""
         t0 = time.perf_counter()
+        unknown = set(self.config.object_model_names()) - {o.object_id for o in self.world.objects}
+        if unknown:
+            known = ", ".join(o.object_id for o in self.world.objects)
+            raise ValueError(f"object_models names objects {sorted(unknown)} that {self.config.scene} lacks ({known})")
         grids = self.config.create_from == "grids"
         support = TABLE_TOP if self.config.table_known else None
         rng = self.rng if self.config.noise else None
@@ -249,10 +253,6 @@ class Simulation:
             support_height=support,
             columns=self.config.columns_free and grids,
         )
-        unknown = set(self.config.object_model_names()) - {o.object_id for o in self.world.objects}
-        if unknown:
-            known = ", ".join(o.object_id for o in self.world.objects)
-            raise ValueError(f"object_models names objects {sorted(unknown)} that {self.config.scene} lacks ({known})")
         if self.config.create_from == "depth":
             labels = {o.object_id: o.body for o in self.world.objects}
             request = depth_request(self.config, image, labels, support)
