@@ -71,7 +71,7 @@ services:
       - sim
       - --scene=${CLASP_SIM_SCENE:-deep_box}
       - --zenoh-connect=tcp/zenoh:7447
-      - --model=${CLASP_SIM_MODEL:-aab}
+      - --model=${CLASP_SIM_MODEL:-}
       - --particles=${CLASP_SIM_PARTICLES:-100}
       - --max-observations=${CLASP_SIM_MAX_OBSERVATIONS:-5}
       - --strategy=${CLASP_SIM_STRATEGY:-ig}

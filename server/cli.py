@@ -199,6 +199,7 @@ def _sim_config(object_model: list[str] | None = None, **kw: object) -> object:
     pairs = [item.split("=", 1) for item in object_model or []]
     if any(len(p) != 2 or not p[0] or not p[1] for p in pairs):
         raise typer.BadParameter("each is ID=NETWORK, e.g. mug=mug", param_hint="--object-model")
+    kw["model"] = kw.get("model") or None  # `--model=` (compose's empty default): the scene's own networks
     return SimConfig(**kw, object_models=dict(pairs) if pairs else None)
 
 

@@ -12,3 +12,11 @@ from server.cli import app
 def test_an_object_model_must_be_id_equals_network(bad: str) -> None:
     result = CliRunner().invoke(app, ["sim", "--scene", "multi", "--object-model", bad, "--server", "http://0:1"])
     assert result.exit_code == 2 and "ID=NETWORK" in result.output
+
+
+def test_an_empty_model_means_the_scenes_own_networks() -> None:
+    """docker-compose.yml passes `--model=${CLASP_SIM_MODEL:-}`: empty must not name a network."""
+    from server.cli import _sim_config
+
+    config = _sim_config(scene="multi", model="", strategy="ig", create_from="grids")
+    assert config.model is None and config.model_names() == ["aab", "mug"]
