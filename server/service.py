@@ -473,6 +473,7 @@ class BeliefService:
     def _summary(self, scene: _Scene) -> SceneSummary:
         with scene.lock:
             belief = scene.belief
+            settings = _projection_settings(belief)
             return SceneSummary(
                 scene_id=scene.scene_id,
                 model=scene.request.model,
@@ -482,12 +483,10 @@ class BeliefService:
                 observations=len(scene.results),
                 belief_version=int(belief.version),
                 objects=[
-                    SceneObject.from_frame(oid, fr).model_copy(update={"model": name, "projection": settings})
-                    for (oid, fr), name, settings in zip(
-                        scene.frames, scene.request.object_models(), _projection_settings(belief), strict=True
-                    )
+                    SceneObject.from_frame(oid, fr).model_copy(update={"model": name, "projection": own})
+                    for (oid, fr), name, own in zip(scene.frames, scene.request.object_models(), settings, strict=True)
                 ],
-                projection=_projection_settings(belief)[0],
+                projection=settings[0],
                 created_at=scene.created_at,
                 owner=self.owner,
             )
