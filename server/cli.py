@@ -329,6 +329,12 @@ def evaluate(
     merge: list[str] | None = typer.Option(
         None, "--merge", help="with --report-only: first combine these runs (over different scenes) into OUTPUT"
     ),
+    replication: list[str] | None = typer.Option(
+        None,
+        "--replication",
+        help="with --report-only: runs of the same scenes on other seeds (--seed), whose verdicts RESULTS.md sets "
+        "beside OUTPUT's",
+    ),
 ) -> None:
     """Reproduce the paper's evaluation: record each (scene, trial) with the simulated robot, replay the same
     observations for every method and network, write results.csv, boxplots, likelihood plots and RESULTS.md."""
@@ -343,7 +349,7 @@ def evaluate(
 
         if merge:
             merge_runs([Path(m) for m in merge], out)
-        typer.echo(f"wrote {write_report(out)}")
+        typer.echo(f"wrote {write_report(out, replications=[Path(r) for r in replication or ()])}")
         return
     from dataclasses import replace
 

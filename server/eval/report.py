@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import json
 from collections import defaultdict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -215,8 +216,49 @@ def _scene_tables(results: Results, scene: str, updates: dict, trials: list[dict
     return lines
 
 
-def write_report(output: Path, prefix: str = "eval_") -> Path:
-    """Draw the PNGs (`{prefix}cd_{scene}.png`, `{prefix}likelihood_{scene}.png`) and RESULTS.md in `output`."""
+def _seeds(cfg: dict) -> str:
+    return f"seeds {cfg['seed']}…{cfg['seed'] + cfg['trials'] - 1}"
+
+
+def _replication(own: list[Check], cfg: dict, runs: Sequence[Path]) -> list[str]:
+    """This run's verdicts beside the same checks computed on other runs (other seeds): five trials are one draw,
+    and a check between two near-equal methods can go either way on the next draw."""
+    others = []
+    for d in runs:
+        info = json.loads((d / "run.json").read_text())
+        found = {(c.criterion, c.scene): c for c in checks(read_results(d / "results.csv"), info)}
+        others.append((info, found))
+    lines = ["", "## Replication", ""]
+    lines += [
+        "The checks above beside the same checks on other runs (drawn with `clasp eval --report-only --output "
+        "THIS --replication OTHER`, from each run's CSVs):",
+        "",
+    ]
+    for i, _ in others:
+        lines.append(
+            f"- {_seeds(i['config'])}: `{i.get('command', 'clasp eval')}` at `{i['commit']}`, "
+            f"{i.get('seconds', 0) / 60:.1f} min"
+        )
+    lines += [
+        "",
+        f"| criterion | scene | this run ({_seeds(cfg)}) | "
+        + " | ".join(_seeds(i["config"]) for i, _ in others)
+        + " |",
+        "|---|---|---|" + "---|" * len(others),
+    ]
+    same = 0
+    for c in own:
+        theirs = [found.get((c.criterion, c.scene)) for _, found in others]
+        same += all(t is not None and t.ok == c.ok for t in theirs)
+        cells = [c.verdict] + [t.verdict if t else "–" for t in theirs]
+        lines.append(f"| {c.criterion} | {c.scene} | " + " | ".join(cells) + " |")
+    lines += ["", f"{same} of {len(own)} checks give the same verdict in every run."]
+    return lines
+
+
+def write_report(output: Path, prefix: str = "eval_", replications: Sequence[Path] = ()) -> Path:
+    """Draw the PNGs (`{prefix}cd_{scene}.png`, `{prefix}likelihood_{scene}.png`) and RESULTS.md in `output`;
+    `replications`: other runs (other seeds) whose verdicts are set beside this run's."""
     from server.eval.plots import boxplot, likelihood_plot
 
     info = json.loads((output / "run.json").read_text())
@@ -255,8 +297,8 @@ def write_report(output: Path, prefix: str = "eval_") -> Path:
         )
         + f"; {done}",
         f"- scenes {', '.join(cfg['scenes'])}; trials {cfg['trials']}; particles {cfg['particles']} (recording: "
-        f"{cfg['record_particles']}); up to {cfg['observations']} motions per trial; seeds {cfg['seed']}…"
-        f"{cfg['seed'] + cfg['trials'] - 1}; recording strategy `{cfg.get('strategy', 'ig')}`; jobs {cfg['jobs']}",
+        f"{cfg['record_particles']}); up to {cfg['observations']} motions per trial; {_seeds(cfg)}; "
+        f"recording strategy `{cfg.get('strategy', 'ig')}`; jobs {cfg['jobs']}",
         "",
         *([f"**Note:** {info['note']}", ""] if info.get("note") else []),
         "Networks (`server/eval/config.py` SCENE_MODELS, and in brackets OBJECT_MODELS' objects with their own):",
@@ -302,7 +344,10 @@ def write_report(output: Path, prefix: str = "eval_") -> Path:
         "| criterion | scene | figure | verdict |",
         "|---|---|---|---|",
     ]
-    lines += [f"| {c.criterion} | {c.scene} | {c.figure} | {c.verdict} |" for c in checks(results, info)]
+    own = checks(results, info)
+    lines += [f"| {c.criterion} | {c.scene} | {c.figure} | {c.verdict} |" for c in own]
+    if replications:
+        lines += _replication(own, cfg, replications)
     for scene in results.scenes():
         box = boxplot(results, scene, output / f"{prefix}cd_{scene}.png", subtitle(scene))
         lik = likelihood_plot(results, scene, output / f"{prefix}likelihood_{scene}.png", subtitle(scene))

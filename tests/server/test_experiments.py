@@ -393,23 +393,30 @@ def test_pruned_scene_chamfer_equals_the_engines(one_thread: None) -> None:
         assert got == pytest.approx(want, rel=1e-12) or (np.isinf(want) and np.isinf(got))
 
 
+def _small_run(d: Path, scene: str, course: list[tuple[int, float]], k: int = 0, seed: int = 0) -> Path:
+    """A run directory as `clasp eval` leaves it: one trial, one CLASP particle with CD `course` [(obs, metres)],
+    started at minute k and taking k + 1 minutes."""
+    d.mkdir()
+    _csv(d / "results.csv", [(scene, 0, "clasp", "m", obs, obs, 0, cd, 0.01, 1) for obs, cd in course])
+    cfg = {**EvalConfig(scenes=(scene,), trials=1, seed=seed).asdict(), "scenes": [scene]}
+    command = f"clasp eval --scenes {scene}" + (f" --seed {seed}" if seed else "")
+    info = {"command": command, "config": cfg, "commit": "abc", "machine": "m",
+            "started": f"2026-01-01 00:0{k}:00 UTC", "finished": f"2026-01-01 00:0{k + 2}:00 UTC",
+            "seconds": 60.0 * (k + 1), "units": 1,
+            "units_done": 1, "networks": {scene: {"pssnet": {"name": "m", "wanted": "m", "untrained": False},
+                                                  "vae_gan": None}}}  # fmt: skip
+    (d / "run.json").write_text(json.dumps(info))
+    return d
+
+
 def test_runs_over_different_scenes_merge_into_one_report(tmp_path: Path) -> None:
     from server.eval.report import write_report
     from server.eval.run import _busy_seconds, merge_runs
 
-    parts = []
-    for k, scene in enumerate(("mug", "deep_box")):
-        d = tmp_path / scene
-        d.mkdir()
-        _csv(d / "results.csv", [(scene, 0, "clasp", "m", obs, obs, 0, 0.02 - 0.005 * obs, 0.01, 1) for obs in (0, 1)])
-        cfg = {**EvalConfig(scenes=(scene,), trials=1).asdict(), "scenes": [scene]}
-        info = {"command": f"clasp eval --scenes {scene}", "config": cfg, "commit": "abc", "machine": "m",
-                "started": f"2026-01-01 00:0{k}:00 UTC", "finished": f"2026-01-01 00:0{k + 2}:00 UTC",
-                "seconds": 60.0 * (k + 1), "units": 1,
-                "units_done": 1, "networks": {scene: {"pssnet": {"name": "m", "wanted": "m", "untrained": False},
-                                                      "vae_gan": None}}}  # fmt: skip
-        (d / "run.json").write_text(json.dumps(info))
-        parts.append(d)
+    parts = [
+        _small_run(tmp_path / scene, scene, [(obs, 0.02 - 0.005 * obs) for obs in (0, 1)], k)
+        for k, scene in enumerate(("mug", "deep_box"))
+    ]
     merged = merge_runs(parts, tmp_path / "all")
     assert merged["seconds"] == 180.0 and merged["config"]["scenes"] == ["mug", "deep_box"]
     assert merged["busy_seconds"] == 180.0  # 00:00-00:02 and 00:01-00:03 overlap
@@ -439,6 +446,20 @@ def test_runs_over_different_scenes_merge_into_one_report(tmp_path: Path) -> Non
     (extra / "records" / "deep_box_trial0.jsonl").write_text(same)
     merge_runs([parts[1], extra], tmp_path / "mixed")
     assert read_results(tmp_path / "mixed" / "results.csv").variants("deep_box") == ["clasp", VAE_GAN_VARIANT]
+
+
+def test_a_replication_sets_each_verdict_beside_the_other_seeds(tmp_path: Path) -> None:
+    from server.eval.report import write_report
+
+    run = _small_run(tmp_path / "run", "deep_box", [(0, 0.02), (1, 0.015)])
+    better = _small_run(tmp_path / "better", "deep_box", [(0, 0.02), (1, 0.01)], seed=5)
+    worse = _small_run(tmp_path / "worse", "deep_box", [(0, 0.02), (1, 0.025)], seed=7)
+    md = write_report(run, replications=[better, worse]).read_text()
+    assert "| criterion | scene | this run (seeds 0…0) | seeds 5…5 | seeds 7…7 |" in md
+    assert "- seeds 7…7: `clasp eval --scenes deep_box --seed 7` at `abc`, 1.0 min" in md
+    assert "| CLASP lowers the mean CD from obs 0 to the last | deep_box | met | met | **missed** |" in md
+    assert "2 of 3 checks give the same verdict in every run." in md  # n/a (no contacts) and the 60-minute check
+    assert "## Replication" not in write_report(run).read_text()
 
 
 def test_a_trial_that_raises_is_reported_and_the_others_still_run(tmp_path: Path, monkeypatch) -> None:
