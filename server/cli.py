@@ -18,11 +18,6 @@ DEVICE_OPTION = typer.Option("cpu", help="torch device: cpu, cuda[:N], or auto (
 THREADS_OPTION = typer.Option(1, help="torch intra-op threads (0: torch's default; 1 resists a shared, busy CPU).")
 
 
-def _not_yet(what: str) -> None:
-    typer.echo(f"`clasp {what}` is not built yet; see the open issues.", err=True)
-    raise typer.Exit(2)
-
-
 @app.command()
 def serve(
     host: str | None = typer.Option(None, help="HTTP bind address (env CLASP_HOST, default 127.0.0.1)"),
@@ -343,6 +338,8 @@ def evaluate(
     from pathlib import Path
 
     out = Path(output)
+    if (merge or replication) and not report_only:
+        raise typer.BadParameter("--merge and --replication redraw a report: give --report-only too")
     if report_only:
         from server.eval.report import write_report
         from server.eval.run import merge_runs
