@@ -471,14 +471,3 @@ def _project_batched(
         active = torch.cat(keep_rows)
         adam.step(z, active, torch.cat(grads))
     return ProjectionResult(z, success, steps, last)
-
-
-def satisfied(model: Decoder, z: torch.Tensor, problem: Problem, settings: ProjectionSettings) -> np.ndarray:
-    """(B, L) -> (B,) bool: the satisfaction test alone, without projecting (the rejection baselines)."""
-    with torch.no_grad():
-        out = []
-        for start in range(0, z.shape[0], settings.chunk):
-            rows = torch.arange(start, min(start + settings.chunk, z.shape[0]), device=z.device)
-            _, sat = losses(_decode_flat(model, z[rows]), z[rows], problem.rows(rows), settings, 0.0)
-            out.append(sat.cpu().numpy())
-    return np.concatenate(out) if out else np.zeros(0, dtype=bool)

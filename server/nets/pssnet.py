@@ -329,8 +329,3 @@ class PSSNet(nn.Module):
             total = total + c.box_weight * losses["box"]
         losses["loss"] = total
         return logits, losses
-
-    def sample_latent(self, mean: Tensor, logvar: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
-        """(B, L) posterior -> (n, B, L) draws."""
-        eps = torch.randn((n, *mean.shape), generator=generator, device=mean.device, dtype=mean.dtype)
-        return mean[None] + eps * (0.5 * logvar).exp()[None]
