@@ -1,0 +1,98 @@
+"""The record diagnostics: course, ambiguity and reach replay a recorded trial."""
+
+from __future__ import annotations
+
+import csv
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from server.eval.config import quick_config
+from shared.geometry import Frame
+
+from .eval_helpers import BoxModel
+
+
+def test_course_replays_a_record_to_the_eval_figures(
+    quick_run: tuple[Path, float], one_thread: None, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`python -m server.eval.course` on the quick run's record prints, per observation, the mean CD and valid count
+    that the run wrote to results.csv for the same methods (same record, seed, particles and one torch thread)."""
+    from server.eval.course import main
+
+    out, _ = quick_run
+    particles = quick_config().particles
+    record = out / "records" / "deep_box_trial0.jsonl"
+    assert main([str(record), "--method", "clasp", "--method", "rejection", "--particles", str(particles)]) == 0
+    table = [line for line in capsys.readouterr().out.splitlines() if re.match(r"\| \d+ \|", line)]
+    assert table, "one row per observation"
+    with (out / "results.csv").open(newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["network"] == "aab"]
+    for line in table:
+        obs, contacts, *cells = (c.strip() for c in line.strip("|").split("|"))
+        for method, cell in zip(("clasp", "rejection"), cells, strict=True):
+            at = [r for r in rows if r["method"] == method and r["observation"] == obs]
+            valid = [float(r["chamfer"]) for r in at if r["valid"] == "1"]
+            assert {r["contacts"] for r in at} == {contacts}
+            cd, n = cell.split(", ")
+            assert int(n) == len(valid)
+            assert cd == ("–" if not valid else f"{100 * np.mean(valid):.4f}")
+
+
+def test_ambiguity_report_lists_candidates_feasible_objects_and_assignments(one_thread: None) -> None:
+    """`server.eval.ambiguity`: a contact inside both objects' (unknown) grids is ambiguous and both can explain it;
+    CLASP gives each particle one of them, the no-disambiguation ablation both; a contact in one grid is not."""
+    from server.belief import ObjectInput
+    from server.eval.ambiguity import contact_ambiguity, markdown
+    from server.eval.replay import Step, Trial
+
+    frames = [Frame((0.0, 0.0, 0.0), 0.01, (16, 16, 16)), Frame((0.05, 0.03, 0.0), 0.01, (16, 16, 16))]
+    empty = np.zeros((16, 16, 16), dtype=bool)
+    objects = [ObjectInput(oid, f, empty, empty) for oid, f in zip("ab", frames, strict=True)]
+    both = frames[0].to_world(np.array([[7, 8, 8]]))  # voxel (2, 5, 8) of frame b: a box there can reach it
+    only_a = frames[0].to_world(np.array([[4, 8, 8]]))  # x 0.045: in front of frame b
+    assert frames[1].inside(frames[1].to_index(both)).all() and not frames[1].inside(frames[1].to_index(only_a)).any()
+    trial = Trial("multi", 0, 3, objects, {}, [Step([], [both], None), Step([], [only_a], None)], ["sweep*"] * 2)
+    rows = contact_ambiguity(trial, BoxModel(), "clasp", particles=12)
+    assert [(r.observation, r.contact, r.motion) for r in rows] == [(1, 0, "sweep*"), (2, 1, "sweep*")]
+    first, second = rows
+    assert first.candidates == ("a", "b") and first.feasible == ("a", "b") and first.ambiguous
+    assert sum(first.assigned.values()) == first.particles_after > 0  # one object per surviving particle
+    assert second.candidates == second.feasible == ("a",) and not second.ambiguous
+    assert second.assigned == {"a": second.particles_after, "b": 0}
+    table = markdown(rows, "synthetic")
+    assert "| 1 | 0 | sweep* | a, b | a, b |" in table and "1 of 2 contacts had more than one feasible object" in table
+    ablation = contact_ambiguity(trial, BoxModel(), "clasp_no_disambiguation", particles=12)[0]
+    assert ablation.ambiguous and ablation.assigned == {"a": ablation.particles_after, "b": ablation.particles_after}
+
+
+def test_reach_is_the_share_of_vision_only_draws_explaining_each_contact(one_thread: None) -> None:
+    """`server.eval.reach` on the box model (x faces lo = 4 + 2 z0, hi = 8 + 2 z3, z ~ N(0, 0.5²)): voxel x = 6 needs
+    hi ≥ 6.5 (z3 ≥ −0.75, 93 % of draws, and lo ≤ 6.5, 99 %); voxel x = 9 needs z3 ≥ 0.75 (7 %)."""
+    from server.belief import ObjectInput
+    from server.eval.reach import contact_reach, markdown
+    from server.eval.replay import Step, Trial
+
+    f = Frame((0.0, 0.0, 0.0), 0.01, (16, 16, 16))
+    empty = np.zeros((16, 16, 16), dtype=bool)
+    seen = empty.copy()
+    seen[4, 4:12, 4:12] = True  # the box model's front face; the model ignores it, the depth column does not
+    near, far = (f.to_world(np.array([[x, 8, 8]])) for x in (6, 9))
+    trial = Trial(
+        "deep_box",
+        0,
+        1,
+        [ObjectInput("box", f, seen, empty)],
+        {},
+        [Step([], [near], None), Step([], [far], None)],
+        ["goal*"] * 2,
+    )
+    first, second = contact_reach(trial, BoxModel(), particles=400)
+    assert (first.observation, first.contact, second.observation, second.contact) == (1, 0, 2, 1)
+    assert 0.87 < first.reach < 0.97 and first.all_so_far == first.reach
+    assert 0.03 < second.reach < 0.12 and second.all_so_far <= second.reach
+    assert (first.behind, second.behind) == (2.0, 5.0)
+    assert "| 2 | 1 | goal* | " in markdown([first, second], "synthetic")
+    assert markdown([first, second], "synthetic").splitlines()[-1].endswith("| 5 |")

@@ -1,0 +1,98 @@
+"""server.eval.replay: the distances a replay measures are the engine's."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from server.belief.metrics import chamfer_paper
+from server.eval.replay import chamfer_paper_scene
+from shared.geometry import Frame
+
+from .eval_helpers import BoxModel
+
+
+def test_scene_paper_chamfer_equals_the_authors_metric_for_one_object() -> None:
+    frame = Frame((0.1, -0.2, 0.3), 0.01, (16, 16, 16))
+    a = np.zeros((16, 16, 16), dtype=bool)
+    b = np.zeros_like(a)
+    a[2:7, 3:9, 4:8] = True
+    b[5:12, 3:9, 2:8] = True
+    assert chamfer_paper_scene([(a, frame)], [(b, frame)]) == pytest.approx(chamfer_paper(a, b, 0.01))
+
+
+def test_scene_paper_chamfer_keeps_objects_apart() -> None:
+    f1 = Frame((0.0, 0.0, 0.0), 0.01, (9, 9, 9))
+    f2 = Frame((0.30, 0.0, 0.0), 0.01, (9, 9, 9))
+    g = np.zeros((9, 9, 9), dtype=bool)
+    g[0:3, 0:3, 0:3] = True
+    same = chamfer_paper_scene([(g, f1), (g, f2)], [(g, f1), (g, f2)])
+    assert same == 0.0
+    # both objects predicted in the first frame: the second truth is 30 cm (10 pooled cells) away
+    moved = chamfer_paper_scene([(g, f1)], [(g, f1), (g, f2)])
+    assert moved == pytest.approx(0.5 * 10 * 0.01)
+
+
+def test_measure_reuses_only_unchanged_particles_and_matches_the_engine(one_thread: None) -> None:
+    """The replay's distances are the engine's (`SceneBelief.likelihood`, `chamfer_paper`), after reuse too, on a
+    two-object scene whose frames overlap."""
+    from server.belief import ObjectInput, SceneBelief
+    from server.eval.replay import Measure, Step, Trial
+
+    frames = [Frame((0.0, 0.0, 0.0), 0.01, (16, 16, 16)), Frame((0.05, 0.03, 0.0), 0.01, (16, 16, 16))]
+    empty = np.zeros((16, 16, 16), dtype=bool)
+    objects = [ObjectInput(oid, f, empty, empty) for oid, f in zip("ab", frames, strict=True)]
+    truth = {}
+    for oid, f in zip("ab", frames, strict=True):
+        g = empty.copy()
+        g[3:10, 5:11, 4:12] = True
+        truth[oid] = (g, f)
+    far = frames[0].to_world(np.argwhere(np.ones((16, 16, 16), dtype=bool)))
+    sweep = far[far[:, 0] > 0.125]  # x voxels 13.. of frame a: free in both frames
+    contact = frames[0].to_world(np.array([[7, 8, 8], [8, 8, 8]]))
+    trial = Trial("multi", 0, 3, objects, truth, [Step([sweep], [], None), Step([], [contact], None)])
+    for method in ("clasp", "direct_edit"):
+        belief = SceneBelief(BoxModel(), method, objects, 12, seed=3)
+        measure = Measure(trial, belief)
+        measure.reset(belief)
+        computed: list[int] = []
+
+        def counted(grids: dict, inner=measure._distances, computed=computed) -> tuple[float, float]:
+            computed.append(1)
+            return inner(grids)
+
+        measure._distances = counted  # type: ignore[method-assign]
+        for k, step in enumerate([None, *trial.steps]):
+            if step is not None:
+                belief.update(step.free, step.contacts, step.true_contacts)
+            computed.clear()
+            got = measure(belief)
+            if method == "clasp" and k == 1:  # the sweep far behind the boxes moves almost no particle
+                assert len(got) > 0 and len(computed) < len(got), "unchanged particles are not measured again"
+            _, cds, _ = belief.likelihood(trial.truth_points())
+            samples = belief.samples()
+            assert sorted(got) == [row for row, _ in samples]
+            for (row, grids), cd in zip(samples, cds, strict=True):
+                assert got[row][0] == pytest.approx(cd, rel=1e-9)
+                paper = chamfer_paper_scene([(grids[o], f) for o, f in zip("ab", frames, strict=True)],
+                                            [truth["a"], truth["b"]])  # fmt: skip
+                assert got[row][1] == pytest.approx(paper, rel=1e-9)
+
+
+def test_pruned_scene_chamfer_equals_the_engines(one_thread: None) -> None:
+    """Bounding-box pruning of cross-frame neighbours never changes the value (random blobs, empty parts)."""
+    from server.belief.metrics import GridTarget, chamfer_scene
+    from server.eval.replay import chamfer_scene_pruned
+
+    rng = np.random.default_rng(7)
+    frames = [Frame((0.0, 0.0, 0.0), 0.01, (16, 16, 16)), Frame((0.093, 0.021, -0.004), 0.01, (16, 16, 16))]
+    for case in range(12):
+        parts, truth = [], []
+        for f in frames:
+            for out in (parts, truth):
+                g = rng.random((16, 16, 16)) < (0.0 if case % 5 == 0 and out is parts else 0.02)
+                out.append((g, f))
+        targets = [GridTarget(g, f) for g, f in truth]
+        want = chamfer_scene(parts, targets)
+        got = chamfer_scene_pruned(parts, targets)
+        assert got == pytest.approx(want, rel=1e-12) or (np.isinf(want) and np.isinf(got))

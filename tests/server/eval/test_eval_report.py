@@ -1,0 +1,81 @@
+"""server.eval.report, plots and run merging: RESULTS.md and the PNGs drawn from a run's CSVs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from server.eval.config import VAE_GAN_VARIANT
+from server.eval.results import read_results
+
+from .eval_helpers import png_size, small_run, write_csv
+
+
+def test_a_run_of_baselines_only_draws_its_boxes_without_warnings(tmp_path: Path) -> None:
+    """`clasp eval --methods rejection`: the ablations panel has nothing to show and says so (an empty legend is a
+    matplotlib warning on every run)."""
+    import warnings
+
+    from server.eval.plots import boxplot
+
+    rows = [("deep_box", 0, "rejection", "aab", k, 0, i, 0.01 * (i + 1), 0.01, 1) for k in (0, 1) for i in range(3)]
+    write_csv(tmp_path / "results.csv", rows)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        path = boxplot(read_results(tmp_path / "results.csv"), "deep_box", tmp_path / "cd.png")
+    assert png_size(path)[0] > 0
+
+
+def test_runs_over_different_scenes_merge_into_one_report(tmp_path: Path) -> None:
+    from server.eval.report import write_report
+    from server.eval.run import _busy_seconds, merge_runs
+
+    parts = [
+        small_run(tmp_path / scene, scene, [(obs, 0.02 - 0.005 * obs) for obs in (0, 1)], k)
+        for k, scene in enumerate(("mug", "deep_box"))
+    ]
+    merged = merge_runs(parts, tmp_path / "all")
+    assert merged["seconds"] == 180.0 and merged["config"]["scenes"] == ["mug", "deep_box"]
+    assert merged["busy_seconds"] == 180.0  # 00:00-00:02 and 00:01-00:03 overlap
+    gap = [json.loads((d / "run.json").read_text()) for d in parts]
+    gap[1]["started"], gap[1]["finished"] = "2026-01-01 00:10:00 UTC", "2026-01-01 00:11:30 UTC"
+    assert _busy_seconds(gap) == 120.0 + 90.0  # a pause between parts is not run time
+    md = write_report(tmp_path / "all").read_text()
+    assert "## mug" in md and "## deep_box" in md and "`clasp eval --scenes mug` (started" in md
+    assert "| CLASP lowers the mean CD from obs 0 to the last | deep_box | 2.00 → 1.50 cm | met |" in md
+    with pytest.raises(ValueError, match="overlap"):
+        merge_runs([parts[0], parts[0]], tmp_path / "again")
+    # a later run of another variant on a scene already run merges in, if it replayed the same recordings
+    extra = tmp_path / "extra"
+    extra.mkdir()
+    write_csv(extra / "results.csv", [("deep_box", 0, "clasp", "m_vae_gan", 0, 0, 0, 0.03, 0.01, 1)])
+    (extra / "run.json").write_text((parts[1] / "run.json").read_text())
+    for d, obs in ((parts[1], [1, 2]), (extra, [1, 3])):
+        (d / "records").mkdir()
+        lines = [{"kind": "create", "request": {"scene_id": str(d)}}] + [
+            {"kind": "observation", "observation": {"seq": k}} for k in obs
+        ]
+        (d / "records" / "deep_box_trial0.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+        (d / "trials.csv").write_text("scene,trial\ndeep_box,0\n")
+    with pytest.raises(ValueError, match="different observations"):
+        merge_runs([parts[1], extra], tmp_path / "mixed")
+    same = (parts[1] / "records" / "deep_box_trial0.jsonl").read_text()
+    (extra / "records" / "deep_box_trial0.jsonl").write_text(same)
+    merge_runs([parts[1], extra], tmp_path / "mixed")
+    assert read_results(tmp_path / "mixed" / "results.csv").variants("deep_box") == ["clasp", VAE_GAN_VARIANT]
+
+
+def test_a_replication_sets_each_verdict_beside_the_other_seeds(tmp_path: Path) -> None:
+    from server.eval.report import write_report
+
+    run = small_run(tmp_path / "run", "deep_box", [(0, 0.02), (1, 0.015)])
+    better = small_run(tmp_path / "better", "deep_box", [(0, 0.02), (1, 0.01)], seed=5)
+    worse = small_run(tmp_path / "worse", "deep_box", [(0, 0.02), (1, 0.025)], seed=7)
+    md = write_report(run, replications=[better, worse]).read_text()
+    assert "| criterion | scene | this run (seeds 0…0) | seeds 5…5 | seeds 7…7 |" in md
+    assert "- seeds 7…7: `clasp eval --scenes deep_box --seed 7` at `abc`, 1.0 min" in md
+    assert "| CLASP lowers the mean CD from obs 0 to the last | deep_box | met | met | **missed** |" in md
+    assert "2 of 3 checks give the same verdict in every run." in md  # n/a (no contacts) and the 60-minute check
+    assert "## Replication" not in write_report(run).read_text()
