@@ -228,18 +228,18 @@ def _replication(own: list[Check], cfg: dict, runs: Sequence[Path]) -> list[str]
         info = json.loads((d / "run.json").read_text())
         found = {(c.criterion, c.scene): c for c in checks(read_results(d / "results.csv"), info)}
         others.append((info, found))
-    lines = ["", "## Replication", ""]
-    lines += [
+    lines = [
+        "",
+        "## Replication",
+        "",
         "The checks above beside the same checks on other runs (drawn with `clasp eval --report-only --output "
         "THIS --replication OTHER`, from each run's CSVs):",
         "",
-    ]
-    for i, _ in others:
-        lines.append(
+        *(
             f"- {_seeds(i['config'])}: `{i.get('command', 'clasp eval')}` at `{i['commit']}`, "
             f"{i.get('seconds', 0) / 60:.1f} min"
-        )
-    lines += [
+            for i, _ in others
+        ),
         "",
         f"| criterion | scene | this run ({_seeds(cfg)}) | "
         + " | ".join(_seeds(i["config"]) for i, _ in others)
