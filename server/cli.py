@@ -86,6 +86,11 @@ def train(
     output: str = typer.Option(None, help="directory for <name>.safetensors + .json (default: server/weights)"),
     runs: str = typer.Option("runs", help="checkpoints go to <runs>/<name>/"),
     resume: bool = typer.Option(False, help="continue from <runs>/<name>/checkpoint.* with the same schedule"),
+    init: str = typer.Option(
+        None,
+        help="start from a trained model's weights, e.g. server/weights/mug.safetensors (same --network and"
+        " --config; new Adam state and schedule; its projection settings carry over)",
+    ),
     batch_size: int = typer.Option(16),
     lr: float = typer.Option(None, help="peak learning rate (default 2e-3 PSSNet, 1e-4 VAE_GAN generator)"),
     seed: int = typer.Option(0),
@@ -119,6 +124,7 @@ def train(
         threads=threads,
         runs=runs,
         resume=resume,
+        init=init,
         eval_boxes=eval_shapes,
     )
     if output is not None:

@@ -3,7 +3,9 @@
 A run lives in `runs/<name>/`: `checkpoint.safetensors` (model and Adam state, as tensors) and `checkpoint.json`
 (step, elapsed seconds, arguments), rewritten atomically every `checkpoint_seconds`, so `--resume` continues the
 same schedule after a crash: data is a pure function of (seed, step) and the learning-rate schedule is a function
-of progress (steps done, or seconds spent for a `--minutes` budget). The finished model goes to
+of progress (steps done, or seconds spent for a `--minutes` budget). `--init` starts a new run (fresh Adam state
+and schedule) from a finished model's weights instead, to train it longer without retraining from scratch; the
+model's tuned projection settings carry over, since they belong to the same network. The finished model goes to
 `<output>/<name>.safetensors` + `.json` with the held-out metrics measured on the stored (float16) weights.
 """
 
@@ -23,7 +25,7 @@ from safetensors.torch import load_file, save_file
 from torch import Tensor
 
 from server.data import ShapeBatch, get_dataset
-from server.models import WEIGHTS_DIR, ShapeModel, build_net, load_model, save_model
+from server.models import WEIGHTS_DIR, ShapeModel, build_net, inference_net, load_model, save_model
 
 EVAL_SEED = 1_000_003  # held-out stream: disjoint from every training seed used here
 
@@ -46,6 +48,7 @@ class TrainArgs:
     output: str = str(WEIGHTS_DIR)
     runs: str = "runs"
     resume: bool = False
+    init: str | None = None  # <dir>/<name>.safetensors of a trained model with the same network and config
     checkpoint_seconds: float = 120.0
     eval_boxes: int = 1000
     eval_samples: int = 10
@@ -208,6 +211,21 @@ def _pssnet_step(net, opts, batch: ShapeBatch, args: TrainArgs, lr: float) -> di
     return {k: float(v.detach()) for k, v in losses.items()}
 
 
+def warm_start(net: torch.nn.Module, network: str, weights: Path) -> dict:
+    """Copy a finished model's weights (stored at float16) into `net`; returns the metadata the new model inherits.
+
+    The configs must be equal, not just the tensor shapes: a flag such as `coord_channels` changes what a weight means.
+    """
+    if weights.suffix != ".safetensors":
+        raise ValueError(f"--init wants <dir>/<name>.safetensors (with its .json beside it), got {weights}")
+    start = load_model(weights.stem, weights.parent)
+    if start.network != network or start.config.to_dict() != inference_net(network, net).config.to_dict():
+        raise ValueError(f"--init {weights}: its network or config differs from this run's {network} --config")
+    inference_net(network, net).load_state_dict(start.net.state_dict())
+    origin = {k: start.meta.get(k) for k in ("git_commit", "steps", "train_minutes", "train_args")}
+    return {"projection": start.projection, "init": {"weights": str(weights), **origin}}
+
+
 def train(args: TrainArgs) -> dict:
     """Run (or resume) one training job to its budget, then evaluate and write the model. Returns the JSON doc."""
     if (args.minutes is None) == (args.steps is None):
@@ -225,6 +243,9 @@ def train(args: TrainArgs) -> dict:
             return {"g": torch.optim.Adam(n.parameters(), lr=a.lr)}
 
         train_step = _pssnet_step
+    meta: dict = {}
+    if args.init is not None:
+        meta = warm_start(net, args.network, Path(args.init))
     opts = make_optimizers(net, args)
     run = Path(args.runs) / args.name
     step, elapsed = 0, 0.0
@@ -270,7 +291,7 @@ def train(args: TrainArgs) -> dict:
             last_ckpt = time.monotonic()
     bar.close()
     save_checkpoint(run, net, opts, {"step": step, "elapsed": elapsed, "args": asdict(args), "ema": ema})
-    meta = {
+    meta |= {
         "dataset": args.dataset,
         "config_name": args.config,
         "seed": args.seed,

@@ -52,6 +52,17 @@ def test_resume_continues_the_same_run(tmp_path) -> None:
     assert doc["steps"] == 3
 
 
+def test_init_starts_from_a_trained_model(tmp_path) -> None:
+    train(tiny_args(tmp_path, steps=2))
+    start = tmp_path / "w" / "t.safetensors"
+    doc = train(tiny_args(tmp_path, name="u", steps=1, lr=1e-12, init=str(start)))
+    assert doc["init"]["weights"] == str(start) and doc["init"]["steps"] == 2 and doc["steps"] == 1
+    before, after = load_model("t", tmp_path / "w").net.state_dict(), load_model("u", tmp_path / "w").net.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)  # one step at lr 1e-12 moves nothing at float16
+    with pytest.raises(ValueError, match="differs"):
+        train(tiny_args(tmp_path, name="v", network="vae_gan", lr=1e-4, init=str(start)))
+
+
 def test_vae_gan_and_mug_train(tmp_path) -> None:
     doc = train(tiny_args(tmp_path, network="vae_gan", name="g", steps=1, lr=1e-4))
     assert doc["network"] == "vae_gan" and load_model("g", tmp_path / "w").config.box_size == 0
