@@ -6,8 +6,9 @@
 - `replay`: stage two, the same observations replayed into a fresh belief per variant, one CSV row per particle;
 - `run`: the whole run (trial-major, optional worker processes, a progress bar), streaming CSVs;
 - `results`, `plots`, `report`: statistics, the paper-style PNGs and RESULTS.md with the acceptance checks.
-- `course`, `reach`, `ambiguity`: diagnostics run on recorded trials (`python -m server.eval.NAME RECORD…`): each
-  method's course, how many vision-only draws explain each contact, which contacts more than one object explains.
+- `course`, `reach`, `ambiguity`, `contacts`: diagnostics run on recorded trials (`python -m server.eval.NAME
+  RECORD…`): each method's course, how many vision-only draws explain each contact, which contacts more than one
+  object explains, where the particles explain each contact and how large their shapes are.
 """
 
 from server.eval.config import SCENE_MODELS, VARIANTS, EvalConfig, quick_config

@@ -20,7 +20,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from server.eval.replay import Trial, load_record, record_networks, record_parser
+from server.eval.replay import Trial, record_main
 
 
 @dataclass(frozen=True)
@@ -92,18 +92,12 @@ def markdown(rows: Sequence[ContactAmbiguity], label: str) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Print the ambiguity table of each record for each method."""
-    parser = record_parser(__doc__, 30, methods=True)
-    args = parser.parse_args(argv)
-    import torch
 
-    torch.set_num_threads(1)  # as the eval runs: tiny convolutions on a shared 2-core machine
-    for path in args.records:
-        trial = load_record(path)
-        model = record_networks(trial, args.model)[0]
-        for method in args.method or ["clasp"]:
-            rows = contact_ambiguity(trial, model, method, args.particles)
-            print(markdown(rows, f"{path.name}: {method}, {args.particles} particles"), end="\n\n", flush=True)
-    return 0
+    def table(trial: Trial, models: list[Any], method: str | None, particles: int, name: str) -> str:
+        rows = contact_ambiguity(trial, models, method or "clasp", particles)
+        return markdown(rows, f"{name}: {method}, {particles} particles")
+
+    return record_main(__doc__, 30, table, argv)
 
 
 if __name__ == "__main__":

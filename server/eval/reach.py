@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from server.eval.replay import Trial, load_record, record_networks, record_parser
+from server.eval.replay import Trial, record_main
 
 
 @dataclass(frozen=True)
@@ -93,16 +93,11 @@ def markdown(rows: Sequence[ContactReach], label: str) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Print the reach table of each record."""
-    parser = record_parser(__doc__, 100, methods=False)
-    args = parser.parse_args(argv)
-    import torch
 
-    torch.set_num_threads(1)
-    for path in args.records:
-        trial = load_record(path)
-        rows = contact_reach(trial, record_networks(trial, args.model)[0], args.particles)
-        print(markdown(rows, f"{path.name}: {args.particles} vision-only draws"), end="\n\n", flush=True)
-    return 0
+    def table(trial: Trial, models: list[Any], method: str | None, particles: int, name: str) -> str:
+        return markdown(contact_reach(trial, models, particles), f"{name}: {particles} vision-only draws")
+
+    return record_main(__doc__, 100, table, argv, methods=False)
 
 
 if __name__ == "__main__":

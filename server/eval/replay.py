@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import argparse
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -98,7 +98,7 @@ def load_record(path: Path) -> Trial:
 
 
 def record_parser(doc: str, particles: int, methods: bool = False) -> argparse.ArgumentParser:
-    """The command line the diagnostics on records share (`course`, `reach`, `ambiguity`)."""
+    """The command line the diagnostics on records share (`course`, `reach`, `ambiguity`, `contacts`)."""
     parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     parser.add_argument("records", nargs="+", type=Path, help="sim driver records (clasp eval's records/*.jsonl)")
     if methods:
@@ -108,6 +108,27 @@ def record_parser(doc: str, particles: int, methods: bool = False) -> argparse.A
         "--model", help="network of every object (default: the record's own, as the eval's PSSNet variants use them)"
     )
     return parser
+
+
+def record_main(
+    doc: str,
+    particles: int,
+    table: Callable[[Trial, list[Any], str | None, int, str], str],
+    argv: Sequence[str] | None,
+    methods: bool = True,
+) -> int:
+    """A record diagnostic's command line: print `table(trial, networks, method, particles, file name)` for each
+    record (and each `--method`, default clasp; None without methods), with one torch thread as the eval's workers."""
+    args = record_parser(doc, particles, methods=methods).parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)  # tiny convolutions on a shared 2-core machine; float sums as the eval ordered them
+    for path in args.records:
+        trial = load_record(path)
+        models = record_networks(trial, args.model)[0]
+        for method in (args.method or ["clasp"]) if methods else [None]:
+            print(table(trial, models, method, args.particles, path.name), end="\n\n", flush=True)
+    return 0
 
 
 def record_networks(trial: Trial, override: str | None = None) -> tuple[list[Any], str]:

@@ -1,4 +1,4 @@
-"""The record diagnostics: course, ambiguity and reach replay a recorded trial."""
+"""The record diagnostics: course, ambiguity, reach and contacts replay a recorded trial."""
 
 from __future__ import annotations
 
@@ -96,3 +96,48 @@ def test_reach_is_the_share_of_vision_only_draws_explaining_each_contact(one_thr
     assert (first.behind, second.behind) == (2.0, 5.0)
     assert "| 2 | 1 | goal* | " in markdown([first, second], "synthetic")
     assert markdown([first, second], "synthetic").splitlines()[-1].endswith("| 5 |")
+
+
+def test_contacts_says_where_the_particles_explain_each_contact(one_thread: None) -> None:
+    """`server.eval.contacts` on the box model (x faces 4 … 8 at the prior's mean) against a truth 2 voxels deeper:
+    a contact on the truth's voxel x = 9 is explained there (distance 0); one at x = 10, a voxel behind the truth,
+    is explained a voxel away from it; explaining them makes the boxes deeper than vision's."""
+    from server.belief import ObjectInput
+    from server.eval.contacts import contact_fit, markdown
+    from server.eval.replay import Step, Trial
+
+    f = Frame((0.0, 0.0, 0.0), 0.01, (16, 16, 16))
+    empty = np.zeros((16, 16, 16), dtype=bool)
+    seen, truth = empty.copy(), empty.copy()
+    seen[4, 4:12, 4:12] = True
+    truth[4:10, 4:12, 4:12] = True
+    on, behind = (f.to_world(np.array([[x, 8, 8]])) for x in (9, 10))
+    steps = [Step([], [on], None), Step([], [behind], None)]
+    trial = Trial("deep_box", 0, 1, [ObjectInput("box", f, seen, empty)], {"box": (truth, f)}, steps, ["goal*"] * 2)
+    rows, vision = contact_fit(trial, BoxModel(), "clasp", particles=40)
+    assert [(r.observation, r.contact) for r in rows] == [(1, 0), (2, 0), (2, 1)]
+    first, again, second = rows
+    assert (first.chs, first.chs_true, first.distance, first.shape.truth) == (1, 1, 0.0, 384)
+    assert first.alive > 0 and first.in_chs == 1
+    assert (second.chs, second.chs_true) == (1, 0) and second.alive > 0 and second.distance == pytest.approx(1.0)
+    assert again.distance == 0.0 and again.chs_true == 1  # the first contact, still explained on the truth
+    assert 200 <= vision["box"].volume <= 320 and second.shape.volume > first.shape.volume > vision["box"].volume
+    table = markdown(rows, vision, "synthetic")
+    assert "| vision only | voxels |" in table and "| 2 | 1 | box |" in table
+
+
+def test_shape_fit_counts_a_filled_cavity_apart_from_what_lies_outside() -> None:
+    """A solid cube decoded for a hollow one: its 8 cavity voxels are extra inside the truth's box; a voxel beside
+    the cube is extra too, but outside it."""
+    from server.eval.contacts import shape_fit
+
+    shell = np.zeros((8, 8, 8), dtype=bool)
+    shell[2:6, 2:6, 2:6] = True
+    shell[3:5, 3:5, 3:5] = False  # 64 − 8 = 56 voxels around a 2³ cavity
+    solid = np.zeros_like(shell)
+    solid[2:6, 2:6, 2:6] = True
+    beside = solid.copy()
+    beside[7, 0, 0] = True
+    fit = shape_fit([solid, beside, beside], shell)
+    assert (fit.volume, fit.true, fit.extra_in_box, fit.truth) == (65, 56, 8, 56)
+    assert shape_fit([], shell).volume == 0.0
