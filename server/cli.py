@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import typer
 
 app = typer.Typer(
@@ -111,6 +113,8 @@ def train(
         return
     if (minutes is None) == (steps is None):
         raise typer.BadParameter("give exactly one of --minutes or --steps")
+    if init is not None and not (init.endswith(".safetensors") and Path(init).is_file()):
+        raise typer.BadParameter(f"--init {init}: no such <dir>/<name>.safetensors")
     args = TrainArgs(
         dataset=dataset,
         network=network,
@@ -140,7 +144,6 @@ def models(
 ) -> None:
     """List the shipped, trained models."""
     import json
-    from pathlib import Path
 
     from server.models import load_model, shipped_models
 
@@ -232,7 +235,6 @@ def sim(
     ),
 ) -> None:
     """Run the simulated KUKA iiwa against a running belief server, printing a row per observation."""
-    from pathlib import Path
 
     from sim_driver.demo import run_sim
 
@@ -281,7 +283,6 @@ def demo(
     particles: int = typer.Option(30, help="particles of the scene (few, so it runs in minutes on a CPU)"),
 ) -> None:
     """Start a server and the simulated robot, and show the belief improving (table, summary.json, PNGs)."""
-    from pathlib import Path
 
     from sim_driver.demo import demo as run_demo
 
@@ -341,7 +342,6 @@ def evaluate(
     observations for every method and network, write results.csv, boxplots, likelihood plots and RESULTS.md."""
     import shlex
     import sys
-    from pathlib import Path
 
     out = Path(output)
     if (merge or replication) and not report_only:

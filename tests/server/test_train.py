@@ -79,6 +79,8 @@ def test_cli_train(tmp_path) -> None:
     assert (out / "c.safetensors").exists() and json.loads((out / "c.json").read_text())["steps"] == 1
     bad = CliRunner().invoke(app, ["train", "--config", "tiny", "--output", str(out)])
     assert bad.exit_code != 0  # neither --minutes nor --steps
+    missing = CliRunner().invoke(app, [*argv, "--init", str(out / "nothing.safetensors")])
+    assert missing.exit_code == 2 and "wrote" not in missing.output  # refused before any training
 
 
 def test_schedule_warms_up_then_decays() -> None:
