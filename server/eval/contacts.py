@@ -85,7 +85,8 @@ def contact_fit(
     from server.belief import SceneBelief
 
     belief = SceneBelief(model, method, trial.objects, particles, seed=trial.seed)
-    true_points = {oid: trial.truth_points().get(oid, np.zeros((0, 3))) for oid in belief.object_ids}
+    known = trial.truth_points()
+    true_points = {oid: known.get(oid, np.zeros((0, 3))) for oid in belief.object_ids}
     truth = {oid: belief.voxelize(oid, p) for oid, p in true_points.items()}  # in the belief's frames
     vision = {oid: shape_fit([g[oid] for _, g in belief.samples()], truth[oid]) for oid in belief.object_ids}
     out: list[ContactFit] = []
