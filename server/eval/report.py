@@ -337,7 +337,10 @@ def write_report(output: Path, prefix: str = "eval_", replications: Sequence[Pat
         "shapes, so every trial weighs alike: pooled, a method that loses its particles in a hard trial looks "
         "better for having less of that trial in its mean; it also gives the per-trial differences and how many "
         "trials go each way. One trial's course for any methods, replayed from its record: `python -m "
-        "server.eval.course RUN/records/SCENE_trialN.jsonl --method clasp --method …`.",
+        "server.eval.course RUN/records/SCENE_trialN.jsonl --method clasp --method …`; the share of vision-only "
+        "draws that explain each contact: `server.eval.reach`; which objects can explain each contact: "
+        "`server.eval.ambiguity`; where the particles explain each contact and where their shapes err: "
+        "`server.eval.contacts` (each takes the same record).",
         "",
         "## Acceptance checks",
         "",
