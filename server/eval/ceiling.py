@@ -1,0 +1,150 @@
+"""How well pybullet_data's mesh mug can be fitted at three levels, to tell which one limits a completion of it.
+
+- family: the best IoU of random draws of the procedural mugs the network was trained on (`server.data.mug`), each
+  placed where its bounding box's centre meets the target's (±1 voxel per axis). Low here: no network trained on
+  the family could decode the mesh mug.
+- decoder: the best IoU the network's decoder reaches from any latent, found by fitting the latent (Adam, from
+  each of the vision draws) to the whole true grid under the training's weighted BCE. Low here but not above: the
+  decoder cannot draw the shape however good the latent.
+- vision: the best of the vision draws themselves (the network's best-of-N decode, as `clasp models` reports it).
+
+    python -m server.eval.ceiling --model mug --draws 10000 --rotations 8
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from dataclasses import dataclass
+from itertools import product
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+SHIFTS = np.array(list(product((-1, 0, 1), repeat=3)))  # (27, 3) around the bbox-centre alignment
+
+
+@dataclass(frozen=True)
+class Fit:
+    iou: float
+    index: int  # which candidate
+    shift: tuple[int, int, int]  # voxels the candidate was moved by to meet the target
+
+
+def aligned_iou(candidate: np.ndarray, target: np.ndarray) -> tuple[float, tuple[int, int, int]]:
+    """Best IoU of `candidate` moved onto `target` (both (R, R, R) bool): bounding-box centres aligned, then ±1."""
+    c, t = np.argwhere(candidate), np.argwhere(target)
+    if not len(c) or not len(t):
+        return 0.0, (0, 0, 0)
+    base = np.round((t.min(0) + t.max(0)) / 2 - (c.min(0) + c.max(0)) / 2).astype(np.int64)
+    moved = c[None] + (base + SHIFTS)[:, None]  # (27, n, 3)
+    inside = ((moved >= 0) & (moved < np.array(target.shape))).all(2)
+    hit = np.zeros(inside.shape, dtype=bool)
+    hit[inside] = target[tuple(moved[inside].T)]
+    inter = hit.sum(1)
+    iou = inter / (len(c) + len(t) - inter)
+    k = int(iou.argmax())
+    return float(iou[k]), tuple(int(v) for v in base + SHIFTS[k])
+
+
+def family_fit(target: np.ndarray, candidates: np.ndarray) -> Fit:
+    """The candidate grid ((n, R, R, R) bool) that best covers `target`, and its IoU."""
+    best = Fit(0.0, -1, (0, 0, 0))
+    for i, grid in enumerate(candidates):
+        iou, shift = aligned_iou(grid, target)
+        if iou > best.iou:
+            best = Fit(iou, i, shift)
+    return best
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(..., R, R, R) bool against (R, R, R) bool -> (...) IoU in place (no alignment)."""
+    axes = (-3, -2, -1)
+    return (a & b).sum(axes) / np.maximum((a | b).sum(axes), 1)
+
+
+def decoder_fit(model: Any, target: np.ndarray, z0: torch.Tensor, steps: int = 300, lr: float = 0.05) -> np.ndarray:
+    """(B,) IoU of the decodes after fitting each start latent `z0` (B, L) to `target` for `steps` Adam steps, under
+    the weighted BCE the network was trained with (its `pos_weight`)."""
+    truth = torch.as_tensor(target, dtype=torch.float32, device=z0.device).expand(len(z0), *target.shape)
+    pos_weight = torch.tensor(float(getattr(model.config, "pos_weight", 1.0)), device=z0.device)
+    z = z0.detach().clone().requires_grad_(True)
+    opt = torch.optim.Adam([z], lr=lr)
+    for _ in range(steps):
+        bce = F.binary_cross_entropy_with_logits(model.decode(z), truth, pos_weight=pos_weight, reduction="none")
+        opt.zero_grad()
+        bce.mean((1, 2, 3)).sum().backward()  # a sum: each start's gradient is its own
+        opt.step()
+    with torch.no_grad():
+        return iou(torch.sigmoid(model.decode(z)).cpu().numpy() >= 0.5, target)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Print, per yaw of the mesh mug, the three ceilings' IoU (and the family's best member)."""
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--model", default="mug", help="shipped network whose decoder and vision draws are measured")
+    parser.add_argument("--draws", type=int, default=10000, help="procedural mugs drawn (the same for every yaw)")
+    parser.add_argument("--rotations", type=int, default=8, help="yaws of the mesh mug, evenly spaced")
+    parser.add_argument("--samples", type=int, default=10, help="vision draws per yaw, each also a decoder-fit start")
+    parser.add_argument("--steps", type=int, default=300, help="Adam steps of each decoder fit")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    from tqdm import tqdm
+
+    from server.data import make_batch
+    from server.data.mug import rasterise, sample_params
+    from server.data.voxelize import pybullet_mug_grids
+    from server.models import load_model
+
+    model = load_model(args.model)
+    targets = pybullet_mug_grids(model.resolution, rotations=args.rotations)
+    if targets is None:
+        parser.error("pybullet_data is not installed: there is no mesh mug to fit")
+    params = sample_params(np.random.default_rng(args.seed), args.draws)
+    params["shift"][:] = 0  # placement is the alignment's job
+    family = [Fit(0.0, -1, (0, 0, 0))] * len(targets)
+    chunk = 500
+    with tqdm(total=args.draws + len(targets), desc="ceilings", unit="mug") as bar:
+        for s in range(0, args.draws, chunk):
+            grids = rasterise({k: v[s : s + chunk] for k, v in params.items()})
+            for y, target in enumerate(targets):
+                fit = family_fit(target, grids)
+                if fit.iou > family[y].iou:
+                    family[y] = Fit(fit.iou, s + fit.index, fit.shift)
+            bar.update(len(grids))
+        view = make_batch(targets, np.random.default_rng(args.seed), noise=True)  # the sensor model, with its noise
+        gen = torch.Generator().manual_seed(args.seed)
+        vision, decoder = [], []
+        for y, target in enumerate(targets):
+            with torch.no_grad():
+                mean, logvar = model.encode(view.known_occupied[y : y + 1], view.known_free[y : y + 1])
+                eps = torch.randn(args.samples, mean.shape[1], generator=gen)
+                z0 = (mean + torch.exp(0.5 * logvar) * eps).to(model.device)
+                vision.append(iou(torch.sigmoid(model.decode(z0)).cpu().numpy() >= 0.5, target))
+            decoder.append(decoder_fit(model, target, z0, args.steps))
+            bar.update(1)
+    names = ["outer", "wall", "height", "bottom", "major", "minor"]
+    print(
+        f"\npybullet_data's mug: {args.draws} procedural mugs (seed {args.seed}); `{args.model}`'s decoder fitted "
+        f"from {args.samples} vision draws, {args.steps} steps\n"
+    )
+    print("| yaw | mesh voxels | family | decoder | vision (best of draws) | family's best: " + ", ".join(names) + " |")
+    print("|---:|---:|---:|---:|---:|---|")
+    for y, target in enumerate(targets):
+        f = family[y]
+        shape = ", ".join(f"{params[n][f.index]:.2f}" for n in names)
+        print(
+            f"| {360 * y / len(targets):.0f}° | {int(target.sum())} | {f.iou:.3f} | {decoder[y].max():.3f} | "
+            f"{vision[y].max():.3f} | {shape} |"
+        )
+    print(
+        f"\nmean over yaws: family {np.mean([f.iou for f in family]):.3f}, decoder "
+        f"{np.mean([d.max() for d in decoder]):.3f}, vision {np.mean([v.max() for v in vision]):.3f}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
