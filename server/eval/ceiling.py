@@ -17,6 +17,7 @@ import argparse
 from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import product
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -85,6 +86,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Print, per yaw of the mesh mug, the three ceilings' IoU (and the family's best member)."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", default="mug", help="shipped network whose decoder and vision draws are measured")
+    parser.add_argument("--weights-dir", type=Path, default=None, help="where --model is (default: the shipped)")
     parser.add_argument("--draws", type=int, default=10000, help="procedural mugs drawn (the same for every yaw)")
     parser.add_argument("--rotations", type=int, default=8, help="yaws of the mesh mug, evenly spaced")
     parser.add_argument("--samples", type=int, default=10, help="vision draws per yaw, each also a decoder-fit start")
@@ -98,7 +100,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from server.data.voxelize import pybullet_mug_grids
     from server.models import load_model
 
-    model = load_model(args.model)
+    model = load_model(args.model, args.weights_dir)
     targets = pybullet_mug_grids(model.resolution, rotations=args.rotations)
     if targets is None:
         parser.error("pybullet_data is not installed: there is no mesh mug to fit")

@@ -44,6 +44,7 @@ class PSSNetConfig:
     surface_moments: bool = False  # give the encoder head the seen surface's voxel count and mean/std coordinates
     box_render: bool = True  # feed the rendered soft box to each decoder stage
     box_tau: float = 0.5  # render edge softness in voxels: sharp enough for 1-voxel IoU, soft enough for gradients
+    box_bias: bool = True  # with box_render, also add the scaled soft box to the output logits (start as the box)
     pos_weight: float = 3.0  # BCE weight on occupied voxels: measured here to lift recall and IoU for thin boxes
     surface_weight: float = 1.0  # extra BCE weight on the truth's visible surface (first hits along +x): under 2-voxel
     # depth noise the seen face's x is uncertain, and losing it costs the belief its one certain evidence
@@ -80,6 +81,9 @@ CONFIGS: dict[str, PSSNetConfig] = {
     # the shipped mug: the cpu config with the seen surface weighted 4× (aab trained this way recalled more of the
     # seen face, 0.84 vs 0.78, but its latent projected far worse)
     "cpu_surface": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, surface_weight=4.0),
+    # cpu_surface without the box bias on the output logits (the stages still read the rendered box): inside a mug's
+    # box the shipped mug starts 4.46 logits towards occupied, against its cavity (docs/MODELS.md, the mesh mug)
+    "cpu_surface_nobias": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, surface_weight=4.0, box_bias=False),
     # the cpu config with the decoder trained on a box as wrong as the encoder's (about ±1 voxel, measured on the
     # shipped aab, whose front face lands one voxel too deep on 22 % of held-out boxes and so misses the whole seen
     # face). Measured on aab (docs/MODELS.md): visible recall 0.78 -> 0.81 but best-of-10 IoU 0.82 -> 0.76; not shipped
@@ -248,10 +252,12 @@ class Decoder(nn.Module):
         self.ups = nn.ModuleList(
             nn.ConvTranspose3d(a + self.extra, b, 2, stride=2) for a, b in itertools.pairwise(self.chans)
         )
-        if self.extra:
+        if self.extra and config.box_bias:
             # start as "the rendered box" (logit about ±4 next to the faces, saturating at ±8 away from them), so
             # training refines a box rather than noise, and the empty bulk of the grid costs almost no loss
             self.box_scale = nn.Parameter(torch.tensor(8.0))
+        elif self.extra:  # no bias: a fixed 0, so every decode path (server.belief.decode, .sparse) stays one
+            self.register_buffer("box_scale", torch.tensor(0.0))
 
     def forward(self, z: Tensor, box_grad_tau: float = 0.0) -> Tensor:
         """`box_grad_tau` (fine voxels): the render's surrogate gradient width, see `box_step`."""

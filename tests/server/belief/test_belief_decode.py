@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from server.belief.decode import _fast_decoder, occupied
 from server.models import build_untrained
 
 
-def test_fast_decode_equals_model_decode() -> None:
-    model = build_untrained("pssnet", "tiny")
+@pytest.mark.parametrize("config", ["tiny", "cpu_surface_nobias"])
+def test_fast_decode_equals_model_decode(config: str) -> None:
+    model = build_untrained("pssnet", config)
     assert _fast_decoder(model) is not None  # the shipped architecture takes the fast path
     z = torch.randn(9, model.latent_size, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():

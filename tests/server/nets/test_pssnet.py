@@ -159,3 +159,21 @@ def test_surface_moments_reach_the_encoder_head(batch) -> None:
     _, losses = net(x, batch.occupied, batch.box)
     losses["loss"].backward()
     assert net.encoder.head.weight.grad[:, -7:].abs().sum() > 0
+
+
+def test_without_the_box_bias_the_logits_lose_exactly_the_scaled_box(batch) -> None:
+    """box_bias=False keeps the rendered box as every stage's input but drops β(2·box − 1) from the output logits,
+    with nothing left to train in its place."""
+    torch.manual_seed(0)
+    with_bias = PSSNet(get_config("tiny"))
+    cfg = get_config("tiny")
+    cfg.box_bias = False
+    without = PSSNet(cfg)
+    missing, unexpected = without.load_state_dict(with_bias.state_dict(), strict=False)
+    assert not missing and not unexpected  # the same tensors; box_scale is a fixed 0 buffer here
+    without.decoder.box_scale.zero_()
+    assert "decoder.box_scale" not in dict(without.named_parameters())
+    z, _ = with_bias.encode(batch.inputs())
+    box = render_box(z[:, -24:], 64, cfg.box_tau)[:, 0]
+    beta = with_bias.decoder.box_scale
+    torch.testing.assert_close(without.decode(z), with_bias.decode(z) - beta * (2 * box - 1), rtol=1e-5, atol=1e-4)
