@@ -118,13 +118,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             bar.update(len(grids))
         view = make_batch(targets, np.random.default_rng(args.seed), noise=True)  # the sensor model, with its noise
         gen = torch.Generator().manual_seed(args.seed)
-        vision, decoder = [], []
+        vision, decoder, voxels = [], [], []
         for y, target in enumerate(targets):
             with torch.no_grad():
                 mean, logvar = model.encode(view.known_occupied[y : y + 1], view.known_free[y : y + 1])
                 eps = torch.randn(args.samples, mean.shape[1], generator=gen)
                 z0 = (mean + torch.exp(0.5 * logvar) * eps).to(model.device)
-                vision.append(iou(torch.sigmoid(model.decode(z0)).cpu().numpy() >= 0.5, target))
+                decoded = torch.sigmoid(model.decode(z0)).cpu().numpy() >= 0.5
+                vision.append(iou(decoded, target))
+                voxels.append(decoded.sum((1, 2, 3)).mean())
             decoder.append(decoder_fit(model, target, z0, args.steps))
             bar.update(1)
     names = ["outer", "wall", "height", "bottom", "major", "minor"]
@@ -132,18 +134,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"\npybullet_data's mug: {args.draws} procedural mugs (seed {args.seed}); `{args.model}`'s decoder fitted "
         f"from {args.samples} vision draws, {args.steps} steps\n"
     )
-    print("| yaw | mesh voxels | family | decoder | vision (best of draws) | family's best: " + ", ".join(names) + " |")
-    print("|---:|---:|---:|---:|---:|---|")
+    print(
+        "| yaw | mesh voxels | family | decoder | vision (best of draws) | vision draws' voxels (mean) | "
+        "family's best: " + ", ".join(names) + " |"
+    )
+    print("|---:|---:|---:|---:|---:|---:|---|")
     for y, target in enumerate(targets):
         f = family[y]
         shape = ", ".join(f"{params[n][f.index]:.2f}" for n in names)
         print(
             f"| {360 * y / len(targets):.0f}° | {int(target.sum())} | {f.iou:.3f} | {decoder[y].max():.3f} | "
-            f"{vision[y].max():.3f} | {shape} |"
+            f"{vision[y].max():.3f} | {voxels[y]:.0f} | {shape} |"
         )
     print(
         f"\nmean over yaws: family {np.mean([f.iou for f in family]):.3f}, decoder "
-        f"{np.mean([d.max() for d in decoder]):.3f}, vision {np.mean([v.max() for v in vision]):.3f}"
+        f"{np.mean([d.max() for d in decoder]):.3f}, vision {np.mean([v.max() for v in vision]):.3f}; the draws decode "
+        f"{np.mean(voxels):.0f} voxels for the mesh mug's {np.mean([t.sum() for t in targets]):.0f}"
     )
     return 0
 

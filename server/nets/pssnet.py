@@ -239,7 +239,8 @@ class Encoder(nn.Module):
 class Decoder(nn.Module):
     """(B, L) -> logits (B, R, R, R): Dense to 4³, then four 2×2×2 stride-2 transposed convs, the last one straight
     to 1-channel logits at 64³ (a full-resolution feature stage with a 3³ output conv cost 5× more on CPU). With
-    `box_render`, the soft box is an extra input channel of each stage and, scaled, a bias on the output logits."""
+    `box_render`, the soft box is an extra input channel of each stage and (with `box_bias`), scaled, a bias on the
+    output logits."""
 
     def __init__(self, config: PSSNetConfig) -> None:
         super().__init__()

@@ -57,5 +57,5 @@ def test_cli_prints_the_three_ceilings_per_yaw(capsys) -> None:
     for row in rows:
         family, decoder, vision = (float(row[k]) for k in (3, 4, 5))
         assert 0.3 < family <= 1.0  # 40 random mugs already overlap the mesh mug substantially
-        assert 0.0 < vision <= 1.0 and 0.0 < decoder <= 1.0
+        assert 0.0 < vision <= 1.0 and 0.0 < decoder <= 1.0 and float(row[6]) > 0
     assert "mean over yaws" in out
