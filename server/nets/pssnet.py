@@ -81,8 +81,9 @@ CONFIGS: dict[str, PSSNetConfig] = {
     # the shipped mug: the cpu config with the seen surface weighted 4× (aab trained this way recalled more of the
     # seen face, 0.84 vs 0.78, but its latent projected far worse)
     "cpu_surface": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, surface_weight=4.0),
-    # cpu_surface without the box bias on the output logits (the stages still read the rendered box): inside a mug's
-    # box the shipped mug starts 4.46 logits towards occupied, against its cavity (docs/MODELS.md, the mesh mug)
+    # cpu_surface without the box bias on the output logits (the stages still read the rendered box). Measured on mug
+    # against cpu_surface at the same budget (docs/MODELS.md): shapes fuller, not emptier (1193 vs 1077 voxels for
+    # the mesh mug's 544), best-of-10 IoU 0.413 vs 0.429; not shipped
     "cpu_surface_nobias": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, surface_weight=4.0, box_bias=False),
     # the cpu config with the decoder trained on a box as wrong as the encoder's (about ±1 voxel, measured on the
     # shipped aab, whose front face lands one voxel too deep on 22 % of held-out boxes and so misses the whole seen
