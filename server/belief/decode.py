@@ -58,7 +58,7 @@ def _logits(dec, z: Tensor) -> Tensor:
     box = z[:, -c.box_size :].float()
     for up in dec.ups[:-1]:
         x = torch.cat([x, render_box(box, x.shape[-1], c.box_tau * x.shape[-1] / r).to(x.dtype)], 1)
-        x = F.relu(F.conv_transpose3d(x, up.weight, up.bias, stride=2))
+        x = F.relu(up(x))
     h = x.shape[-1]
     x = torch.cat([x, render_box(box, h, c.box_tau * h / r).to(x.dtype)], 1)  # (B, C, h, h, h)
     up = dec.ups[-1]

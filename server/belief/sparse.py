@@ -100,8 +100,9 @@ class SparseDecode:
             self.slot = slot  # (S, 27): column of each neighbour; N (one past the end) is the zero column
         else:
             needed = idx
-        n_ups = len(decoder.ups)
-        self.n_sparse = max(1, min(sparse_levels, n_ups))
+        # only the finest run of 2×2×2 levels is an octree; coarser overlapping ones (`overlap_levels`) stay dense
+        octree = len(list(itertools.takewhile(lambda up: up.kernel_size == (2, 2, 2), reversed(decoder.ups))))
+        self.n_sparse = max(1, min(sparse_levels, octree))
         levels: list[_Level] = []
         side = r
         for k in range(self.n_sparse):  # finest first
@@ -139,7 +140,7 @@ class SparseDecode:
             if box is not None:
                 scale = x.shape[-1] / r
                 x = torch.cat([x, render_box(box, x.shape[-1], c.box_tau * scale, g * scale).to(x.dtype)], 1)
-            x = F.relu(_tconv2(x, up.weight, up.bias))
+            x = F.relu(_tconv2(x, up.weight, up.bias) if up.kernel_size == (2, 2, 2) else up(x))
         if box is not None:
             scale = x.shape[-1] / r
             x = torch.cat([x, render_box(box, x.shape[-1], c.box_tau * scale, g * scale).to(x.dtype)], 1)

@@ -40,6 +40,9 @@ class PSSNetConfig:
     encoder_kernel: int = 3  # Conv3d kernel of each encoder block (authors: 2; odd keeps "same" padding symmetric)
     stem_stride: int = 1  # 2 replaces the first conv + pool by a 2×2×2 stride-2 conv: 8× less work at 64³ on CPU
     decoder_min_channels: int = 4  # floor on the decoder's channels so the 32³ stage keeps a few at tiny widths
+    decoder_width: int = 0  # the decoder's width (channels 8w, 4w, 2w, w); 0 is the encoder's `width`
+    overlap_levels: int = 0  # how many of the coarsest transposed convs take a 4³ kernel (stride 2, padding 1), so
+    # neighbouring cells share children; 0 is the octree, where each voxel depends on its ancestors alone
     coord_channels: bool = True  # append x, y, z coordinates to the encoder input (see module docstring)
     surface_moments: bool = False  # give the encoder head the seen surface's voxel count and mean/std coordinates
     box_render: bool = True  # feed the rendered soft box to each decoder stage
@@ -81,6 +84,10 @@ CONFIGS: dict[str, PSSNetConfig] = {
     # the shipped mug: the cpu config with the seen surface weighted 4× (aab trained this way recalled more of the
     # seen face, 0.84 vs 0.78, but its latent projected far worse)
     "cpu_surface": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, surface_weight=4.0),
+    # cpu_surface with twice the decoder's channels, and with lateral mixing in its three coarse levels: the two
+    # ways to give the decoder room for a mug's 2-voxel walls (docs/MODELS.md)
+    "cpu_surface_wide": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, surface_weight=4.0, decoder_width=16),
+    "cpu_surface_overlap": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, surface_weight=4.0, overlap_levels=3),
     # cpu_surface without the box bias on the output logits (the stages still read the rendered box). Measured on mug
     # against cpu_surface at the same budget (docs/MODELS.md): shapes fuller, not emptier (1193 vs 1077 voxels for
     # the mesh mug's 544), best-of-10 IoU 0.413 vs 0.429; not shipped
@@ -241,18 +248,24 @@ class Decoder(nn.Module):
     """(B, L) -> logits (B, R, R, R): Dense to 4³, then four 2×2×2 stride-2 transposed convs, the last one straight
     to 1-channel logits at 64³ (a full-resolution feature stage with a 3³ output conv cost 5× more on CPU). With
     `box_render`, the soft box is an extra input channel of each stage and (with `box_bias`), scaled, a bias on the
-    output logits."""
+    output logits. `overlap_levels` gives the coarsest levels 4³ kernels instead: a 2×2×2 tree draws a thin wall
+    from each cell's own features only, and whether that is what caps the mug's fit is what the option measures."""
 
     def __init__(self, config: PSSNetConfig) -> None:
         super().__init__()
         self.config = config
-        w, m = config.width, config.decoder_min_channels
+        w, m = config.decoder_width or config.width, config.decoder_min_channels
         self.chans = [8 * w, max(4 * w, m), max(2 * w, m), max(w, m), 1]
         self.side = config.resolution // 16
         self.extra = 1 if (config.box_render and config.box_size > 0) else 0
         self.fc = nn.Linear(config.latent_size, self.chans[0] * self.side**3)
+        if not 0 <= config.overlap_levels <= len(self.chans) - 1:
+            raise ValueError(f"overlap_levels must be 0…{len(self.chans) - 1}, got {config.overlap_levels}")
         self.ups = nn.ModuleList(
-            nn.ConvTranspose3d(a + self.extra, b, 2, stride=2) for a, b in itertools.pairwise(self.chans)
+            nn.ConvTranspose3d(a + self.extra, b, 4, stride=2, padding=1)
+            if i < config.overlap_levels
+            else nn.ConvTranspose3d(a + self.extra, b, 2, stride=2)
+            for i, (a, b) in enumerate(itertools.pairwise(self.chans))
         )
         if self.extra and config.box_bias:
             # start as "the rendered box" (logit about ±4 next to the faces, saturating at ±8 away from them), so

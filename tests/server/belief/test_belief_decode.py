@@ -9,7 +9,7 @@ from server.belief.decode import _fast_decoder, occupied
 from server.models import build_untrained
 
 
-@pytest.mark.parametrize("config", ["tiny", "cpu_surface_nobias"])
+@pytest.mark.parametrize("config", ["tiny", "cpu_surface_nobias", "cpu_surface_wide", "cpu_surface_overlap"])
 def test_fast_decode_equals_model_decode(config: str) -> None:
     model = build_untrained("pssnet", config)
     assert _fast_decoder(model) is not None  # the shipped architecture takes the fast path

@@ -41,6 +41,16 @@ def test_sparse_decode_follows_a_net_without_the_box_bias() -> None:
         torch.testing.assert_close(sparse(z), model.decode(z).reshape(2, -1)[:, idx], rtol=1e-5, atol=1e-5)
 
 
+def test_sparse_decode_keeps_overlapping_levels_dense() -> None:
+    model = build_untrained("pssnet", "cpu_surface_overlap")
+    idx = torch.randint(0, model.resolution**3, (4000,), generator=torch.Generator().manual_seed(2)).unique()
+    z = torch.randn(2, model.latent_size, generator=torch.Generator().manual_seed(3)) * 0.5
+    sparse = SparseDecode.for_model(model, idx)
+    assert sparse is not None and sparse.n_sparse == 1  # only the last level is still an octree
+    with torch.no_grad():
+        torch.testing.assert_close(sparse(z), model.decode(z).reshape(2, -1)[:, idx], rtol=1e-5, atol=1e-5)
+
+
 def test_sparse_decode_gradients_match(tiny) -> None:
     idx = torch.arange(40 * 64 * 64, 40 * 64 * 64 + 2000)
     z = (torch.randn(2, tiny.latent_size) * 0.5).requires_grad_(True)

@@ -177,3 +177,30 @@ def test_without_the_box_bias_the_logits_lose_exactly_the_scaled_box(batch) -> N
     box = render_box(z[:, -24:], 64, cfg.box_tau)[:, 0]
     beta = with_bias.decoder.box_scale
     torch.testing.assert_close(without.decode(z), with_bias.decode(z) - beta * (2 * box - 1), rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize(("overlap", "cells"), [(0, range(1, 2)), (1, range(8, 9)), (3, range(9, 65))])
+def test_overlap_levels_let_a_voxel_read_its_neighbouring_cells(overlap: int, cells: range) -> None:
+    """In the 2×2×2 tree a fine voxel depends on its one 4³ ancestor cell alone; a 4³ kernel in the coarsest level
+    makes it read the 2×2×2 cells nearest it too (what a thin wall across a cell border needs), and each further
+    overlapping level widens that."""
+    cfg = get_config("tiny")
+    cfg.overlap_levels = overlap
+    net = PSSNet(cfg)
+    kept = {}
+    net.decoder.fc.register_forward_hook(lambda _m, _i, out: kept.setdefault("fc", out.retain_grad() or out))
+    net.decode(torch.randn(1, 200))[0, 21, 30, 42].backward()  # inside cell (1, 1, 2) of 4³, off its centre
+    grad = kept["fc"].grad.view(net.decoder.chans[0], 4, 4, 4).abs().sum(0)
+    assert int((grad > 0).sum()) in cells
+    assert grad[1, 1, 2] > 0
+
+
+def test_decoder_width_and_overlap_configs() -> None:
+    wide, overlap = PSSNet(get_config("cpu_surface_wide")), PSSNet(get_config("cpu_surface_overlap"))
+    assert wide.decoder.chans == [128, 64, 32, 16, 1] and wide.encoder.config.width == 8
+    assert [up.kernel_size for up in overlap.decoder.ups] == [(4, 4, 4)] * 3 + [(2, 2, 2)]
+    assert overlap.decode(torch.zeros(2, 200)).shape == (2, 64, 64, 64)
+    cfg = get_config("tiny")
+    cfg.overlap_levels = 5
+    with pytest.raises(ValueError, match="overlap_levels"):
+        PSSNet(cfg)
