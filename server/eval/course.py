@@ -37,7 +37,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     methods = args.method or ["clasp"]
     for path in args.records:
         trial = load_record(path)
-        models, network = record_networks(trial, args.model)
+        models, network = record_networks(trial, args.model, args.weights_dir)
         replayer = Replayer(trial, args.particles)
         courses = [course(replayer.run(m, models, network)[0]) for m in methods]
         print(f"### {path.name}: {network}, {args.particles} particles, {args.threads} thread(s)\n")

@@ -6,6 +6,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from functools import cache
+from pathlib import Path
 from typing import Any
 
 from server.eval.config import UNTRAINED, EvalConfig
@@ -61,10 +62,13 @@ def resolve(config: EvalConfig, scene: str, family: str, available: set[str] | N
 
 
 @cache
-def load(name: str) -> Any:
-    """A frozen ShapeModel by name, once per process: shipped weights, or an untrained `tiny` network."""
+def load(name: str, weights_dir: Path | None = None) -> Any:
+    """A frozen ShapeModel by name, once per process: shipped weights (or a candidate's in `weights_dir`), or an
+    untrained `tiny` network."""
     from server.models import build_untrained, load_model, shipped_models
 
+    if weights_dir is not None:
+        return load_model(name, weights_dir)
     if name in shipped_models():
         return load_model(name)
     for family, untrained in UNTRAINED.items():

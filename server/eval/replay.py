@@ -107,6 +107,7 @@ def record_parser(doc: str, particles: int, methods: bool = False) -> argparse.A
     parser.add_argument(
         "--model", help="network of every object (default: the record's own, as the eval's PSSNet variants use them)"
     )
+    parser.add_argument("--weights-dir", type=Path, help="where --model is, for a candidate (default: the shipped)")
     return parser
 
 
@@ -125,19 +126,22 @@ def record_main(
     torch.set_num_threads(1)  # tiny convolutions on a shared 2-core machine; float sums as the eval ordered them
     for path in args.records:
         trial = load_record(path)
-        models = record_networks(trial, args.model)[0]
+        models = record_networks(trial, args.model, args.weights_dir)[0]
         for method in (args.method or ["clasp"]) if methods else [None]:
             print(table(trial, models, method, args.particles, path.name), end="\n\n", flush=True)
     return 0
 
 
-def record_networks(trial: Trial, override: str | None = None) -> tuple[list[Any], str]:
-    """(one network per object, their name) to replay `trial` with: `override` for every object, else the
-    networks its recording used."""
+def record_networks(
+    trial: Trial, override: str | None = None, weights_dir: Path | None = None
+) -> tuple[list[Any], str]:
+    """(one network per object, their name) to replay `trial` with: `override` (from `weights_dir` if given) for
+    every object, else the networks its recording used."""
     from server.eval.networks import label, load
 
-    names = [override] * len(trial.objects) if override else trial.models
-    return [load(n) for n in names], label(names)
+    if override is None:
+        return [load(n) for n in trial.models], label(trial.models)
+    return [load(override, weights_dir)] * len(trial.objects), override
 
 
 def chamfer_paper_scene(parts: list[tuple[np.ndarray, Frame]], truth: list[tuple[np.ndarray, Frame]]) -> float:

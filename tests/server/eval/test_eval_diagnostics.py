@@ -41,6 +41,28 @@ def test_course_replays_a_record_to_the_eval_figures(
             assert cd == ("–" if not valid else f"{100 * np.mean(valid):.4f}")
 
 
+def test_course_replays_with_a_candidate_network_from_its_weights_dir(
+    quick_run: tuple[Path, float], one_thread: None, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    """A network that is not shipped (here the shipped aab under another name) replays from `--weights-dir`, to the
+    same figures as the record's own network; without the directory its name is unknown."""
+    import shutil
+
+    from server.eval.course import main
+    from server.models import WEIGHTS_DIR
+
+    for ext in ("safetensors", "json"):
+        shutil.copy(WEIGHTS_DIR / f"aab.{ext}", tmp_path / f"candidate.{ext}")
+    out, _ = quick_run
+    record, particles = str(out / "records" / "deep_box_trial0.jsonl"), str(quick_config().particles)
+    assert main([record, "--particles", particles]) == 0
+    own = capsys.readouterr().out.split("\n", 1)[1]
+    assert main([record, "--particles", particles, "--model", "candidate", "--weights-dir", str(tmp_path)]) == 0
+    assert capsys.readouterr().out.split("\n", 1)[1] == own
+    with pytest.raises(ValueError, match="candidate"):
+        main([record, "--particles", particles, "--model", "candidate"])
+
+
 def test_ambiguity_report_lists_candidates_feasible_objects_and_assignments(one_thread: None) -> None:
     """`server.eval.ambiguity`: a contact inside both objects' (unknown) grids is ambiguous and both can explain it;
     CLASP gives each particle one of them, the no-disambiguation ablation both; a contact in one grid is not."""
