@@ -84,8 +84,9 @@ CONFIGS: dict[str, PSSNetConfig] = {
     # the shipped mug: the cpu config with the seen surface weighted 4× (aab trained this way recalled more of the
     # seen face, 0.84 vs 0.78, but its latent projected far worse)
     "cpu_surface": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, surface_weight=4.0),
-    # cpu_surface with twice the decoder's channels, and with lateral mixing in its three coarse levels: the two
-    # ways to give the decoder room for a mug's 2-voxel walls (docs/MODELS.md)
+    # cpu_surface with twice the decoder's channels, and with lateral mixing in its three coarse levels: two ways
+    # to give the decoder room for a mug's 2-voxel walls. On mug at cpu_surface's budget (docs/MODELS.md) they lift
+    # the mesh mug's decoder ceiling 0.549 -> 0.606 and 0.625; overlap is the better, not yet shipped
     "cpu_surface_wide": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, surface_weight=4.0, decoder_width=16),
     "cpu_surface_overlap": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, surface_weight=4.0, overlap_levels=3),
     # cpu_surface without the box bias on the output logits (the stages still read the rendered box). Measured on mug
