@@ -98,6 +98,11 @@ def train(
     lr: float = typer.Option(None, help="peak learning rate (default 2e-3 PSSNet, 1e-4 VAE_GAN generator)"),
     seed: int = typer.Option(0),
     threads: int = typer.Option(1, help="torch CPU threads"),
+    bf16: bool = typer.Option(
+        None,
+        "--bf16/--no-bf16",
+        help="bf16 autocast (default: only where the CPU computes bf16 in hardware; emulated, it is ~15x slower)",
+    ),
     eval_shapes: int = typer.Option(1000, help="held-out shapes evaluated at the end (noise on, fixed seed)"),
     eval_only: bool = typer.Option(False, help="only recompute the held-out figures of <output>/<name> into its JSON"),
 ) -> None:
@@ -127,6 +132,7 @@ def train(
         lr=lr if lr is not None else (2e-3 if network == "pssnet" else 1e-4),
         seed=seed,
         threads=threads,
+        bf16=bf16,
         runs=runs,
         resume=resume,
         init=init,

@@ -44,7 +44,7 @@ class TrainArgs:
     warmup_steps: int = 100
     seed: int = 0
     threads: int = 1  # torch threads: one per job leaves the other core to the rest of the machine
-    bf16: bool = True  # CPU bf16 autocast: about 4× faster than fp32 here
+    bf16: bool | None = None  # bf16 autocast; None: where the CPU has bf16 in hardware (see `native_bf16`)
     output: str = str(WEIGHTS_DIR)
     runs: str = "runs"
     resume: bool = False
@@ -62,6 +62,13 @@ def git_commit() -> str:
         return out.stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+def native_bf16() -> bool:
+    """Whether oneDNN runs bf16 in hardware (AVX512-BF16 or AMX). There bf16 autocast trained about 4x faster than
+    fp32 (a Xeon with AMX); without it bf16 is emulated, and a `cpu_surface` step took 20.8 s against fp32's 1.3 s
+    (an AVX2 EPYC), so the default must follow the machine, not one machine's measurement."""
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
 def lr_at(args: TrainArgs, step: int, progress: float) -> float:
@@ -233,6 +240,8 @@ def train(args: TrainArgs) -> dict:
     commit = git_commit()  # the code that starts the run: a long run outlives the checkout's HEAD
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
+    if args.bf16 is None:
+        args.bf16 = native_bf16()  # resolved once, so the JSON's train_args say what ran
     net, cfg = build_net(args.network, args.config)
     net = net.to(memory_format=torch.channels_last_3d)
     if args.network == "vae_gan":

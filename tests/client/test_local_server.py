@@ -45,7 +45,7 @@ def test_kill9_and_a_restart_on_the_same_log_keep_both_runs(tmp_path: Path) -> N
     log = tmp_path / "s.log"
     first = _child("import time; print('run 1', flush=True); time.sleep(600)", log).start()
     deadline = time.monotonic() + 30
-    while "run 1" not in log.read_text() and time.monotonic() < deadline:
+    while "run 1\n" not in log.read_text() and time.monotonic() < deadline:  # the whole line: print writes twice
         time.sleep(0.02)
     first.kill9()
     assert first.process is not None and first.process.returncode == -9

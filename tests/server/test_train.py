@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from server.cli import app
 from server.models import load_model
-from server.train import TrainArgs, iou, lr_at, train, visible_surface, x_extent
+from server.train import TrainArgs, iou, lr_at, native_bf16, train, visible_surface, x_extent
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -38,6 +38,7 @@ def test_train_writes_a_loadable_model_with_its_record(tmp_path) -> None:
     for key in ("config", "dataset", "seed", "git_commit", "steps", "train_minutes", "metrics", "network"):
         assert key in doc
     assert doc["steps"] == 2 and doc["dataset"] == "aab" and doc["network"] == "pssnet"
+    assert doc["train_args"]["bf16"] is native_bf16()  # the default follows the CPU, and the record says which ran
     for key in ("iou_mean_decode", "iou_best_of_n", "visible_recall", "x_extent_span", "x_extent_span_ge4"):
         assert 0 <= doc["metrics"][key] <= 64
     model = load_model("t", tmp_path / "w")
@@ -77,6 +78,8 @@ def test_cli_train(tmp_path) -> None:
     result = CliRunner().invoke(app, argv)
     assert result.exit_code == 0, result.output
     assert (out / "c.safetensors").exists() and json.loads((out / "c.json").read_text())["steps"] == 1
+    forced = CliRunner().invoke(app, [*argv[:6], "c16", *argv[7:], "--bf16"])
+    assert forced.exit_code == 0 and json.loads((out / "c16.json").read_text())["train_args"]["bf16"] is True
     bad = CliRunner().invoke(app, ["train", "--config", "tiny", "--output", str(out)])
     assert bad.exit_code != 0  # neither --minutes nor --steps
     missing = CliRunner().invoke(app, [*argv, "--init", str(out / "nothing.safetensors")])
