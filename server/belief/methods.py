@@ -53,6 +53,18 @@ class MethodSpec:
         # the ablation leaves the prior out of the update entirely: rejuvenation samples it
         return replace(base, prior_mode="none", rejuvenate_steps=0) if self.ignore_prior else base
 
+    def updates_as_clasp(self, clasp_failed: bool, num_objects: int) -> bool:
+        """Whether this method's update equals `clasp`'s bit for bit, from the same state, when `clasp`'s updates
+        so far (this one included) have `clasp_failed` some projection. Then both take the same steps on the same
+        random stream: accept_failed and replenish differ only in what they do with a failed projection, and
+        no-disambiguation only on a contact that two objects could have caused. An evaluation replays such an
+        update once for all of them (`server.eval.replay.Replayer`)."""
+        if self.kind != "clasp" or self.ignore_prior:
+            return False
+        if self.accept_failed or self.replenish:
+            return not clasp_failed
+        return self.disambiguate or num_objects == 1
+
 
 METHODS: dict[str, MethodSpec] = {
     m.name: m

@@ -17,6 +17,9 @@ import torch
 from shared.geometry import Frame
 
 _CHUNK_ELEMENTS = 1 << 24  # distances held at once by nn_distances (128 MiB in float64)
+# point × boundary-voxel pairs above which nn_to_grid reads a distance transform instead: on an AVX2 EPYC core,
+# 64³ took 31 ms to transform, while 83 M pairs (36 k truth voxels of a box against another box) took 748 ms
+_EDT_PAIRS = 1 << 22
 
 
 def nn_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -69,7 +72,9 @@ def nn_to_grid(points: np.ndarray, grid: np.ndarray, frame: Frame) -> np.ndarray
     lattice point (rounding is coordinate-wise). Any other point's nearest occupied centre b* is a boundary voxel:
     if all six neighbours of b* were occupied, stepping from b* along the axis k of the largest |t − b*|_k (which
     exceeds half a voxel, t being outside b*'s cell) would give an occupied centre closer by 2|d_k| − 1 > 0 voxels.
-    So only points outside the set are compared, and only against the set's boundary.
+    So only points outside the set are compared, and only against the set's boundary. Where the voxel centres
+    among them times the boundary voxels exceed `_EDT_PAIRS` (a big box against a big box), one distance
+    transform of the grid is cheaper than the pairs, and the centres read it.
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     g = np.asarray(grid, dtype=bool)
@@ -83,8 +88,22 @@ def nn_to_grid(points: np.ndarray, grid: np.ndarray, frame: Frame) -> np.ndarray
     out[cell] = np.linalg.norm(p[cell] - frame.to_world(idx[cell]), axis=1)
     rest = ~cell
     if rest.any():
-        out[rest] = _nn_lattice(p[rest], np.argwhere(boundary(g)), frame)
+        lattice = np.argwhere(boundary(g))
+        centres = rest & on_centres(p, idx, frame)
+        if centres.sum() * len(lattice) > _EDT_PAIRS:
+            c = idx[centres]
+            out[centres] = edt(g)[c[:, 0], c[:, 1], c[:, 2]] * frame.voxel_size
+            rest &= ~centres
+        if rest.any():
+            out[rest] = _nn_lattice(p[rest], lattice, frame)
     return out
+
+
+def on_centres(points: np.ndarray, idx: np.ndarray, frame: Frame) -> np.ndarray:
+    """(N,) bool: which world points are the centres of voxels `idx` (their `frame.to_index`) inside the frame."""
+    return frame.inside(idx) & (
+        np.abs(frame.to_world(idx) - points).max(axis=1, initial=0.0) <= 1e-6 * frame.voxel_size
+    )
 
 
 def _nn_lattice(points: np.ndarray, lattice: np.ndarray, frame: Frame) -> np.ndarray:
@@ -102,22 +121,15 @@ def _nn_lattice(points: np.ndarray, lattice: np.ndarray, frame: Frame) -> np.nda
     return torch.cat(out).double().numpy() * frame.voxel_size
 
 
-def edt_squared(grid: np.ndarray) -> torch.Tensor:
-    """(X, Y, Z) bool -> (X, Y, Z) float32 exact squared distance (voxels²) from each centre to the nearest True
-    centre (inf when there is none).
+def edt(grid: np.ndarray) -> np.ndarray:
+    """(X, Y, Z) bool -> (X, Y, Z) float64 exact distance (voxels) from each centre to the nearest True centre
+    (inf when there is none): scipy's linear-time Euclidean distance transform."""
+    from scipy.ndimage import distance_transform_edt
 
-    Separable (Saito–Toriwaki): d²(x, y, z) = min over x' of [min over y' of [min over z' of f + (z − z')²]
-    + (y − y')²] + (x − x')², each 1-D pass a brute-force min over the line, exact in float32 for grids ≤ 2^11.
-    """
-    f = torch.where(torch.as_tensor(np.asarray(grid, dtype=bool)), 0.0, torch.inf)
-    for axis in (2, 1, 0):
-        n = f.shape[axis]
-        i = torch.arange(n, dtype=torch.float32)
-        d2 = (i[:, None] - i[None, :]) ** 2  # (n_out, n_in)
-        g = f.movedim(axis, -1)  # (..., n_in)
-        g = (g[..., None, :] + d2).amin(-1)  # (..., n_out)
-        f = g.movedim(-1, axis)
-    return f
+    g = np.asarray(grid, dtype=bool)
+    if not g.any():
+        return np.full(g.shape, np.inf)
+    return distance_transform_edt(~g)
 
 
 class GridTarget:
@@ -136,11 +148,11 @@ class GridTarget:
             return np.full(len(p), np.inf)
         f = self.frame
         idx = f.to_index(p)
-        on = f.inside(idx) & (np.abs(f.to_world(idx) - p).max(axis=1, initial=0.0) <= 1e-6 * f.voxel_size)
+        on = on_centres(p, idx, f)
         out = np.empty(len(p))
         if on.any():
             if self._edt is None:
-                self._edt = np.sqrt(edt_squared(self.grid).numpy().astype(np.float64)) * f.voxel_size
+                self._edt = edt(self.grid) * f.voxel_size
             out[on] = self._edt[idx[on, 0], idx[on, 1], idx[on, 2]]
         if (~on).any():
             out[~on] = nn_to_grid(p[~on], self.grid, f)

@@ -317,14 +317,45 @@ def _rows(trial: Trial, method: str, network: str, obs: int, particles: int, mea
     return rows
 
 
+@dataclass
+class _Course:
+    """CLASP's replay of one trial over one network, kept for the ablations that share its first updates."""
+
+    states: list[dict] = field(default_factory=list)  # k: the belief's state before update k + 1
+    measured: list[dict] = field(default_factory=list)  # k: the distances after observation k
+    rows: list[list[dict]] = field(default_factory=list)  # k: the particle rows of observation k
+    updates: list[dict] = field(default_factory=list)  # k: the update row of observation k + 1
+
+
 class Replayer:
-    """Replays one trial for any number of variants, sharing the vision-only measurement across them."""
+    """Replays one trial for any number of variants, sharing the vision-only measurement across them, and CLASP's
+    updates with the ablations that make the same ones (`MethodSpec.updates_as_clasp`): an ablation that has
+    nothing to act on yet gets CLASP's rows for those observations (its update times included) and continues from
+    CLASP's state. The rows are those of a separate replay, bit for bit (tests/server/eval/test_eval_replay.py).
+    """
 
     def __init__(self, trial: Trial, particles: int) -> None:
         self.trial = trial
         self.particles = particles
         self._vision: dict[str, tuple[np.ndarray, dict]] = {}  # network -> (initial latents, measurement)
         self._measure: Measure | None = None  # one per trial: the truth's distance transforms are shared
+        self._clasp: dict[str, _Course] = {}  # network -> CLASP's replay over it
+        self.updates_computed = 0  # belief updates actually run, over all variants
+
+    def _shared(self, method: str, network: str) -> int:
+        """How many of the trial's updates `method` takes from CLASP's replay over `network`."""
+        from server.belief.methods import get_method
+
+        course = self._clasp.get(network)
+        if method == "clasp" or course is None:
+            return 0
+        spec, n_objects, failed, k = get_method(method), len(self.trial.objects), False, 0
+        while k < len(course.updates):
+            failed = failed or course.updates[k]["projections_failed"] > 0
+            if not spec.updates_as_clasp(failed, n_objects):
+                break
+            k += 1
+        return k
 
     def run(
         self, method: str, model: Any, network: str, tick: Callable[[int], None] | None = None
@@ -333,25 +364,43 @@ class Replayer:
         from server.belief import SceneBelief
 
         t = self.trial
-        belief = SceneBelief(model, method, t.objects, self.particles, seed=t.seed)
-        if self._measure is None:
-            self._measure = Measure(t, belief)
-        measure = self._measure
-        latents = belief.state_dict()["latents"]
-        cached = self._vision.get(network)
-        if cached is not None and np.array_equal(cached[0], latents):
-            measured = cached[1]
-            measure.reset(belief, measured)
+        shared = self._shared(method, network)
+        if shared:
+            course = self._clasp[network]
+            rows = [dict(r, method=method) for k in range(shared + 1) for r in course.rows[k]]
+            updates = [dict(u, method=method) for u in course.updates[:shared]]
+            if tick:
+                tick(shared + 1)
+            if shared == len(t.steps):
+                return rows, updates
+            belief = SceneBelief.from_state(model, dict(course.states[shared], method=method))
+            measure = self._measure
+            assert measure is not None
+            measure.reset(belief, course.measured[shared])
         else:
-            measure.reset(belief)
-            measured = measure(belief)
-            self._vision[network] = (latents, measured)
-        rows = _rows(t, method, network, 0, self.particles, measured)
-        updates = []
-        if tick:
-            tick(1)
-        for k, step in enumerate(t.steps, start=1):
+            belief = SceneBelief(model, method, t.objects, self.particles, seed=t.seed)
+            if self._measure is None:
+                self._measure = Measure(t, belief)
+            measure = self._measure
+            latents = belief.state_dict()["latents"]
+            cached = self._vision.get(network)
+            if cached is not None and np.array_equal(cached[0], latents):
+                measured = cached[1]
+                measure.reset(belief, measured)
+            else:
+                measure.reset(belief)
+                measured = measure(belief)
+                self._vision[network] = (latents, measured)
+            rows = _rows(t, method, network, 0, self.particles, measured)
+            updates = []
+            if tick:
+                tick(1)
+        course = _Course(measured=[measured], rows=[list(rows)]) if method == "clasp" else None
+        for k, step in enumerate(t.steps[shared:], start=shared + 1):
+            if course is not None:
+                course.states.append(belief.state_dict())
             result = belief.update(step.free, step.contacts, step.true_contacts)
+            self.updates_computed += 1
             updates.append(
                 {
                     "scene": t.scene,
@@ -366,7 +415,15 @@ class Replayer:
                     "projections_failed": result.projections_failed,
                 }
             )
-            rows += _rows(t, method, network, k, self.particles, measure(belief) if not result.empty else {})
+            measured = measure(belief) if not result.empty else {}
+            obs_rows = _rows(t, method, network, k, self.particles, measured)
+            rows += obs_rows
+            if course is not None:
+                course.measured.append(measured)
+                course.rows.append(obs_rows)
+                course.updates.append(updates[-1])
             if tick:
                 tick(1)
+        if course is not None:
+            self._clasp[network] = course
         return rows, updates

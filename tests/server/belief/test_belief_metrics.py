@@ -15,7 +15,7 @@ from server.belief.metrics import (
     chamfer_grids,
     chamfer_paper,
     chamfer_scene,
-    edt_squared,
+    edt,
     iou,
     max_pool3,
     nn_to_grid,
@@ -75,7 +75,32 @@ def test_distance_transform_target_matches_brute_force() -> None:
     for pts in (on, off):
         brute = np.linalg.norm(pts[:, None] - occupied_points(g, F)[None], axis=2).min(1)
         np.testing.assert_allclose(target.nn(pts), brute, rtol=1e-5, atol=1e-4 * F.voxel_size)
-    assert edt_squared(np.zeros(F.shape, bool)).isinf().all()
+    assert np.isinf(edt(np.zeros(F.shape, bool))).all()
+
+
+def test_nn_to_grid_reads_a_distance_transform_for_many_centres_and_stays_exact() -> None:
+    """Above `_EDT_PAIRS` the voxel centres read the grid's distance transform, while off-centre points and a
+    small query still search the boundary: both agree with the boundary search and with brute force."""
+    from server.belief import metrics
+
+    big = Frame((0.0, 0.0, 0.0), 0.01, (48, 48, 48))
+    g = np.zeros(big.shape, bool)
+    g[5:30, 8:40, 3:35] = True
+    g[20:25, 20:25, 10:20] = False  # a cavity: centres inside the box's hull but outside the set
+    truth = np.zeros(big.shape, bool)
+    truth[12:44, 2:30, 10:46] = True
+    centres = occupied_points(truth, big)
+    off = np.random.default_rng(3).uniform(-0.05, 0.5, size=(40, 3))
+    pts = np.concatenate([centres, off])
+    lattice = np.argwhere(boundary(g))
+    outside = ~g[tuple(big.to_index(centres).T)]
+    assert outside.sum() * len(lattice) > metrics._EDT_PAIRS  # the transform path is taken
+    want = np.concatenate([np.where(outside, metrics._nn_lattice(centres, lattice, big), 0.0),
+                           metrics.nn_distances(off, occupied_points(g, big))])  # fmt: skip
+    got, n = nn_to_grid(pts, g, big), len(centres)
+    np.testing.assert_allclose(got[:n], want[:n], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(got[n:], want[n:], rtol=1e-5, atol=1e-4 * big.voxel_size)  # float32 off-lattice
+    np.testing.assert_allclose(nn_to_grid(pts[:5], g, big), want[:5], rtol=1e-6, atol=1e-9)
 
 
 def test_scene_chamfer_over_two_frames() -> None:

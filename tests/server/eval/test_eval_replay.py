@@ -96,3 +96,49 @@ def test_pruned_scene_chamfer_equals_the_engines(one_thread: None) -> None:
         want = chamfer_scene(parts, targets)
         got = chamfer_scene_pruned(parts, targets)
         assert got == pytest.approx(want, rel=1e-12) or (np.isinf(want) and np.isinf(got))
+
+
+def test_ablations_share_claps_updates_until_they_differ_and_give_the_same_rows(one_thread: None) -> None:
+    """An ablation replayed after CLASP takes CLASP's updates while it has nothing to act on (before the first
+    failed projection; no-disambiguation with one object always), then continues from CLASP's state; its rows
+    must equal a separate replay's exactly."""
+    from server.belief import ObjectInput
+    from server.eval.replay import Replayer, Step, Trial
+
+    frame = Frame((0.0, 0.0, 0.0), 0.01, (16, 16, 16))
+    empty = np.zeros((16, 16, 16), dtype=bool)
+    objects = [ObjectInput("a", frame, empty, empty)]
+    truth = empty.copy()
+    truth[3:10, 5:11, 4:12] = True
+    everywhere = frame.to_world(np.argwhere(np.ones((16, 16, 16), dtype=bool)))
+    steps = [
+        Step([everywhere[everywhere[:, 0] > 0.135]], [], None),  # free behind the box: every particle clears it
+        Step([], [frame.to_world(np.array([[7, 8, 8], [8, 8, 8]]))], None),  # inside the prior's boxes
+        # a box holding both contacts spans the free voxels between them: every projection fails
+        Step(
+            [frame.to_world(np.array([[9, 8, 8], [10, 8, 8], [11, 8, 8]]))],
+            [frame.to_world(np.array([[12, 8, 8]]))],
+            None,
+        ),
+        Step([everywhere[everywhere[:, 1] > 0.145]], [], None),
+    ]
+    trial = Trial("shallow_box", 0, 5, objects, {"a": (truth, frame)}, steps)
+    ablations = ("clasp_accept_failed", "clasp_replenish", "clasp_no_disambiguation")
+
+    together = Replayer(trial, 12)
+    clasp_rows, clasp_updates = together.run("clasp", BoxModel(), "box")
+    assert [u["projections_failed"] > 0 for u in clasp_updates] == [False, False, True, False]
+    for method in ablations:
+        rows, updates = together.run(method, BoxModel(), "box")
+        alone = Replayer(trial, 12)
+        want_rows, want_updates = alone.run(method, BoxModel(), "box")
+        assert rows == want_rows
+        seconds_apart = [{k: v for k, v in u.items() if k != "seconds"} for u in (*updates, *want_updates)]
+        assert seconds_apart[: len(updates)] == seconds_apart[len(updates) :]
+        assert alone.updates_computed == 4
+        if method == "clasp_accept_failed":  # past the fork it is its own method: it keeps the failed particles
+            kept = [sum(r["valid"] for r in rs if r["observation"] == 3) for rs in (rows, clasp_rows)]
+            assert kept[0] > kept[1]
+    # CLASP's 4, then accept_failed and replenish from update 3 on, no-disambiguation none
+    assert together.updates_computed == 4 + 2 + 2 + 0
+    assert rows == [dict(r, method="clasp_no_disambiguation") for r in clasp_rows]
