@@ -336,13 +336,15 @@ def write_report(output: Path, prefix: str = "eval_", replications: Sequence[Pat
         "A check that compares two methods averages each trial's mean CD over the trials where both have valid "
         "shapes, so every trial weighs alike: pooled, a method that loses its particles in a hard trial looks "
         "better for having less of that trial in its mean; it also gives the per-trial differences and how many "
-        "trials go each way. One trial's course for any methods, replayed from its record: `python -m "
+        "trials go each way. An ablation's updates that are CLASP's own by construction (before its first failed "
+        "projection; without disambiguation, every update of a one-object scene) are computed once, so their rows "
+        "and update times are CLASP's. One trial's course for any methods, replayed from its record: `python -m "
         "server.eval.course RUN/records/SCENE_trialN.jsonl --method clasp --method …`; the share of vision-only "
         "draws that explain each contact: `server.eval.reach`; which objects can explain each contact: "
         "`server.eval.ambiguity`; where the particles explain each contact and where their shapes err: "
         "`server.eval.contacts` (each takes the same record). A run's records are 3-4 MB per trial; to get some "
         "back, rerun its command for those scenes alone (`--scenes SCENE --methods clasp`): a trial's record and "
-        "every method's rows depend only on the trial's seed and the commit.",
+        "every method's rows depend only on the trial's seed, the commit and the CPU's floating-point kernels.",
         "",
         "## Acceptance checks",
         "",
