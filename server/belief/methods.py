@@ -54,11 +54,11 @@ class MethodSpec:
         return replace(base, prior_mode="none", rejuvenate_steps=0) if self.ignore_prior else base
 
     def updates_as_clasp(self, clasp_failed: bool, num_objects: int) -> bool:
-        """Whether this method's update equals `clasp`'s bit for bit, from the same state, when `clasp`'s updates
-        so far (this one included) have `clasp_failed` some projection. Then both take the same steps on the same
-        random stream: accept_failed and replenish differ only in what they do with a failed projection, and
-        no-disambiguation only on a contact that two objects could have caused. An evaluation replays such an
-        update once for all of them (`server.eval.replay.Replayer`)."""
+        """Whether this method's update equals `clasp`'s bit for bit from the same state; `clasp_failed`: whether
+        any of `clasp`'s updates so far, this one included, failed a projection. Until then both take the same
+        steps on the same random stream: accept_failed and replenish differ only in what they do with a failed
+        projection, and no-disambiguation only on a contact that two objects could have caused. An evaluation
+        replays such an update once for all of them (`server.eval.replay.Replayer`)."""
         if self.kind != "clasp" or self.ignore_prior:
             return False
         if self.accept_failed or self.replenish:
