@@ -167,6 +167,21 @@ def test_ignore_prior_changes_the_settings() -> None:
     assert s.summary()["objects"][0]["settings"]["prior_mode"] == "none"
 
 
+def test_which_methods_update_as_clasp_does() -> None:
+    """The switches that change CLASP's update only once something fails, or only with two objects; every other
+    method, and the ablation that changes the settings, never shares CLASP's update."""
+    from server.belief.methods import METHODS
+
+    shares = {
+        name: [spec.updates_as_clasp(failed, n) for failed in (False, True) for n in (1, 2)]
+        for name, spec in METHODS.items()
+    }
+    assert shares.pop("clasp") == [True] * 4
+    assert shares.pop("clasp_accept_failed") == shares.pop("clasp_replenish") == [True, True, False, False]
+    assert shares.pop("clasp_no_disambiguation") == [True, False, True, False]
+    assert all(v == [False] * 4 for v in shares.values()), shares  # ignore_prior, rejection, direct edit, OOD
+
+
 def test_rejuvenation_samples_the_prior_restricted_to_the_constraints() -> None:
     """One contact voxel at x = 10 needs the box's high x face hi = 8 + 2 z[3] past its centre 10.5: z[3] ≥ 1.25,
     2.5 σ out in the prior N(0, 0.5²). The exact posterior is that normal truncated at 1.25, mean
