@@ -13,9 +13,11 @@ neighbours N(s), each from one 32³ parent, which is also supported:
     f64[u]   = relu( Σ_c x32[c, u // 2] · W_last[c, :, u mod 2] + b_last )          u ∈ N(S)
     logit[s] = Σ_{k ∈ 3³} Σ_c [f64 ; box64][c, s + k − 1] · W_out[c, k] + b_out      (zero padding outside)
 
-The coarse levels (4³ … 32³) are computed densely (≤ 1/8 of the work). The result equals the dense decode at S up
-to float rounding; `for_model` checks that once per network against a dense decode and falls back to the dense
-path (returns None) for anything it does not reproduce, so an architecture change can cost speed, never accuracy.
+The same holds at every coarser 2×2×2 level, so by default all four run on the ancestors of S only, from the 4³
+output of the dense layer; overlapping levels (4³ kernels, `overlap_levels`) have no single parent and run densely.
+The result equals the dense decode at S up to float rounding; `for_model` checks that once per network against a
+dense decode and falls back to the dense path (returns None) for anything it does not reproduce, so an architecture
+change can cost speed, never accuracy.
 """
 
 from __future__ import annotations
@@ -77,8 +79,8 @@ class _Level:
 class SparseDecode:
     """Logits of a PSSNet decoder at a fixed set of flat voxel indices: `__call__(z (B, L)) -> (B, S)`.
 
-    Levels up to `side ≤ dense_side` are decoded densely; each finer level only at the voxels that are
-    ancestors of S (or of S's 27-neighbourhood for the 3³-output variant).
+    The finest `sparse_levels` 2×2×2 levels are decoded only at the voxels that are ancestors of S (or of S's
+    27-neighbourhood for the 3³-output variant); the levels above them densely.
     """
 
     def __init__(self, decoder, idx: Tensor, sparse_levels: int = 4, box_grad_tau: float = 0.0) -> None:
