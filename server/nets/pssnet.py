@@ -245,6 +245,17 @@ class Encoder(nn.Module):
         return mean, logvar.clamp(c.logvar_min, c.logvar_max)
 
 
+class OverlapUp(nn.ConvTranspose3d):
+    """A 4³ stride-2 transposed conv (`overlap_levels`) fed channels-last: on CPU, oneDNN's kernel runs the three
+    levels' forward and backward about 1.5x faster that way, with the same output. The weights are the library's."""
+
+    def __init__(self, c_in: int, c_out: int) -> None:
+        super().__init__(c_in, c_out, 4, stride=2, padding=1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return super().forward(x.contiguous(memory_format=torch.channels_last_3d))
+
+
 class Decoder(nn.Module):
     """(B, L) -> logits (B, R, R, R): Dense to 4³, then four 2×2×2 stride-2 transposed convs, the last one straight
     to 1-channel logits at 64³ (a full-resolution feature stage with a 3³ output conv cost 5× more on CPU). With
@@ -263,7 +274,7 @@ class Decoder(nn.Module):
         if not 0 <= config.overlap_levels <= len(self.chans) - 1:
             raise ValueError(f"overlap_levels must be 0…{len(self.chans) - 1}, got {config.overlap_levels}")
         self.ups = nn.ModuleList(
-            nn.ConvTranspose3d(a + self.extra, b, 4, stride=2, padding=1)
+            OverlapUp(a + self.extra, b)
             if i < config.overlap_levels
             else nn.ConvTranspose3d(a + self.extra, b, 2, stride=2)
             for i, (a, b) in enumerate(itertools.pairwise(self.chans))

@@ -11,6 +11,7 @@ import torch
 from server.data.aab import AABDataset
 from server.nets.pssnet import (
     CONFIGS,
+    OverlapUp,
     PSSNet,
     box_corners,
     box_extents,
@@ -204,3 +205,18 @@ def test_decoder_width_and_overlap_configs() -> None:
     cfg.overlap_levels = 5
     with pytest.raises(ValueError, match="overlap_levels"):
         PSSNet(cfg)
+
+
+def test_overlap_up_is_a_plain_transposed_conv_on_channels_last_input() -> None:
+    """OverlapUp only changes the input's memory layout; its output and input gradient are the library conv's."""
+    torch.manual_seed(0)
+    up = OverlapUp(5, 3)
+    plain = torch.nn.ConvTranspose3d(5, 3, 4, stride=2, padding=1)
+    plain.load_state_dict(up.state_dict())
+    x = torch.randn(2, 5, 4, 4, 4, requires_grad=True)
+    y = up(x)
+    assert y.shape == (2, 3, 8, 8, 8)
+    torch.testing.assert_close(y, plain(x))
+    (g,) = torch.autograd.grad(y.square().sum(), x)
+    (g_plain,) = torch.autograd.grad(plain(x).square().sum(), x)
+    torch.testing.assert_close(g, g_plain)
