@@ -79,8 +79,8 @@ def train(
     config: str = typer.Option(
         "cpu",
         help="named config: tiny (tests), cpu_moments (shipped aab), cpu_surface (shipped mug), cpu (the narrow"
-        " base of both), cpu_box_noise (tried on aab), cpu_surface_nobias / _wide / _overlap (tried on mug),"
-        " paper (authors' width); VAE_GAN: cpu_lazy (shipped aab),"
+        " base of both), cpu_box_noise (tried on aab), cpu_surface_nobias / _wide (tried on mug),"
+        " cpu_surface_overlap (shipped mug_overlap), paper (authors' width); VAE_GAN: cpu_lazy (shipped aab),"
         " cpu_lazy_surface (shipped mug), cpu_balanced (tried), cpu, tiny, paper",
     ),
     name: str = typer.Option(None, help="output name (default: the dataset, or <dataset>_vae_gan)"),

@@ -85,8 +85,9 @@ CONFIGS: dict[str, PSSNetConfig] = {
     # seen face, 0.84 vs 0.78, but its latent projected far worse)
     "cpu_surface": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, surface_weight=4.0),
     # cpu_surface with twice the decoder's channels, and with lateral mixing in its three coarse levels: two ways
-    # to give the decoder room for a mug's 2-voxel walls. On mug at cpu_surface's budget (docs/MODELS.md) they lift
-    # the mesh mug's decoder ceiling 0.549 -> 0.606 and 0.625; overlap is the better, not yet shipped
+    # to give the decoder room for a mug's 2-voxel walls. On mug at 3.5k steps (docs/MODELS.md) they lift the mesh
+    # mug's decoder ceiling 0.549 -> 0.606 and 0.625; overlap, trained to cpu_surface's 9308 steps, ships as
+    # mug_overlap (0.680, against mug's 0.642)
     "cpu_surface_wide": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, surface_weight=4.0, decoder_width=16),
     "cpu_surface_overlap": PSSNetConfig(width=8, stem_stride=2, box_weight=5.0, surface_weight=4.0, overlap_levels=3),
     # cpu_surface without the box bias on the output logits (the stages still read the rendered box). Measured on mug
