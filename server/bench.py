@@ -196,3 +196,97 @@ def format_projection(r: dict) -> str:
             f"({r['peak_sgemm_flops_per_s'] / 1e9:.1f} GFLOP/s, same threads)"
         )
     return "\n".join(lines)
+
+
+def decode_bench(
+    model_name: str = "mug_overlap",
+    particles: int = 100,
+    repeats: int = 3,
+    seed: int = 0,
+    device: str = "cpu",
+    threads: int = 1,
+) -> dict:
+    """The decode a projection step runs, at the standard update's constrained voxels S (the sweep's free voxels
+    and the contact's CHS): the dense decode indexed at S against `SparseDecode`, forward alone (a rejuvenation
+    move, a satisfaction test) and forward + backward in z (a projection step), medians of `repeats`."""
+    import numpy as np
+
+    from server.belief.sparse import SparseDecode
+
+    if threads > 0:
+        torch.set_num_threads(threads)
+    device = str(resolve_device(device))
+    model, label = load_bench_model(model_name, device)
+    scene = scenario_for(model)
+    belief = standard_belief(model, particles, seed, device)
+    seen = belief.constraints("box").copy()
+    seen.add_observation([scene.sweep], [scene.contacts[0]], None)
+    voxels = np.unique(np.concatenate([seen.free_flat(), *seen.chs_flat()]))
+    idx = torch.as_tensor(voxels, device=device)
+    z = torch.as_tensor(belief._state.latents[0], device=device)
+    sparse = SparseDecode.for_model(model, idx)
+    paths = {"dense": lambda w: model.decode(w).reshape(w.shape[0], -1)[:, idx]}
+    if sparse is not None:
+        paths["sparse"] = sparse
+    readout = torch.randn(z.shape[0], idx.numel(), generator=torch.Generator().manual_seed(seed), device=device)
+    times: dict[str, dict[str, float]] = {}
+    out: dict[str, torch.Tensor] = {}
+    for name, fn in paths.items():
+        with torch.no_grad():
+            out[name] = fn(z)
+            forward = _median_time(lambda fn=fn: fn(z), repeats, device)
+
+        def step(fn=fn) -> None:
+            w = z.clone().requires_grad_(True)
+            (fn(w) * readout).sum().backward()
+
+        times[name] = {"forward_s": forward, "forward_backward_s": _median_time(step, repeats, device)}
+    result = {
+        "model": label,
+        "particles": int(z.shape[0]),
+        "voxels": int(idx.numel()),
+        "device": device,
+        "threads": torch.get_num_threads(),
+        "sparse_levels": sparse.n_sparse if sparse is not None else 0,
+        **{f"{name}_{k}": round(v, 4) for name, t in times.items() for k, v in t.items()},
+    }
+    if sparse is not None:
+        result["forward_ratio"] = round(times["dense"]["forward_s"] / times["sparse"]["forward_s"], 2)
+        result["forward_backward_ratio"] = round(
+            times["dense"]["forward_backward_s"] / times["sparse"]["forward_backward_s"], 2
+        )
+        result["max_abs_diff"] = float((out["dense"] - out["sparse"]).abs().max())
+    return result
+
+
+def _median_time(fn, repeats: int, device: str) -> float:
+    fn()  # warm-up: allocator, oneDNN primitive caches
+    times = []
+    for _ in range(max(1, repeats)):
+        _sync(device)
+        t0 = time.perf_counter()
+        fn()
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    return sorted(times)[len(times) // 2]
+
+
+def format_decode(r: dict) -> str:
+    """The human-readable table of `decode_bench`'s result."""
+    lines = [
+        f"decode at the standard update's {r['voxels']} constrained voxels; model {r['model']}, "
+        f"{r['particles']} particles",
+        f"device {r['device']}, {r['threads']} torch threads; sparse levels {r['sparse_levels']}",
+        f"{'decode':<8} {'forward (s)':>12} {'fwd + bwd (s)':>14}",
+    ]
+    for name in ("dense", "sparse"):
+        if f"{name}_forward_s" in r:
+            lines.append(f"{name:<8} {r[f'{name}_forward_s']:12.4f} {r[f'{name}_forward_backward_s']:14.4f}")
+    if "forward_ratio" in r:
+        lines.append(
+            f"ratio (dense / sparse): forward {r['forward_ratio']}x, forward + backward {r['forward_backward_ratio']}x"
+            f"   max |dense − sparse| logit {r['max_abs_diff']:.2e}"
+        )
+    else:
+        lines.append("no sparse decode for this network: the engine decodes it densely")
+    return "\n".join(lines)

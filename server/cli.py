@@ -410,6 +410,26 @@ def projection(
 
 
 @bench_app.command()
+def decode(
+    json_out: bool = typer.Option(False, "--json", help="Print the figures as one JSON object."),
+    model: str = typer.Option("mug_overlap", help="Shipped model to decode."),
+    particles: int = typer.Option(100, help="Particles decoded at once (the standard belief's prior draws)."),
+    repeats: int = typer.Option(3, help="Timed repeats of each path; the median is reported."),
+    seed: int = typer.Option(0, help="Seed of the particles."),
+    device: str = DEVICE_OPTION,
+    threads: int = typer.Option(1, help="torch intra-op threads (0: torch's default)."),
+) -> None:
+    """Time the decode one projection step runs: dense, then indexed at the constrained voxels, against the
+    sparse decode of those voxels only; forward alone and forward + backward, with their ratio."""
+    import json
+
+    from server.bench import decode_bench, format_decode
+
+    result = decode_bench(model, particles=particles, repeats=repeats, seed=seed, device=device, threads=threads)
+    typer.echo(json.dumps(result) if json_out else format_decode(result))
+
+
+@bench_app.command()
 def update(
     json_out: bool = typer.Option(False, "--json", help="Print the figures as one JSON object."),
     model: str = typer.Option("aab", help="Shipped model to project with."),

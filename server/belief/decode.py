@@ -40,7 +40,7 @@ def occupied(model: object, z: Tensor, chunk: int = CHUNK) -> Tensor:
 def _fast_decoder(model: object):
     """The model's PSSNet decoder when the fast path reproduces it (checked once per network), else None."""
     dec = pssnet_decoder(model)
-    if dec is None or getattr(dec, "out", None) is not None or not getattr(dec, "extra", 0):
+    if dec is None or not getattr(dec, "extra", 0):
         return None
     key = id(dec)
     if key not in _VERIFIED:

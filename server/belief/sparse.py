@@ -1,20 +1,23 @@
 """Decode a PSSNet only at the voxels the projection losses read.
 
 The losses need W at the robot-known-free voxels and the CHS voxels only (a few percent of 64³). PSSNet's decoder
-is 2×2×2 stride-2 transposed convolutions (an octree: each voxel has exactly one parent per coarser level), so the
-finest level can be evaluated at just those voxels from the dense 32³ features:
+is a dense layer to 4³ and four stride-2 transposed convolutions, so each voxel depends on a few voxels of the
+level below it, and a level can be evaluated at just the voxels the next one reads. Per axis, a transposed conv of
+kernel k, stride 2, padding p gives output o from the inputs m = (o + p − t) / 2 that are whole, with tap t:
 
-    logit[s] = Σ_c x32[c, s // 2] · W_last[c, 0, s mod 2] + b_last + β (2 box64[s] − 1)      for s ∈ S
+    y[d, o] = Σ_(m, t) Σ_c x[c, m] · W[c, d, t] + b[d]          (the 3-D sum over each axis' pairs)
 
-(x32 = the 32³ features with the rendered box channel; β the decoder's box_scale). An older variant of the net had
-a 64³ feature stage and a 3³ output convolution; then the logit at s needs the 64³ features at its 27
-neighbours N(s), each from one 32³ parent, which is also supported:
+- 2×2×2 (p = 0): one pair per axis, m = o // 2 and t = o mod 2, an octree. A level computes all 8 taps of each
+  input voxel it reads (one matmul) and keeps the children it needs.
+- 4³ (p = 1, `overlap_levels`): two pairs per axis, so 8 (input, tap) pairs per output voxel. An even o reads
+  m = o/2 (t = 1) and o/2 − 1 (t = 3), an odd o reads (o+1)/2 (t = 0) and (o−1)/2 (t = 2); the taps are the same
+  for every voxel of one parity class (o mod 2 on each axis), so each class is one matmul of its voxels' 8
+  gathered inputs, stacked along the channels, by that class's 8 taps. An input outside the grid reads a zero row.
 
-    f64[u]   = relu( Σ_c x32[c, u // 2] · W_last[c, :, u mod 2] + b_last )          u ∈ N(S)
-    logit[s] = Σ_{k ∈ 3³} Σ_c [f64 ; box64][c, s + k − 1] · W_out[c, k] + b_out      (zero padding outside)
-
-The same holds at every coarser 2×2×2 level, so by default all four run on the ancestors of S only, from the 4³
-output of the dense layer; overlapping levels (4³ kernels, `overlap_levels`) have no single parent and run densely.
+Rows are voxels with the batch last, (N, C, B): a gather then moves whole contiguous (C, B) blocks, and the narrow
+channels (8 to 65) multiply as (D, P·C) @ (P·C, B) with the batch as the long side. The overlapping levels run in
+chunks of output voxels so each chunk's gathered inputs stay in cache; `_OverlapLevel` writes their backward pass
+by hand for the same reason. By default every level runs sparsely (`sparse_levels`); the ones above run densely.
 The result equals the dense decode at S up to float rounding; `for_model` checks that once per network against a
 dense decode and falls back to the dense path (returns None) for anything it does not reproduce, so an architecture
 change can cost speed, never accuracy.
@@ -29,6 +32,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+CHUNK = 64  # output voxels per matmul of an overlapping level: 64 · 8 · 17 channels · 100 particles ≈ 3.5 MB
+
 
 def pssnet_decoder(model: object):
     """The model's PSSNet Decoder module if it has the structure this file decodes sparsely, else None."""
@@ -38,9 +43,6 @@ def pssnet_decoder(model: object):
         return None
     dec = getattr(getattr(model, "net", None), "decoder", None)
     if not isinstance(dec, Decoder) or len(getattr(dec, "ups", [])) < 2:
-        return None
-    out = getattr(dec, "out", None)
-    if out is not None and (tuple(out.kernel_size) != (3, 3, 3) or tuple(out.padding) != (1, 1, 1)):
         return None
     return dec
 
@@ -62,60 +64,125 @@ def _tconv2(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
 
 @dataclass
 class _Level:
-    """One sparsely evaluated transposed-conv level.
+    """One sparsely evaluated transposed-conv level, its output rows in `order` of the voxels asked of it.
 
-    The level computes all 8 kernel taps of each of its `n_parents` parent voxels (one matmul, no per-voxel
-    weights), then keeps the children it needs: row `select[i]` = 8·parent + tap of needed voxel i. The coarsest
-    sparse level first gathers its parents from the dense grid (`gather`).
+    Octree levels keep `select`: row 8·input + tap of the (n_in · 8) block of all taps. Overlapping levels keep
+    `groups`: per parity class, its flat taps (P,) and its input rows (n_c, P), n_in for an input outside the grid.
+    The coarsest sparse level first gathers its inputs from the dense grid (`gather`).
     """
 
     side: int  # output side of this level
-    u: Tensor  # (N, 3) coordinates of the needed voxels at `side`
-    select: Tensor  # (N,) row in the (n_parents · 8)-long block of all taps
-    n_parents: int
-    gather: Tensor | None  # (n_parents,) flat dense indices of the parents, only for the coarsest sparse level
+    u: Tensor  # (N, 3) coordinates of the output rows at `side`
+    n_in: int
+    select: Tensor | None = None
+    groups: list[tuple[Tensor, Tensor]] | None = None
+    gather: Tensor | None = None  # (n_in,) flat dense indices of the inputs, only for the coarsest sparse level
+
+
+def _plan(flat: Tensor, side: int, kernel: int, padding: int) -> tuple[_Level, Tensor, Tensor]:
+    """The level that yields the voxels `flat` at `side`: (level, its row order over `flat`, its sorted inputs).
+
+    Its input rows index the sorted inputs; `SparseDecode` renumbers them into the order of the level below.
+    """
+    u, h = _coords(flat, side), side // 2
+    if kernel == 2:  # octree: rows in the order asked, one (input, tap) pair each
+        tap = (u[:, 0] % 2) * 4 + (u[:, 1] % 2) * 2 + u[:, 2] % 2
+        inputs, pos = torch.unique(_flat(u // 2, h), return_inverse=True)
+        order = torch.arange(flat.numel(), device=flat.device)
+        return _Level(side, u, inputs.numel(), select=pos * 8 + tap), order, inputs
+    axis_taps = [[t for t in range(kernel) if (par + padding - t) % 2 == 0] for par in (0, 1)]
+    parity = (u[:, 0] % 2) * 4 + (u[:, 1] % 2) * 2 + u[:, 2] % 2
+    order = torch.argsort(parity, stable=True)
+    classes = []
+    for c in range(8):
+        rows = order[parity[order] == c]
+        taps = torch.tensor(list(itertools.product(*(axis_taps[(c >> s) & 1] for s in (2, 1, 0)))), device=flat.device)
+        m = (u[rows, None, :] + padding - taps[None]) // 2  # (n_c, P, 3)
+        inside = ((m >= 0) & (m < h)).all(-1)
+        classes.append(((taps[:, 0] * kernel + taps[:, 1]) * kernel + taps[:, 2], torch.where(inside, _flat(m, h), -1)))
+    every = torch.cat([m.flatten() for _, m in classes])
+    inputs, inverse = torch.unique(every[every >= 0], return_inverse=True)
+    pos = torch.full_like(every, inputs.numel())
+    pos[every >= 0] = inverse
+    groups, start = [], 0
+    for taps, m in classes:
+        groups.append((taps, pos[start : start + m.numel()].view(m.shape)))
+        start += m.numel()
+    return _Level(side, u[order], inputs.numel(), groups=groups), order, inputs
+
+
+class _OverlapLevel(torch.autograd.Function):
+    """A 4³ level at its output rows: x (n_in, C, B), weight (C, D, 4, 4, 4) -> (N, D, B) without the bias."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, weight: Tensor, groups: list[tuple[Tensor, Tensor]]) -> Tensor:
+        xp = torch.cat([x, x.new_zeros(1, *x.shape[1:])])  # the zero row of inputs outside the grid
+        w = weight.flatten(2)  # (C, D, k³)
+        outs = []
+        for taps, pos in groups:
+            wc = w[:, :, taps].permute(1, 2, 0).reshape(w.shape[1], -1)  # (D, P·C): pairs along the channels
+            out = x.new_empty(pos.shape[0], w.shape[1], x.shape[2])
+            for s in range(0, pos.shape[0], CHUNK):
+                g = xp[pos[s : s + CHUNK]].flatten(1, 2)  # (n, P·C, B)
+                torch.matmul(wc, g, out=out[s : s + CHUNK])
+            outs.append(out)
+        ctx.save_for_backward(x, weight)
+        ctx.groups = groups
+        return torch.cat(outs)
+
+    @staticmethod
+    def backward(ctx, gy: Tensor):
+        x, weight = ctx.saved_tensors
+        w = weight.flatten(2)
+        c = x.shape[1]
+        gx = x.new_zeros(x.shape[0] + 1, *x.shape[1:]) if ctx.needs_input_grad[0] else None  # + the zero row
+        gw = torch.zeros_like(w) if ctx.needs_input_grad[1] else None
+        xp = torch.cat([x, x.new_zeros(1, *x.shape[1:])]) if gw is not None else None
+        start = 0
+        for taps, pos in ctx.groups:
+            wc = w[:, :, taps].permute(1, 2, 0).reshape(w.shape[1], -1)
+            gwc = 0
+            for s in range(0, pos.shape[0], CHUNK):
+                p = pos[s : s + CHUNK]
+                g = gy[start + s : start + s + p.shape[0]]  # (n, D, B)
+                if gx is not None:
+                    gx.index_add_(0, p.flatten(), (wc.T @ g).view(p.shape[0] * p.shape[1], c, -1))
+                if gw is not None:
+                    gwc = gwc + torch.einsum("ndb,nkb->dk", g, xp[p].flatten(1, 2))
+            if gw is not None:
+                gw[:, :, taps] += gwc.view(w.shape[1], len(taps), c).permute(2, 0, 1)
+            start += pos.shape[0]
+        return (gx[:-1] if gx is not None else None), (gw.view_as(weight) if gw is not None else None), None
 
 
 class SparseDecode:
     """Logits of a PSSNet decoder at a fixed set of flat voxel indices: `__call__(z (B, L)) -> (B, S)`.
 
-    The finest `sparse_levels` 2×2×2 levels are decoded only at the voxels that are ancestors of S (or of S's
-    27-neighbourhood for the 3³-output variant); the levels above them densely.
+    The finest `sparse_levels` levels are decoded only at the voxels S depends on; the levels above them densely.
     """
 
     def __init__(self, decoder, idx: Tensor, sparse_levels: int = 4, box_grad_tau: float = 0.0) -> None:
         self.dec = decoder
         self.box_grad_tau = box_grad_tau  # the render's surrogate gradient width (pssnet.box_step)
-        self.has_out = getattr(decoder, "out", None) is not None
-        r = decoder.config.resolution
-        device = idx.device
-        idx = idx.to(torch.int64)
-        if self.has_out:
-            coords = _coords(idx, r)  # (S, 3)
-            offsets = torch.tensor(list(itertools.product((-1, 0, 1), repeat=3)), device=device)  # (27, 3)
-            nb = coords[:, None, :] + offsets[None]  # (S, 27, 3), kx-major like Conv3d's weight
-            inside = ((nb >= 0) & (nb < r)).all(-1)  # (S, 27)
-            nb_flat = (nb[..., 0] * r + nb[..., 1]) * r + nb[..., 2]
-            needed, inverse = torch.unique(nb_flat[inside], return_inverse=True)  # N(S)
-            slot = torch.full(inside.shape, needed.numel(), dtype=torch.int64, device=device)
-            slot[inside] = inverse
-            self.slot = slot  # (S, 27): column of each neighbour; N (one past the end) is the zero column
-        else:
-            needed = idx
-        # only the finest run of 2×2×2 levels is an octree; coarser overlapping ones (`overlap_levels`) stay dense
-        octree = len(list(itertools.takewhile(lambda up: up.kernel_size == (2, 2, 2), reversed(decoder.ups))))
-        self.n_sparse = max(1, min(sparse_levels, octree))
-        levels: list[_Level] = []
-        side = r
-        for k in range(self.n_sparse):  # finest first
-            u = _coords(needed, side)
-            tap = (u[:, 0] % 2) * 4 + (u[:, 1] % 2) * 2 + u[:, 2] % 2  # ConvTranspose3d tap (i, j, k)
-            h = side // 2
-            pflat = ((u[:, 0] // 2) * h + u[:, 1] // 2) * h + u[:, 2] // 2  # parent, flat at side h
-            parents, ppos = torch.unique(pflat, return_inverse=True)
-            coarsest = k == self.n_sparse - 1
-            levels.append(_Level(side, u, ppos * 8 + tap, parents.numel(), parents if coarsest else None))
-            needed, side = parents, h
+        self.n_sparse = max(1, min(sparse_levels, len(decoder.ups)))
+        needed, side = idx.to(torch.int64), decoder.config.resolution
+        levels, orders = [], []
+        for up in list(decoder.ups)[::-1][: self.n_sparse]:  # finest first
+            level, order, needed = _plan(needed, side, up.kernel_size[0], up.padding[0])
+            levels.append(level)
+            orders.append(order)
+            side //= 2
+        levels[-1].gather = needed
+        for k in range(len(levels) - 1):  # renumber each level's input rows into the next coarser level's order
+            rank = torch.empty_like(orders[k + 1])
+            rank[orders[k + 1]] = torch.arange(rank.numel(), device=rank.device)
+            rank = torch.cat([rank, rank.new_tensor([rank.numel()])])  # the zero row stays one past the end
+            lvl = levels[k]
+            if lvl.select is not None:
+                lvl.select = rank[lvl.select // 8] * 8 + lvl.select % 8
+            else:
+                lvl.groups = [(taps, rank[pos]) for taps, pos in lvl.groups]
+        self.unorder = None if levels[0].select is not None else torch.argsort(orders[0])  # rows back to idx order
         self.levels = levels[::-1]  # coarse to fine
 
     @staticmethod
@@ -146,31 +213,26 @@ class SparseDecode:
         if box is not None:
             scale = x.shape[-1] / r
             x = torch.cat([x, render_box(box, x.shape[-1], c.box_tau * scale, g * scale).to(x.dtype)], 1)
-        # channels last from here on: (B, voxels, C), so every level is one plain matmul with no permutes
-        cols = x.flatten(2).transpose(1, 2)  # (B, side³, C)
+        x = torch.index_select(x.flatten(2).permute(2, 1, 0), 0, self.levels[0].gather)  # (n_in, C, B)
         for k, (lvl, up) in enumerate(zip(self.levels, dec.ups[n_dense:], strict=True)):
-            if lvl.gather is not None:
-                cols = torch.index_select(cols, 1, lvl.gather)  # (B, n_parents, C)
-            c_in, d = up.weight.shape[0], up.weight.shape[1]
-            w = up.weight.reshape(c_in, d, 8).transpose(1, 2).reshape(c_in, 8 * d)  # (C, 8·D) tap-major
-            y = (cols @ w).view(b, lvl.n_parents * 8, d)  # (B, n_parents · 8, D): row = parent · 8 + tap
-            f = torch.index_select(y, 1, lvl.select) + up.bias  # (B, N, D)
-            last = k == len(self.levels) - 1
-            if last and not self.has_out:
-                logits = f[..., 0]
-                if box is not None:
-                    soft = _box_at(box, lvl.u, lvl.side, c.box_tau * lvl.side / r, g * lvl.side / r)
+            d = up.weight.shape[1]
+            if lvl.select is not None:
+                w = up.weight.flatten(2).permute(2, 1, 0).reshape(8 * d, -1)  # (8·D, C): rows tap-major
+                y = torch.index_select((w @ x).view(lvl.n_in * 8, d, b), 0, lvl.select)  # (N, D, B)
+            else:
+                y = _OverlapLevel.apply(x, up.weight, lvl.groups)
+            y = y + up.bias[:, None]
+            scale = lvl.side / r
+            soft = None if box is None else _box_at(box, lvl.u, lvl.side, c.box_tau * scale, g * scale).T  # (N, B)
+            if k == len(self.levels) - 1:
+                logits = y[:, 0]  # (S, B)
+                if soft is not None:
                     logits = logits + dec.box_scale * (2 * soft - 1)
-                return logits.float()
-            f = F.relu(f)
-            if box is not None:
-                soft = _box_at(box, lvl.u, lvl.side, c.box_tau * lvl.side / r, g * lvl.side / r)
-                f = torch.cat([f, soft[..., None].to(f.dtype)], 2)
-            cols = f
-        # the 3³-output variant: cols are the finest features on N(S) in `needed` order, (B, N, C)
-        g = torch.cat([cols, cols.new_zeros(b, 1, cols.shape[2])], 1)[:, self.slot]  # (B, S, 27, C)
-        w_out = dec.out.weight[0].reshape(g.shape[3], 27)  # (C, 27), kx-major
-        return (torch.einsum("bskc,ck->bs", g, w_out) + dec.out.bias[0]).float()
+                if self.unorder is not None:
+                    logits = logits[self.unorder]
+                return logits.T.float()
+            x = F.relu(y) if soft is None else torch.cat([F.relu(y), soft[:, None].to(y.dtype)], 1)
+        raise AssertionError("unreachable: the loop returns at the finest level")
 
 
 def _box_at(box: Tensor, u: Tensor, side: int, tau_voxels: float, grad_tau_voxels: float = 0.0) -> Tensor:
@@ -196,6 +258,11 @@ def _box_at(box: Tensor, u: Tensor, side: int, tau_voxels: float, grad_tau_voxel
 def _coords(flat: Tensor, r: int) -> Tensor:
     """(N,) flat C-order indices -> (N, 3) (x, y, z)."""
     return torch.stack([flat // (r * r), (flat // r) % r, flat % r], 1)
+
+
+def _flat(u: Tensor, r: int) -> Tensor:
+    """(..., 3) coordinates -> (...) flat C-order indices at side r."""
+    return (u[..., 0] * r + u[..., 1]) * r + u[..., 2]
 
 
 def _verify(model: object, dec) -> bool:

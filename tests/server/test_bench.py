@@ -9,7 +9,7 @@ import json
 
 import pytest
 
-from server.bench import peak_sgemm, projection_bench
+from server.bench import decode_bench, format_decode, peak_sgemm, projection_bench
 from server.bench_update import format_markdown, format_update, scaling_bench, update_bench
 
 
@@ -32,6 +32,17 @@ def test_projection_bench_reports_flops_and_fraction_of_peak() -> None:
         r["batched_flops"] / r["batched_s"] / r["peak_sgemm_flops_per_s"],
         rel=1e-2,  # batched_s is rounded
     )
+    json.dumps(r)
+
+
+def test_decode_bench_times_both_paths_of_the_shipped_overlapping_net() -> None:
+    r = decode_bench("mug_overlap", particles=2, repeats=1, threads=1)
+    assert r["model"] == "mug_overlap" and r["sparse_levels"] == 4  # every level, the three 4³ ones included
+    assert 0 < r["voxels"] < 64**3
+    for path in ("dense", "sparse"):
+        assert r[f"{path}_forward_s"] > 0 and r[f"{path}_forward_backward_s"] > 0
+    assert r["forward_ratio"] > 0 and r["max_abs_diff"] < 1e-3  # the same logits, to float rounding
+    assert "ratio (dense / sparse)" in format_decode(r)
     json.dumps(r)
 
 

@@ -41,14 +41,39 @@ def test_sparse_decode_follows_a_net_without_the_box_bias() -> None:
         torch.testing.assert_close(sparse(z), model.decode(z).reshape(2, -1)[:, idx], rtol=1e-5, atol=1e-5)
 
 
-def test_sparse_decode_keeps_overlapping_levels_dense() -> None:
-    model = build_untrained("pssnet", "cpu_surface_overlap")
-    idx = torch.randint(0, model.resolution**3, (4000,), generator=torch.Generator().manual_seed(2)).unique()
-    z = torch.randn(2, model.latent_size, generator=torch.Generator().manual_seed(3)) * 0.5
-    sparse = SparseDecode.for_model(model, idx)
-    assert sparse is not None and sparse.n_sparse == 1  # only the last level is still an octree
+@pytest.fixture(scope="module")
+def overlap():
+    return build_untrained("pssnet", "cpu_surface_overlap")
+
+
+@pytest.mark.parametrize("levels", [1, 2, 3, 4])
+def test_sparse_decode_follows_overlapping_levels(overlap, levels: int) -> None:
+    """4³ levels read 8 inputs per voxel, and a voxel on the grid's faces reads the zero padding."""
+    r = overlap.resolution
+    idx = torch.randint(0, r**3, (4000,), generator=torch.Generator().manual_seed(2))
+    idx = torch.cat([idx, torch.tensor([0, r - 1, r * r - 1, r**3 - 1])]).unique()
+    z = torch.randn(2, overlap.latent_size, generator=torch.Generator().manual_seed(3)) * 0.5
+    assert SparseDecode.for_model(overlap, idx) is not None  # verified against the dense decode, so it is used
     with torch.no_grad():
-        torch.testing.assert_close(sparse(z), model.decode(z).reshape(2, -1)[:, idx], rtol=1e-5, atol=1e-5)
+        sparse = SparseDecode(overlap.net.decoder, idx, sparse_levels=levels)(z)
+        torch.testing.assert_close(sparse, overlap.decode(z).reshape(2, -1)[:, idx], rtol=1e-5, atol=1e-5)
+
+
+def test_overlapping_levels_backward_matches_autograd(overlap) -> None:
+    """The hand-written backward of the 4³ levels: gradients in z and in a level's weights, as the dense net's."""
+    idx = torch.arange(30 * 64 * 64, 30 * 64 * 64 + 3000)
+    gen = torch.Generator().manual_seed(4)
+    z = (torch.randn(2, overlap.latent_size, generator=gen) * 0.5).requires_grad_(True)
+    v = torch.randn(2, idx.numel(), generator=gen)  # a random linear read-out, so no gradient is saturated or cancels
+    weight = overlap.net.decoder.ups[1].weight
+    weight.requires_grad_(True)
+    try:
+        dense = torch.autograd.grad((overlap.decode(z).reshape(2, -1)[:, idx] * v).sum(), (z, weight))
+        sparse = torch.autograd.grad((SparseDecode(overlap.net.decoder, idx)(z) * v).sum(), (z, weight))
+    finally:
+        weight.requires_grad_(False)
+    for got, want in zip(sparse, dense, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5 * float(want.abs().max()))
 
 
 def test_sparse_decode_gradients_match(tiny) -> None:
