@@ -9,9 +9,10 @@ Which network each object of a scene is completed by (`SceneBelief` takes one pe
 |---|---|---|---|
 | shallow_box, deep_box | aab | aab_vae_gan | the paper's Cheezit scenes used AAB-trained networks (deep_box: 6 |
 | | | | boxes, 36 cm along the view, beyond the depths the aab prior draws for its face) |
-| mug, pybullet_mug | mug | mug_vae_gan | the mug networks |
+| mug, pybullet_mug | mug_overlap | mug_vae_gan | the mug networks (PSSNet: the overlapping decoder, closer than `mug` |
+| | | | on every held-out figure, docs/MODELS.md) |
 | multi | box: aab, | box: aab_vae_gan, | box + mug 3 cm apart (so a contact can be either's): the paper |
-| | mug: mug | mug: mug_vae_gan | used its all-of-YCB network, which has no counterpart here, so each |
+| | mug: mug_overlap | mug: mug_vae_gan | used its all-of-YCB network, which has no counterpart here, so each |
 | | | | object gets the network of its own kind (`OBJECT_MODELS`) |
 
 A name that is not shipped in `server/weights` falls back (in `--quick` runs only, and said so in RESULTS.md) to
@@ -29,12 +30,12 @@ from server.belief.methods import METHODS
 SCENE_MODELS: dict[str, tuple[str, str]] = {
     "shallow_box": ("aab", "aab_vae_gan"),
     "deep_box": ("aab", "aab_vae_gan"),
-    "mug": ("mug", "mug_vae_gan"),
-    "pybullet_mug": ("mug", "mug_vae_gan"),
+    "mug": ("mug_overlap", "mug_vae_gan"),
+    "pybullet_mug": ("mug_overlap", "mug_vae_gan"),
     "multi": ("aab", "aab_vae_gan"),
 }
 # scene -> object id -> (PSSNet, VAE_GAN) for the objects whose network is not the scene's
-OBJECT_MODELS: dict[str, dict[str, tuple[str, str]]] = {"multi": {"mug": ("mug", "mug_vae_gan")}}
+OBJECT_MODELS: dict[str, dict[str, tuple[str, str]]] = {"multi": {"mug": ("mug_overlap", "mug_vae_gan")}}
 UNTRAINED = {"pssnet": "tiny", "vae_gan": "tiny_vae_gan"}  # untrained stand-ins (quick runs without weights)
 VAE_GAN_VARIANT = "clasp_vae_gan"  # the --methods name of CLASP over the scene's VAE_GAN
 
