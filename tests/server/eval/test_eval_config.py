@@ -27,8 +27,8 @@ def test_networks_resolve_shipped_then_fallback_else_missing() -> None:
 
 def test_multi_resolves_each_object_to_its_own_kind_of_network() -> None:
     full = EvalConfig()
-    pssnet = resolve(full, "multi", "pssnet", {"aab", "mug"})
-    assert pssnet.label == "aab+mug" and pssnet.for_objects(["box", "mug"]) == ["aab", "mug"]
+    pssnet = resolve(full, "multi", "pssnet", {"aab", "mug_overlap"})
+    assert pssnet.label == "aab+mug_overlap" and pssnet.for_objects(["box", "mug"]) == ["aab", "mug_overlap"]
     vae_gan = resolve(full, "multi", "vae_gan", {"aab_vae_gan", "mug_vae_gan"})
     assert vae_gan.label == "aab_vae_gan+mug_vae_gan" and variant_of("clasp", vae_gan.label) == VAE_GAN_VARIANT
     assert resolve(full, "multi", "pssnet", {"aab"}) is None, "the mug's network is missing: so is the row"
