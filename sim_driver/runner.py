@@ -47,8 +47,15 @@ from sim_driver.record import Recorder
 from sim_driver.robot import Robot, frame_grids, frame_points, grid_points
 from sim_driver.world import TABLE_TOP, World
 
-DEFAULT_MODELS = {"shallow_box": "aab", "deep_box": "aab", "mug": "mug", "pybullet_mug": "mug", "multi": "aab"}
-DEFAULT_OBJECT_MODELS = {"multi": {"mug": "mug"}}  # objects completed by another network than their scene's
+# the evaluation's networks (server/eval/config.py SCENE_MODELS), so a recorded trial is the robot's own run
+DEFAULT_MODELS = {
+    "shallow_box": "aab",
+    "deep_box": "aab",
+    "mug": "mug_overlap",
+    "pybullet_mug": "mug_overlap",
+    "multi": "aab",
+}
+DEFAULT_OBJECT_MODELS = {"multi": {"mug": "mug_overlap"}}  # objects completed by another network than their scene's
 STRATEGIES = ("ig", "scripted")
 IG_BATCH_POINTS = 1_500_000  # points per information-gain request (12 bytes each, base64 adds a third)
 

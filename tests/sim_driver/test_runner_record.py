@@ -167,7 +167,11 @@ def test_multi_object_free_space_is_consistent_in_every_frame() -> None:
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize(
     ("model", "objects", "own"),
-    [(None, None, [None, "mug"]), ("aab", None, [None, None]), (None, {"mug": "mug_vae_gan"}, [None, "mug_vae_gan"])],
+    [
+        (None, None, [None, "mug_overlap"]),
+        ("aab", None, [None, None]),
+        (None, {"mug": "mug_vae_gan"}, [None, "mug_vae_gan"]),
+    ],
 )
 def test_multi_asks_for_the_mug_network_for_its_mug(model: str | None, objects: dict | None, own: list) -> None:
     """By default multi's scene network is aab and its mug names the mug network; `--model` names every object's,
