@@ -1,4 +1,5 @@
-"""`clasp bench projection`: the standard CLASP update on both projection backends, measured in one run.
+"""`clasp bench projection`: the standard CLASP update on both projection backends, measured in one run; and
+`clasp bench decode`: the decode each of its steps runs, dense against sparse.
 
 The standard update (engine issue): the deep box of `server.belief.scenarios`, 100 particles, one observation of
 one sweep behind the box and one contact at its true back face, method `clasp`, the model's shipped projection
@@ -228,7 +229,7 @@ def decode_bench(
     paths = {"dense": lambda w: model.decode(w).reshape(w.shape[0], -1)[:, idx]}
     if sparse is not None:
         paths["sparse"] = sparse
-    readout = torch.randn(z.shape[0], idx.numel(), generator=torch.Generator().manual_seed(seed), device=device)
+    readout = torch.randn(z.shape[0], idx.numel(), generator=torch.Generator().manual_seed(seed)).to(device)
     times: dict[str, dict[str, float]] = {}
     out: dict[str, torch.Tensor] = {}
     for name, fn in paths.items():
