@@ -220,14 +220,32 @@ def _seeds(cfg: dict) -> str:
     return f"seeds {cfg['seed']}…{cfg['seed'] + cfg['trials'] - 1}"
 
 
-def _replication(own: list[Check], cfg: dict, runs: Sequence[Path]) -> list[str]:
+def _network_names(info: dict) -> set[str]:
+    """Every network a run used, the objects' own included."""
+    names = set()
+    for families in info.get("networks", {}).values():
+        for net in families.values():
+            if net:
+                names.add(net["name"])
+                names.update(name for _, name in net.get("objects", []))
+    return names
+
+
+def _replication(own: list[Check], info: dict, runs: Sequence[Path]) -> list[str]:
     """This run's verdicts beside the same checks computed on other runs (other seeds): five trials are one draw,
-    and a check between two near-equal methods can go either way on the next draw."""
+    and a check between two near-equal methods can go either way on the next draw. A column whose run used other
+    networks names the ones not common to every run, so a network comparison on the same seeds reads as one."""
     others = []
     for d in runs:
-        info = json.loads((d / "run.json").read_text())
-        found = {(c.criterion, c.scene): c for c in checks(read_results(d / "results.csv"), info)}
-        others.append((info, found))
+        other = json.loads((d / "run.json").read_text())
+        found = {(c.criterion, c.scene): c for c in checks(read_results(d / "results.csv"), other)}
+        others.append((other, found))
+    common = _network_names(info).intersection(*(_network_names(i) for i, _ in others))
+
+    def label(run: dict) -> str:
+        extra = sorted(_network_names(run) - common)
+        return _seeds(run["config"]) + ("; " + ", ".join(f"`{n}`" for n in extra) if extra else "")
+
     lines = [
         "",
         "## Replication",
@@ -236,14 +254,11 @@ def _replication(own: list[Check], cfg: dict, runs: Sequence[Path]) -> list[str]
         "THIS --replication OTHER`, from each run's CSVs):",
         "",
         *(
-            f"- {_seeds(i['config'])}: `{i.get('command', 'clasp eval')}` at `{i['commit']}`, "
-            f"{i.get('seconds', 0) / 60:.1f} min"
+            f"- {label(i)}: `{i.get('command', 'clasp eval')}` at `{i['commit']}`, {i.get('seconds', 0) / 60:.1f} min"
             for i, _ in others
         ),
         "",
-        f"| criterion | scene | this run ({_seeds(cfg)}) | "
-        + " | ".join(_seeds(i["config"]) for i, _ in others)
-        + " |",
+        f"| criterion | scene | this run ({label(info)}) | " + " | ".join(label(i) for i, _ in others) + " |",
         "|---|---|---|" + "---|" * len(others),
     ]
     same = 0
@@ -354,7 +369,7 @@ def write_report(output: Path, prefix: str = "eval_", replications: Sequence[Pat
     own = checks(results, info)
     lines += [f"| {c.criterion} | {c.scene} | {c.figure} | {c.verdict} |" for c in own]
     if replications:
-        lines += _replication(own, cfg, replications)
+        lines += _replication(own, info, replications)
     for scene in results.scenes():
         box = boxplot(results, scene, output / f"{prefix}cd_{scene}.png", subtitle(scene))
         lik = likelihood_plot(results, scene, output / f"{prefix}likelihood_{scene}.png", subtitle(scene))

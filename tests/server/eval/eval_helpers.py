@@ -32,17 +32,19 @@ def write_csv(path: Path, rows: list[tuple]) -> None:
         w.writerows(rows)
 
 
-def small_run(d: Path, scene: str, course: list[tuple[int, float]], k: int = 0, seed: int = 0) -> Path:
-    """A run directory as `clasp eval` leaves it: one trial, one CLASP particle with CD `course` [(obs, metres)],
-    started at minute k and taking k + 1 minutes."""
+def small_run(
+    d: Path, scene: str, course: list[tuple[int, float]], k: int = 0, seed: int = 0, network: str = "m"
+) -> Path:
+    """A run directory as `clasp eval` leaves it: one trial, one CLASP particle of `network` with CD `course`
+    [(obs, metres)], started at minute k and taking k + 1 minutes."""
     d.mkdir()
-    write_csv(d / "results.csv", [(scene, 0, "clasp", "m", obs, obs, 0, cd, 0.01, 1) for obs, cd in course])
+    write_csv(d / "results.csv", [(scene, 0, "clasp", network, obs, obs, 0, cd, 0.01, 1) for obs, cd in course])
     cfg = {**EvalConfig(scenes=(scene,), trials=1, seed=seed).asdict(), "scenes": [scene]}
     command = f"clasp eval --scenes {scene}" + (f" --seed {seed}" if seed else "")
     info = {"command": command, "config": cfg, "commit": "abc", "machine": "m",
             "started": f"2026-01-01 00:0{k}:00 UTC", "finished": f"2026-01-01 00:0{k + 2}:00 UTC",
             "seconds": 60.0 * (k + 1), "units": 1,
-            "units_done": 1, "networks": {scene: {"pssnet": {"name": "m", "wanted": "m", "untrained": False},
+            "units_done": 1, "networks": {scene: {"pssnet": {"name": network, "wanted": network, "untrained": False},
                                                   "vae_gan": None}}}  # fmt: skip
     (d / "run.json").write_text(json.dumps(info))
     return d

@@ -79,3 +79,8 @@ def test_a_replication_sets_each_verdict_beside_the_other_seeds(tmp_path: Path) 
     assert "| CLASP lowers the mean CD from obs 0 to the last | deep_box | met | met | **missed** |" in md
     assert "2 of 3 checks give the same verdict in every run." in md  # n/a (no contacts) and the 60-minute check
     assert "## Replication" not in write_report(run).read_text()
+    # the same seeds on another network: each column names the networks that are not common to every run
+    other = small_run(tmp_path / "other", "deep_box", [(0, 0.02), (1, 0.03)], network="m2")
+    md = write_report(run, replications=[other]).read_text()
+    assert "| criterion | scene | this run (seeds 0…0; `m`) | seeds 0…0; `m2` |" in md
+    assert "- seeds 0…0; `m2`: `clasp eval --scenes deep_box` at `abc`" in md
