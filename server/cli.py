@@ -194,6 +194,9 @@ def models(
     Console().print(table)
 
 
+MODEL_HELP = (
+    "network of every object [default: aab for boxes, mug_overlap for mugs; multi: aab, mug_overlap for its mug]"
+)
 OBJECT_MODEL_HELP = "ID=NETWORK: this object's own network (repeatable), e.g. mug=mug_vae_gan; others: the scene's"
 
 
@@ -229,9 +232,7 @@ def sim(
     record: str | None = typer.Option(None, help="write the run as JSONL here (for exact replay)"),
     output: str | None = typer.Option(None, help="directory for summary.json and the PNGs"),
     strategy: str = typer.Option("ig", help="ig (roadmap + information gain) | scripted (sweeps)"),
-    model: str | None = typer.Option(
-        None, help="network of every object [default: aab for boxes, mug for mugs; multi: aab, mug for its mug]"
-    ),
+    model: str | None = typer.Option(None, help=MODEL_HELP),
     object_model: list[str] | None = typer.Option(None, "--object-model", help=OBJECT_MODEL_HELP),
     method: str = typer.Option("clasp", help="belief update method of the scene"),
     particles: int = typer.Option(100, help="particles of the scene"),
@@ -283,9 +284,7 @@ def demo(
     seed: int = typer.Option(0, help="scene placement, camera noise and planner seed"),
     max_observations: int = typer.Option(4, help="motions after the vision-only step"),
     strategy: str = typer.Option("scripted", help="scripted (sweeps, default: quick and sure to touch) | ig"),
-    model: str | None = typer.Option(
-        None, help="network of every object [default: aab for boxes, mug for mugs; multi: aab, mug for its mug]"
-    ),
+    model: str | None = typer.Option(None, help=MODEL_HELP),
     object_model: list[str] | None = typer.Option(None, "--object-model", help=OBJECT_MODEL_HELP),
     particles: int = typer.Option(30, help="particles of the scene (few, so it runs in minutes on a CPU)"),
 ) -> None:

@@ -76,8 +76,8 @@ class BeliefAPI(Protocol):
 
 @dataclass
 class SimConfig:
-    """One run. `model` (every object's network) defaults per scene: aab for boxes and multi, mug for mugs, and
-    then multi's mug gets the mug network. `object_models` (object id -> network) names single objects' instead."""
+    """One run. `model` (every object's network) defaults per scene: aab for boxes and multi, mug_overlap for mugs,
+    and then multi's mug gets mug_overlap. `object_models` (object id -> network) names single objects' instead."""
 
     scene: str = "shallow_box"
     seed: int = 0
