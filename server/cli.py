@@ -84,6 +84,11 @@ def train(
         " cpu_lazy_surface (shipped mug), cpu_balanced (tried), cpu, tiny, paper",
     ),
     name: str = typer.Option(None, help="output name (default: the dataset, or <dataset>_vae_gan)"),
+    voxel_size: float = typer.Option(
+        0.01,
+        help="metres per voxel the shapes are rasterised at (mug only: its sizes are drawn in cm; the model's JSON"
+        " keeps it). The sensor noise stays 2 voxels",
+    ),
     minutes: float = typer.Option(None, help="wall-clock budget; the learning-rate schedule follows elapsed time"),
     steps: int = typer.Option(None, help="step budget instead of --minutes"),
     output: str = typer.Option(None, help="directory for <name>.safetensors + .json (default: server/weights)"),
@@ -125,6 +130,7 @@ def train(
         dataset=dataset,
         network=network,
         config=config,
+        voxel_size=voxel_size,
         name=name or (dataset if network == "pssnet" else f"{dataset}_{network}"),
         minutes=minutes,
         steps=steps,

@@ -35,6 +35,7 @@ class TrainArgs:
     dataset: str = "aab"  # 'aab' | 'mug'
     network: str = "pssnet"  # 'pssnet' | 'vae_gan'
     config: str = "cpu"  # a named config of the network
+    voxel_size: float = 0.01  # metres; mugs are drawn in cm and rasterised at it (the JSON's voxel_size)
     name: str = "aab"  # output name: <output>/<name>.safetensors
     minutes: float | None = None  # wall-clock budget (the schedule follows elapsed time) ...
     steps: int | None = None  # ... or a step budget; one of them
@@ -184,7 +185,7 @@ def evaluate(
 ) -> dict[str, float]:
     """Held-out figures over `n` shapes of `dataset` with sensor noise on, from a fixed seed: means of each figure
     in `evaluate_batch`, plus the fraction of shapes whose samples' x-extent spans at least 4 voxels."""
-    data = get_dataset(dataset, seed=seed, noise=True, resolution=model.resolution)
+    data = get_dataset(dataset, seed=seed, noise=True, resolution=model.resolution, voxel_size=model.voxel_size)
     gen = torch.Generator().manual_seed(seed)
     parts: dict[str, list[Tensor]] = {}
     for i in range(0, n, batch_size):
@@ -218,7 +219,7 @@ def _pssnet_step(net, opts, batch: ShapeBatch, args: TrainArgs, lr: float) -> di
     return {k: float(v.detach()) for k, v in losses.items()}
 
 
-def warm_start(net: torch.nn.Module, network: str, weights: Path) -> dict:
+def warm_start(net: torch.nn.Module, network: str, weights: Path, voxel_size: float) -> dict:
     """Copy a finished model's weights (stored at float16) into `net`; returns the metadata the new model inherits.
 
     The configs must be equal, not just the tensor shapes: a flag such as `coord_channels` changes what a weight means.
@@ -228,6 +229,8 @@ def warm_start(net: torch.nn.Module, network: str, weights: Path) -> dict:
     start = load_model(weights.stem, weights.parent)
     if start.network != network or start.config.to_dict() != inference_net(network, net).config.to_dict():
         raise ValueError(f"--init {weights}: its network or config differs from this run's {network} --config")
+    if start.voxel_size != voxel_size:
+        raise ValueError(f"--init {weights}: trained at {start.voxel_size} m voxels, this run at {voxel_size}")
     inference_net(network, net).load_state_dict(start.net.state_dict())
     origin = {k: start.meta.get(k) for k in ("git_commit", "steps", "train_minutes", "train_args")}
     return {"projection": start.projection, "init": {"weights": str(weights), **origin}}
@@ -254,7 +257,7 @@ def train(args: TrainArgs) -> dict:
         train_step = _pssnet_step
     meta: dict = {}
     if args.init is not None:
-        meta = warm_start(net, args.network, Path(args.init))
+        meta = warm_start(net, args.network, Path(args.init), args.voxel_size)
     opts = make_optimizers(net, args)
     run = Path(args.runs) / args.name
     step, elapsed = 0, 0.0
@@ -262,7 +265,7 @@ def train(args: TrainArgs) -> dict:
         info = load_checkpoint(run, net, opts)
         step, elapsed = info["step"], info["elapsed"]
         print(f"resumed {run} at step {step}, {elapsed / 60:.1f} min", file=sys.stderr)
-    data = get_dataset(args.dataset, seed=args.seed, noise=True, resolution=cfg.resolution)
+    data = get_dataset(args.dataset, seed=args.seed, noise=True, resolution=cfg.resolution, voxel_size=args.voxel_size)
     budget_s = args.minutes * 60 if args.minutes is not None else None
     total = args.steps
 
@@ -302,6 +305,7 @@ def train(args: TrainArgs) -> dict:
     save_checkpoint(run, net, opts, {"step": step, "elapsed": elapsed, "args": asdict(args), "ema": ema})
     meta |= {
         "dataset": args.dataset,
+        "voxel_size": args.voxel_size,
         "config_name": args.config,
         "seed": args.seed,
         "git_commit": commit,
@@ -330,10 +334,11 @@ def train(args: TrainArgs) -> dict:
 
 
 def evaluate_pybullet_mug(model: ShapeModel, samples: int = 10, seed: int = EVAL_SEED) -> dict[str, float]:
-    """IoU on pybullet_data's real mug mesh, voxelized at 1 cm in 8 rotations about the vertical axis."""
+    """IoU on pybullet_data's real mug mesh, voxelized at the model's voxel size in 8 rotations about the vertical
+    axis."""
     from server.data.voxelize import pybullet_mug_grids
 
-    grids = pybullet_mug_grids(model.resolution)
+    grids = pybullet_mug_grids(model.resolution, voxel_size=model.voxel_size)
     if grids is None:
         return {}
     from server.data import make_batch
@@ -359,14 +364,14 @@ def evaluate_mug_handles(model: ShapeModel, n: int = 400, samples: int = 10, see
     from server.data.mug import MugDataset, rasterise
     from shared.geometry import first_hit_depth
 
-    data = MugDataset(seed=seed, noise=True, resolution=model.resolution)
+    data = MugDataset(seed=seed, noise=True, resolution=model.resolution, voxel_size=model.voxel_size)
     gen = torch.Generator().manual_seed(seed)
     r = model.resolution
     c = torch.arange(r, dtype=torch.float32) + 0.5
     present, pairwise, hidden = [], [], 0
     for i in range(0, n, 20):
         batch, p = data.batch_with_params(i // 20, min(20, n - i))
-        body = rasterise({**p, "minor": np.zeros_like(p["minor"])}, r)
+        body = rasterise({**p, "minor": np.zeros_like(p["minor"])}, r, data.scale)
         keep = [
             k
             for k in range(len(batch))

@@ -59,14 +59,17 @@ def make_batch(occupied: np.ndarray, rng: np.random.Generator, noise: bool) -> S
     )
 
 
-def get_dataset(name: str, seed: int = 0, noise: bool = True, resolution: int = 64):
-    """Dataset by name ('aab' | 'mug')."""
+def get_dataset(name: str, seed: int = 0, noise: bool = True, resolution: int = 64, voxel_size: float = 0.01):
+    """Dataset by name ('aab' | 'mug'). Mugs are drawn in centimetres and rasterised at `voxel_size`; boxes are
+    drawn in voxels (2-40 per side), so AAB has no voxel size of its own."""
     if name == "aab":
         from server.data.aab import AABDataset
 
+        if voxel_size != 0.01:
+            raise ValueError(f"aab boxes are drawn in voxels; voxel_size {voxel_size} would only relabel them")
         return AABDataset(seed=seed, noise=noise, resolution=resolution)
     if name == "mug":
         from server.data.mug import MugDataset
 
-        return MugDataset(seed=seed, noise=noise, resolution=resolution)
+        return MugDataset(seed=seed, noise=noise, resolution=resolution, voxel_size=voxel_size)
     raise ValueError(f"unknown dataset {name!r}; known: aab, mug")

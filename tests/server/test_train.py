@@ -68,7 +68,17 @@ def test_vae_gan_and_mug_train(tmp_path) -> None:
     doc = train(tiny_args(tmp_path, network="vae_gan", name="g", steps=1, lr=1e-4))
     assert doc["network"] == "vae_gan" and load_model("g", tmp_path / "w").config.box_size == 0
     doc = train(tiny_args(tmp_path, dataset="mug", name="m", steps=1))
-    assert doc["dataset"] == "mug"
+    assert doc["dataset"] == "mug" and doc["voxel_size"] == 0.01
+
+
+def test_a_finer_mug_keeps_its_voxel_size(tmp_path) -> None:
+    doc = train(tiny_args(tmp_path, dataset="mug", name="f", steps=1, voxel_size=0.007))
+    assert doc["voxel_size"] == 0.007 and load_model("f", tmp_path / "w").voxel_size == 0.007
+    start = str(tmp_path / "w" / "f.safetensors")
+    with pytest.raises(ValueError, match="voxels"):  # a warm start may not change what a voxel is
+        train(tiny_args(tmp_path, dataset="mug", name="g", steps=1, init=start))
+    with pytest.raises(ValueError, match="aab boxes are drawn in voxels"):
+        train(tiny_args(tmp_path, name="h", steps=1, voxel_size=0.007))
 
 
 def test_cli_train(tmp_path) -> None:

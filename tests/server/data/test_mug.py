@@ -26,6 +26,17 @@ def test_deterministic_and_inside_the_grid() -> None:
     assert not border
 
 
+def test_a_finer_voxel_draws_the_same_mugs_larger() -> None:
+    coarse, fine = MugDataset(seed=3), MugDataset(seed=3, voxel_size=0.007)
+    (a, pa), (b, pb) = coarse.batch_with_params(0, 4), fine.batch_with_params(0, 4)
+    assert np.allclose(pb["outer"], pa["outer"] / 0.7) and np.array_equal(pb["angle"], pa["angle"])
+    assert np.array_equal(pb["shift"], pa["shift"])  # placement is in voxels at every size
+    ratio = b.occupied.flatten(1).sum(1).double() / a.occupied.flatten(1).sum(1).double()
+    assert ((ratio > 0.7**-3 * 0.75) & (ratio < 0.7**-3 * 1.25)).all()  # volume grows as the voxel shrinks
+    edge = b.occupied[:, [0, -1]].any() or b.occupied[:, :, [0, -1]].any() or b.occupied[:, :, :, [0, -1]].any()
+    assert not edge
+
+
 def _one(angle_deg: float, **kw: float) -> np.ndarray:
     p = {"outer": 4.0, "wall": 1.0, "height": 10.0, "bottom": 1.0, "major": 2.5, "minor": 1.0}
     p.update(kw)
