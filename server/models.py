@@ -62,13 +62,15 @@ class ShapeModel:
         return sum(p.numel() for p in self.net.parameters())
 
     def summary(self) -> dict:
-        """The `{name, network, resolution, latent_size, parameters, metrics}` row of `clasp models --json`."""
+        """The `{name, network, resolution, latent_size, parameters, voxel_size, metrics}` row of `clasp models
+        --json`."""
         return {
             "name": self.name,
             "network": self.network,
             "resolution": self.resolution,
             "latent_size": self.latent_size,
             "parameters": self.parameters_count(),
+            "voxel_size": self.voxel_size,
             "metrics": self.metrics,
         }
 

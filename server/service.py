@@ -39,7 +39,7 @@ from shared.errors import (
     SeqConflict,
     Unavailable,
 )
-from shared.geometry import Frame, object_view
+from shared.geometry import DEFAULT_VOXEL_SIZE, Frame, object_view
 from shared.keys import new_scene_id
 from shared.limits import MAX_SEED
 from shared.schemas import (
@@ -517,14 +517,15 @@ class BeliefService:
         depth = req.depth_image.to_array().astype(np.float64)
         labels = req.segmentation.to_array(req.depth_image.height, req.depth_image.width)
         out = []
-        for obj, resolution in zip(req.objects, resolutions, strict=True):
+        for obj, resolution, model in zip(req.objects, resolutions, models, strict=True):
+            voxel_size = req.voxel_size or float(getattr(model, "voxel_size", DEFAULT_VOXEL_SIZE))
             mask = labels == obj.label
             if not camera.backproject(depth, mask).size:
                 raise InvalidInput(
                     f"object {obj.object_id!r} (label {obj.label}) has no valid depth pixels", code="invalid_input"
                 )
             frame, occupied, free = object_view(
-                camera, depth, mask, req.voxel_size, resolution, support_height=req.support_height
+                camera, depth, mask, voxel_size, resolution, support_height=req.support_height
             )
             out.append(engine.ObjectInput(obj.object_id, frame, occupied, free))
         return out
@@ -561,6 +562,7 @@ def _model_info(name: str, model: Any) -> ModelInfo:
     row.setdefault("resolution", int(getattr(model, "resolution", 64)))
     row.setdefault("latent_size", int(getattr(model, "latent_size", 0)))
     row.setdefault("parameters", 0)
+    row.setdefault("voxel_size", float(getattr(model, "voxel_size", DEFAULT_VOXEL_SIZE)))
     row.setdefault("metrics", dict(getattr(model, "metrics", {}) or {}))
     row["name"] = name
     row.setdefault("kind", meta.get("kind") or meta.get("dataset"))

@@ -502,8 +502,9 @@ class SceneCreate(BaseModel):
 
     Two forms: objects as ObjectViews (grids in each object's frame), or objects as LabelledObjects with a
     `depth_image` and a `segmentation` (then the server builds each object's frame around its visible points,
-    with `voxel_size`). `projection` overrides the model's projection settings (lr, max_steps, delta, prior_mode,
-    rejuvenate_steps, …); the server validates its keys. `support_height` (depth form) is the world z of the table
+    with `voxel_size`, by default the voxel its network was trained at: `ModelInfo.voxel_size`). `projection`
+    overrides the model's projection settings (lr, max_steps, delta, prior_mode, rejuvenate_steps, …); the server
+    validates its keys. `support_height` (depth form) is the world z of the table
     top the objects rest on: the frames put it on a voxel boundary and the voxels below it are known free
     (`shared.geometry.object_view`).
     """
@@ -518,7 +519,7 @@ class SceneCreate(BaseModel):
     objects: SceneObjects
     depth_image: DepthImage | None = None
     segmentation: Segmentation | None = None
-    voxel_size: PositiveFloat = DEFAULT_VOXEL_SIZE
+    voxel_size: PositiveFloat | None = None
     support_height: FiniteFloat | None = None
     projection: dict[str, Any] | None = None
 
@@ -896,7 +897,8 @@ class InformationGainResult(BaseModel):
 
 class ModelInfo(BaseModel):
     """A loaded network: `name` is what SceneCreate.model names, `network` the architecture (pssnet, vae_gan),
-    `kind` the shape family it was trained on (aab, mug); `metrics` are its held-out scores."""
+    `kind` the shape family it was trained on (aab, mug); `voxel_size` (metres) the voxel its shapes were drawn at,
+    which a depth-image creation uses unless it names one; `metrics` are its held-out scores."""
 
     model_config = ConfigDict(protected_namespaces=())
 
@@ -906,6 +908,7 @@ class ModelInfo(BaseModel):
     resolution: int
     latent_size: int
     parameters: int
+    voxel_size: float = DEFAULT_VOXEL_SIZE
     metrics: dict[str, float] = Field(default_factory=dict)
 
 

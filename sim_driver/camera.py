@@ -84,30 +84,34 @@ def render(world: World, camera: Camera | None = None) -> Image:
 
 def add_noise(
     image: Image,
-    labels: list[int],
+    voxel_sizes: dict[int, float],
     rng: np.random.Generator,
     std_voxels: float = NOISE_STD_VOXELS,
-    voxel_size: float = DEFAULT_VOXEL_SIZE,
 ) -> Image:
     """The paper's noise model on a real image: `depth_noise` (16×16 upsampled) in voxels, added where a ray sees
-    one of the objects; the camera looks along +x, so optical depth is the x the noise is specified on."""
+    one of the objects (segmentation label -> the voxel size of its grid, so each object's noise is 2 of its own
+    voxels); the camera looks along +x, so optical depth is the x the noise is specified on."""
     if std_voxels <= 0:
         return image
-    noise = depth_noise(rng, image.depth.shape, std_voxels) * voxel_size
-    sees = np.isin(image.segmentation, labels) & np.isfinite(image.depth)
-    depth = np.where(sees, np.maximum(image.depth + noise, NEAR), image.depth)
+    noise = depth_noise(rng, image.depth.shape, std_voxels)
+    scale = np.zeros(image.depth.shape)
+    for label, size in voxel_sizes.items():
+        scale[image.segmentation == label] = size
+    sees = (scale > 0) & np.isfinite(image.depth)
+    depth = np.where(sees, np.maximum(image.depth + noise * scale, NEAR), image.depth)
     return Image(image.camera, depth, image.segmentation)
 
 
 def object_views(
     world: World,
     image: Image,
-    voxel_size: float = DEFAULT_VOXEL_SIZE,
+    voxel_sizes: dict[str, float] | None = None,
     support_height: float | None = TABLE_TOP,
     columns: bool = True,
 ) -> list[ObjectView]:
     """Per scene object: a 64³ frame around its visible pixels and (known_occupied, known_free) in it, by
     `shared.geometry.object_view` (the table-top rule is explained there; `columns` is DESIGN §3's column rule).
+    `voxel_sizes` (object id -> metres) gives each object its network's voxel; DEFAULT_VOXEL_SIZE otherwise.
 
     An object the camera does not see at all is an error: the belief needs a visual prior for every object.
     """
@@ -116,8 +120,9 @@ def object_views(
         mask = image.segmentation == obj.body
         if not image.camera.backproject(image.depth, mask).size:
             raise ValueError(f"object {obj.object_id!r} is not visible from the camera")
+        size = (voxel_sizes or {}).get(obj.object_id, DEFAULT_VOXEL_SIZE)
         frame, occ, free = object_view(
-            image.camera, image.depth, mask, voxel_size, support_height=support_height, columns=columns
+            image.camera, image.depth, mask, size, support_height=support_height, columns=columns
         )
         views.append(ObjectView(obj.object_id, obj.body, frame, occ, free))
     return views
@@ -127,12 +132,14 @@ def see(
     world: World,
     rng: np.random.Generator | None = None,
     noise_std_voxels: float = NOISE_STD_VOXELS,
-    voxel_size: float = DEFAULT_VOXEL_SIZE,
+    voxel_sizes: dict[str, float] | None = None,
     support_height: float | None = TABLE_TOP,
     columns: bool = True,
 ) -> tuple[Image, list[ObjectView]]:
-    """Render, add noise when `rng` is given, and convert: what the robot knows before it moves."""
+    """Render, add noise when `rng` is given, and convert: what the robot knows before it moves. `voxel_sizes`
+    (object id -> metres, DEFAULT_VOXEL_SIZE where absent) sets each object's grid and its noise."""
     image = render(world)
+    sizes = {o.object_id: (voxel_sizes or {}).get(o.object_id, DEFAULT_VOXEL_SIZE) for o in world.objects}
     if rng is not None:
-        image = add_noise(image, [o.body for o in world.objects], rng, noise_std_voxels, voxel_size)
-    return image, object_views(world, image, voxel_size, support_height, columns)
+        image = add_noise(image, {o.body: sizes[o.object_id] for o in world.objects}, rng, noise_std_voxels)
+    return image, object_views(world, image, sizes, support_height, columns)

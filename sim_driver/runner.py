@@ -20,7 +20,7 @@ from typing import Protocol
 
 import numpy as np
 
-from shared.geometry import object_view
+from shared.geometry import DEFAULT_VOXEL_SIZE, object_view
 from shared.schemas import (
     Candidate,
     DepthImage,
@@ -29,6 +29,7 @@ from shared.schemas import (
     LabelledObject,
     LikelihoodRequest,
     LikelihoodResult,
+    ModelInfo,
     ObjectView,
     Observation,
     ObservationResult,
@@ -72,6 +73,8 @@ class BeliefAPI(Protocol):
     def likelihood(self, scene_id: str, req: LikelihoodRequest) -> LikelihoodResult: ...
 
     def information_gain(self, scene_id: str, req: InformationGainRequest) -> InformationGainResult: ...
+
+    def models(self) -> list[ModelInfo]: ...
 
 
 @dataclass
@@ -242,6 +245,14 @@ class Simulation:
             return answer.mean_chamfer, 0
         return (float(finite.mean()) if len(finite) else None), int(len(cds) - len(finite))
 
+    def voxel_sizes(self) -> dict[str, float]:
+        """Object id -> the voxel size its network was trained at (what the server reports), so each object's
+        grid and depth noise are at the scale its network knows."""
+        sizes = {m.name: m.voxel_size for m in self.client.models()}
+        own = self.config.object_model_names()
+        name = self.config.model_name()
+        return {o.object_id: sizes.get(own.get(o.object_id, name), DEFAULT_VOXEL_SIZE) for o in self.world.objects}
+
     # -- the loop ------------------------------------------------------------------------------------------------
     def start(self) -> Step:
         """See the scene, create it on the server, record the request and truth; step 0 (vision only)."""
@@ -256,7 +267,7 @@ class Simulation:
         image, self.views = see(
             self.world,
             rng,
-            voxel_size=self.robot.voxel_size,
+            voxel_sizes=self.voxel_sizes(),
             support_height=support,
             columns=self.config.columns_free and grids,
         )
@@ -294,7 +305,7 @@ class Simulation:
                 "meta",
                 **{k: v for k, v in asdict(self.config).items() if k not in ("gui", "scene_id")},
                 scene_id=self.scene_id,
-                voxel_size=self.robot.voxel_size,
+                voxel_sizes={v.object_id: v.frame.voxel_size for v in self.views},
             )
             self.recorder.write("create", request=request.model_dump(mode="json", exclude_none=True))
             truth = self.truth_request().model_dump(mode="json", exclude_none=True)

@@ -8,6 +8,10 @@
   decoder cannot draw the shape however good the latent.
 - vision: the best of the vision draws themselves (the network's best-of-N decode, as `clasp models` reports it).
 
+Everything is at the network's own voxel size (its JSON's `voxel_size`): the mesh mug is voxelized at it and the
+procedural mugs drawn at it. IoU depends on the voxel (a finer grid has more surface voxels to get wrong), so the
+decoder and vision levels also give their lowest Chamfer distance in cm, which compares networks of any voxel size.
+
     python -m server.eval.ceiling --model mug --draws 10000 --rotations 8
 """
 
@@ -67,8 +71,8 @@ def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def decoder_fit(model: Any, target: np.ndarray, z0: torch.Tensor, steps: int = 300, lr: float = 0.05) -> np.ndarray:
-    """(B,) IoU of the decodes after fitting each start latent `z0` (B, L) to `target` for `steps` Adam steps, under
-    the weighted BCE the network was trained with (its `pos_weight`)."""
+    """(B, R, R, R) bool decodes after fitting each start latent `z0` (B, L) to `target` for `steps` Adam steps,
+    under the weighted BCE the network was trained with (its `pos_weight`)."""
     truth = torch.as_tensor(target, dtype=torch.float32, device=z0.device).expand(len(z0), *target.shape)
     pos_weight = torch.tensor(float(getattr(model.config, "pos_weight", 1.0)), device=z0.device)
     z = z0.detach().clone().requires_grad_(True)
@@ -79,7 +83,16 @@ def decoder_fit(model: Any, target: np.ndarray, z0: torch.Tensor, steps: int = 3
         bce.mean((1, 2, 3)).sum().backward()  # a sum: each start's gradient is its own
         opt.step()
     with torch.no_grad():
-        return iou(torch.sigmoid(model.decode(z)).cpu().numpy() >= 0.5, target)
+        return torch.sigmoid(model.decode(z)).cpu().numpy() >= 0.5
+
+
+def best_chamfer_cm(grids: np.ndarray, target: np.ndarray, voxel_size: float) -> float:
+    """The lowest full-resolution Chamfer distance (cm) of (B, R, R, R) bool `grids` to `target` (inf if all empty)."""
+    from server.belief.metrics import chamfer_grids
+    from shared.geometry import Frame
+
+    frame = Frame(origin=(0.0, 0.0, 0.0), voxel_size=voxel_size, shape=target.shape)
+    return 100 * min((chamfer_grids(g, target, frame) for g in grids if g.any()), default=float("inf"))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -96,21 +109,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     from tqdm import tqdm
 
     from server.data import make_batch
-    from server.data.mug import rasterise, sample_params
+    from server.data.mug import VOXEL_SIZE, rasterise, sample_params
     from server.data.voxelize import pybullet_mug_grids
     from server.models import load_model
 
     model = load_model(args.model, args.weights_dir)
-    targets = pybullet_mug_grids(model.resolution, rotations=args.rotations)
+    targets = pybullet_mug_grids(model.resolution, rotations=args.rotations, voxel_size=model.voxel_size)
     if targets is None:
         parser.error("pybullet_data is not installed: there is no mesh mug to fit")
-    params = sample_params(np.random.default_rng(args.seed), args.draws)
+    scale = VOXEL_SIZE / model.voxel_size
+    params = sample_params(np.random.default_rng(args.seed), args.draws, scale)
     params["shift"][:] = 0  # placement is the alignment's job
     family = [Fit(0.0, -1, (0, 0, 0))] * len(targets)
     chunk = 500
     with tqdm(total=args.draws + len(targets), desc="ceilings", unit="mug") as bar:
         for s in range(0, args.draws, chunk):
-            grids = rasterise({k: v[s : s + chunk] for k, v in params.items()})
+            grids = rasterise({k: v[s : s + chunk] for k, v in params.items()}, model.resolution, scale)
             for y, target in enumerate(targets):
                 fit = family_fit(target, grids)
                 if fit.iou > family[y].iou:
@@ -118,7 +132,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             bar.update(len(grids))
         view = make_batch(targets, np.random.default_rng(args.seed), noise=True)  # the sensor model, with its noise
         gen = torch.Generator().manual_seed(args.seed)
-        vision, decoder, voxels = [], [], []
+        vision, decoder, voxels, cd = [], [], [], []
         for y, target in enumerate(targets):
             with torch.no_grad():
                 mean, logvar = model.encode(view.known_occupied[y : y + 1], view.known_free[y : y + 1])
@@ -127,28 +141,32 @@ def main(argv: Sequence[str] | None = None) -> int:
                 decoded = torch.sigmoid(model.decode(z0)).cpu().numpy() >= 0.5
                 vision.append(iou(decoded, target))
                 voxels.append(decoded.sum((1, 2, 3)).mean())
-            decoder.append(decoder_fit(model, target, z0, args.steps))
+            fitted = decoder_fit(model, target, z0, args.steps)
+            decoder.append(iou(fitted, target))
+            cd.append(tuple(best_chamfer_cm(g, target, model.voxel_size) for g in (fitted, decoded)))
             bar.update(1)
     names = ["outer", "wall", "height", "bottom", "major", "minor"]
     print(
-        f"\npybullet_data's mug: {args.draws} procedural mugs (seed {args.seed}); `{args.model}`'s decoder fitted "
-        f"from {args.samples} vision draws, {args.steps} steps\n"
+        f"\npybullet_data's mug at {100 * model.voxel_size:g} cm voxels: {args.draws} procedural mugs (seed "
+        f"{args.seed}); `{args.model}`'s decoder fitted from {args.samples} vision draws, {args.steps} steps. IoU; "
+        f"CD = the lowest Chamfer distance (cm); family sizes in voxels\n"
     )
     print(
-        "| yaw | mesh voxels | family | decoder | vision (best of draws) | vision draws' voxels (mean) | "
-        "family's best: " + ", ".join(names) + " |"
+        "| yaw | mesh voxels | family | decoder | vision (best of draws) | decoder CD | vision CD | "
+        "vision draws' voxels (mean) | family's best: " + ", ".join(names) + " |"
     )
-    print("|---:|---:|---:|---:|---:|---:|---|")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     for y, target in enumerate(targets):
         f = family[y]
         shape = ", ".join(f"{params[n][f.index]:.2f}" for n in names)
         print(
             f"| {360 * y / len(targets):.0f}° | {int(target.sum())} | {f.iou:.3f} | {decoder[y].max():.3f} | "
-            f"{vision[y].max():.3f} | {voxels[y]:.0f} | {shape} |"
+            f"{vision[y].max():.3f} | {cd[y][0]:.3f} | {cd[y][1]:.3f} | {voxels[y]:.0f} | {shape} |"
         )
     print(
         f"\nmean over yaws: family {np.mean([f.iou for f in family]):.3f}, decoder "
-        f"{np.mean([d.max() for d in decoder]):.3f}, vision {np.mean([v.max() for v in vision]):.3f}; the draws decode "
+        f"{np.mean([d.max() for d in decoder]):.3f}, vision {np.mean([v.max() for v in vision]):.3f}; CD decoder "
+        f"{np.mean([c[0] for c in cd]):.3f} cm, vision {np.mean([c[1] for c in cd]):.3f} cm; the draws decode "
         f"{np.mean(voxels):.0f} voxels for the mesh mug's {np.mean([t.sum() for t in targets]):.0f}"
     )
     return 0

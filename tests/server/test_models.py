@@ -79,6 +79,7 @@ def test_cli_models_json(saved) -> None:
             "resolution": 64,
             "latent_size": 200,
             "parameters": m.parameters_count(),
+            "voxel_size": 0.01,
             "metrics": {"iou_mean_decode": 0.5},
         }
     ]

@@ -56,6 +56,10 @@ class WideModel(FakeModel):
     latent_size = 4
 
 
+class FineModel(FakeModel):
+    voxel_size = 0.005  # trained at a finer voxel: a depth-image creation builds its objects' frames at it
+
+
 class FakeBelief:
     """Particles are 3-vectors; an update kills the particles whose first coordinate is below the free points' mean x
     (so outcomes depend on the input and on the seeded RNG); a point with x > 1e6 makes the update raise."""
@@ -177,7 +181,7 @@ def make(tmp_path: Path):
     def build(**kw: Any) -> BeliefService:
         store = SceneStore(tmp_path / "clasp.sqlite3")
         opened.append(store)
-        models = {"fake": FakeModel(), "mugs": FakeModel(), "wide": WideModel()}
+        models = {"fake": FakeModel(), "mugs": FakeModel(), "wide": WideModel(), "fine": FineModel()}
         return BeliefService(_settings(tmp_path, **kw), models, store, metrics=ServiceMetrics())
 
     yield build
@@ -462,6 +466,12 @@ def test_depth_image_creation_builds_frames_around_each_label(make) -> None:
         svc.create_scene(
             req.model_copy(update={"scene_id": "c", "depth_image": DepthImage.from_array(np.full((h, w), np.nan), cam)})
         )
+    # without a voxel_size, each object's frame is at its own network's voxel (ModelInfo.voxel_size)
+    own = [{"object_id": "a", "label": 1}, {"object_id": "b", "label": 2, "model": "fine"}]
+    fine = SceneCreate.model_validate({**req.model_dump(exclude={"voxel_size"}), "scene_id": "v", "objects": own})
+    v = svc.create_scene(fine)
+    assert [o.voxel_size for o in v.objects] == [0.01, 0.005]
+    assert {m.name: m.voxel_size for m in svc.models()} == {"fake": 0.01, "mugs": 0.01, "wide": 0.01, "fine": 0.005}
 
 
 def test_concurrent_projections_are_bounded(make) -> None:

@@ -106,7 +106,8 @@ def test_occupied_union_picks_by_shape() -> None:
 
 def test_scene_create_forms() -> None:
     views = S.SceneCreate.model_validate({"model": "aab", "objects": [view_body()]})
-    assert not views.labelled and views.method == "clasp" and views.num_particles == 100 and views.voxel_size == 0.01
+    assert not views.labelled and views.method == "clasp" and views.num_particles == 100
+    assert views.voxel_size is None  # a depth-image creation then uses each network's own
     assert isinstance(views.objects[0], S.ObjectView)
     labelled = S.SceneCreate.model_validate_json(json.dumps(depth_route()))
     assert labelled.labelled and isinstance(labelled.objects[0], S.LabelledObject)

@@ -16,6 +16,7 @@ from shared.schemas import (
     InformationGainResult,
     LikelihoodRequest,
     LikelihoodResult,
+    ModelInfo,
     Observation,
     ObservationResult,
     PointSet,
@@ -26,6 +27,9 @@ from shared.schemas import (
     SceneObject,
     SceneSummary,
 )
+
+NAMES = ("aab", "mug", "mug_overlap", "aab_vae_gan", "mug_vae_gan", "tiny")
+FINE = "mug_fine"
 
 
 class FakeBelief:
@@ -62,6 +66,11 @@ class FakeBelief:
             belief_version=0,
             objects=objects,
         )
+
+    def models(self) -> list[ModelInfo]:
+        """One 1 cm network under every name the tests use; a finer one under `FINE` to check per-object grids."""
+        row = {"network": "pssnet", "resolution": 64, "latent_size": 8, "parameters": 0}
+        return [ModelInfo(name=n, **row) for n in NAMES] + [ModelInfo(name=FINE, **row, voxel_size=0.007)]
 
     def observe(self, scene_id: str, obs: Observation) -> ObservationResult:
         self.observed.append(obs)

@@ -26,7 +26,7 @@ from sim_driver.robot import Robot
 from sim_driver.runner import SimConfig, Simulation
 from sim_driver.world import World
 
-from .fake_belief import FakeBelief
+from .fake_belief import FINE, FakeBelief
 
 
 def _run(tmp_path: Path, name: str, observations: int = 2) -> tuple[FakeBelief, Path]:
@@ -146,14 +146,20 @@ def test_ig_strategy_moves_and_publishes() -> None:
 
 
 @pytest.mark.timeout(120)
-def test_multi_object_free_space_is_consistent_in_every_frame() -> None:
+@pytest.mark.parametrize("mug_model", [None, FINE])
+def test_multi_object_free_space_is_consistent_in_every_frame(mug_model: str | None) -> None:
     """With two objects their 64³ frames overlap: a free point of one frame must not free a true voxel of the
-    other (sim_driver.robot.frame_points keeps only points every containing frame agrees on)."""
+    other (sim_driver.robot.frame_points keeps only points every containing frame agrees on), also where the mug's
+    network has a finer voxel than the box's, so that its frame is at that voxel."""
     fake = FakeBelief(n_particles=2)
-    config = SimConfig(scene="multi", seed=2, strategy="scripted", max_observations=1, noise=False)
+    own = {"mug": mug_model} if mug_model else None
+    config = SimConfig(scene="multi", seed=2, strategy="scripted", max_observations=1, noise=False, object_models=own)
     with Simulation(config, fake) as sim:
         sim.run()
         truths = sim.truths
+    sizes = {o.object_id: o.known_occupied.voxel_size for o in fake.created[0].objects}
+    assert sizes == {"box": 0.01, "mug": 0.007 if mug_model else 0.01}
+    assert {t.obj.object_id: t.frame.voxel_size for t in truths} == sizes
     (obs,) = fake.observed
     pts = np.concatenate([f.to_array() for f in obs.free])
     assert len(pts) > 1000

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from shared.geometry import RESOLUTION
-from sim_driver.camera import object_views, render, see
+from sim_driver.camera import add_noise, object_views, render, see
 from sim_driver.world import CRACKER_HALF, SCENES, World
 
 
@@ -55,6 +55,17 @@ def test_noise_moves_the_surface_but_keeps_it_seeded(world: World) -> None:
     assert np.array_equal(a.known_occupied, b.known_occupied)
     assert not np.array_equal(a.known_occupied, clean.known_occupied)
     assert len(set(np.argwhere(a.known_occupied)[:, 0].tolist())) > 1
+
+
+def test_noise_is_two_of_each_objects_own_voxels(world: World) -> None:
+    image = render(world)
+    (body,) = [o.body for o in world.objects]
+    coarse = add_noise(image, {body: 0.02}, np.random.default_rng(3))
+    fine = add_noise(image, {body: 0.01}, np.random.default_rng(3))
+    sees = image.segmentation == body
+    moved = coarse.depth[sees] - image.depth[sees]
+    assert np.allclose(moved, 2 * (fine.depth[sees] - image.depth[sees])) and np.abs(moved).max() > 0.02
+    assert np.array_equal(coarse.depth[~sees], image.depth[~sees])  # the table and the background keep theirs
 
 
 def test_unknown_scene_is_refused() -> None:

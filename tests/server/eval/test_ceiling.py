@@ -44,7 +44,7 @@ def test_fitting_the_latent_brings_the_decode_to_the_target() -> None:
     z0 = torch.randn(3, model.latent_size, generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         before = iou(torch.sigmoid(model.decode(z0)).numpy() >= 0.5, target)
-    after = decoder_fit(model, target, z0, steps=60, lr=0.1)
+    after = iou(decoder_fit(model, target, z0, steps=60, lr=0.1), target)
     assert after.shape == (3,)
     assert (after > before).all() and after.min() > 0.5
 
@@ -55,7 +55,8 @@ def test_cli_prints_the_three_ceilings_per_yaw(capsys) -> None:
     rows = [line.split("|") for line in out.splitlines() if line.startswith(("| 0°", "| 180°"))]
     assert len(rows) == 2
     for row in rows:
-        family, decoder, vision = (float(row[k]) for k in (3, 4, 5))
+        family, decoder, vision, decoder_cd, vision_cd = (float(row[k]) for k in (3, 4, 5, 6, 7))
         assert 0.3 < family <= 1.0  # 40 random mugs already overlap the mesh mug substantially
-        assert 0.0 < vision <= 1.0 and 0.0 < decoder <= 1.0 and float(row[6]) > 0
+        assert 0.0 < vision <= 1.0 and 0.0 < decoder <= 1.0 and float(row[8]) > 0
+        assert 0.0 < decoder_cd < 10 and 0.0 < vision_cd < 10  # cm, in a 64 cm grid
     assert "mean over yaws" in out
