@@ -12,7 +12,8 @@ there: every request first waits (up to `discovery_timeout`) until a matching qu
 and only then asks once. A request that matched is never re-sent (a create or an observation is not free to
 repeat); one that found nobody raises `TransportError` ("unreachable").
 
-DESIGN §4 gives Zenoh no form of list, delete or models: those methods raise `NotSupported` here.
+DESIGN §4 gives Zenoh no form of list or delete: those methods raise `NotSupported` here. `models` is
+``clasp/models``, an extension: a robot that sends grids needs each network's voxel size.
 """
 
 from __future__ import annotations
@@ -298,7 +299,7 @@ class ZenohBeliefClient:
         return self.healthz()
 
     def models(self) -> list[ModelInfo]:
-        raise NotSupported("models has no Zenoh form (DESIGN §4); use BeliefClient")
+        return self._ask(keys.models_key(self._prefix), self._calls.models())
 
     def create_scene(self, req: SceneCreate | Mapping[str, Any]) -> SceneSummary:
         call = self._calls.create_scene(req)

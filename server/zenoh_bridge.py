@@ -48,6 +48,7 @@ from shared.errors import (
 from shared.schemas import (
     InformationGainRequest,
     LikelihoodRequest,
+    ModelList,
     Observation,
     ObservationError,
     ObservationResult,
@@ -226,6 +227,7 @@ class ZenohBridge:
         # (each would create the scene); the id's uniqueness across servers is checked by server/peers.py
         self._declared.append(session.declare_queryable(keys.all_creates_key(p), self._on_query, complete=True))
         self._declared.append(session.declare_queryable(keys.create_any_key(p), self._on_query, complete=True))
+        self._declared.append(session.declare_queryable(keys.models_key(p), self._on_query))
         if not self._listening:  # the facade has no remove_listener: register once, gate on _session
             self._service.add_listener(self._on_update)
             self._listening = True
@@ -436,6 +438,8 @@ class ZenohBridge:
             req = _parse(SceneCreate, payload)
             summary = self._service.create_scene(req)
             return key, _dump(summary)
+        if key == keys.models_key(p):
+            return key, _dump(ModelList(models=self._service.models()))
         if "*" in key or "$" in key:
             raise InvalidInput(f"query one scene at a time, not {key!r}", code="invalid_request")
         scene_id, name = keys.parse_query_key(key, p)

@@ -44,6 +44,7 @@ __all__ = [
     "create_any_key",
     "create_key",
     "errors_key",
+    "models_key",
     "new_scene_id",
     "observations_key",
     "parse_belief_key",
@@ -160,6 +161,11 @@ def all_creates_key(prefix: str = DEFAULT_PREFIX) -> str:
 def create_any_key(prefix: str = DEFAULT_PREFIX) -> str:
     """Create a scene without naming it in the key: the server uses the body's scene_id or picks one."""
     return f"{validate_prefix(prefix)}/{_CREATE}"
+
+
+def models_key(prefix: str = DEFAULT_PREFIX) -> str:
+    """The loaded networks (`GET /v1/models`'s ModelList): a robot that sends grids needs each one's voxel size."""
+    return f"{validate_prefix(prefix)}/models"
 
 
 def server_token_key(zid: str, prefix: str = DEFAULT_PREFIX) -> str:

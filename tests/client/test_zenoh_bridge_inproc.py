@@ -45,6 +45,7 @@ def test_queries_answer_with_the_service_models(zc, fake_service, make_create):
     assert lik.likelihood == 2.0
     ig = zc.information_gain("s1", {"candidates": [{"id": "c", "waypoints": [{"points": [[0, 0, 0]]}]}]})
     assert ig.candidates[0].histogram == [0, 1]
+    assert zc.models() == fake_service.models()
 
 
 def test_create_without_id_uses_the_any_key(zc, fake_service, make_create):

@@ -322,13 +322,14 @@ def test_metrics_count_zenoh_traffic(server, zc):
     assert counters.get("clasp_zenoh_query_errors_total", 0) >= 1
 
 
-def test_the_typed_http_client_covers_every_route(server, http, scene_id, make_body):
+def test_the_typed_http_client_covers_every_route(server, http, zc, scene_id, make_body):
     import asyncio
 
     from client import AsyncBeliefClient
 
     assert http.healthz() and http.readyz()
     assert "tiny" in [m.name for m in http.models()]
+    assert zc.models() == http.models()  # clasp/models: the Zenoh form of GET /v1/models
     sid = scene_id("routes")
     created = http.create_scene(make_body(BoxWorld.random(seed=8), sid))
     assert sid in [s.scene_id for s in http.list_scenes().scenes]
