@@ -103,21 +103,23 @@ def hidden_handle(
     voxel_size: float = 0.01,
     noise_seed: int | None = None,
 ) -> Scenario:
-    """A mug (`server.data.mug` shape, 1.5-voxel wall) with its handle along +x, hidden behind the body."""
-    from server.data.mug import rasterise
+    """A mug (`server.data.mug` shape, 1.5 cm wall; sizes in cm, `shift` in voxels) with its handle along +x,
+    hidden behind the body, rasterised at `voxel_size` as a network trained at that voxel sees mugs."""
+    from server.data.mug import VOXEL_SIZE, rasterise
 
     r = resolution
-    params = {
-        "outer": np.array([outer]),
-        "wall": np.array([1.5]),
-        "height": np.array([height]),
-        "bottom": np.array([1.5]),
-        "major": np.array([min(major, height / 2 - minor - 0.5)]),
-        "minor": np.array([minor]),
-        "angle": np.array([0.0]),
-        "shift": np.array([shift], dtype=np.float64),
+    scale = VOXEL_SIZE / voxel_size
+    cm = {
+        "outer": outer,
+        "wall": 1.5,
+        "height": height,
+        "bottom": 1.5,
+        "major": min(major, height / 2 - minor - 0.5),
+        "minor": minor,
     }
-    truth = rasterise(params, r)[0]
+    params = {k: np.array([v * scale]) for k, v in cm.items()}
+    params |= {"angle": np.array([0.0]), "shift": np.array([shift], dtype=np.float64)}
+    truth = rasterise(params, r, scale)[0]
     frame = Frame((0.0, 0.0, 0.0), voxel_size, (r, r, r))
     rng = np.random.default_rng(noise_seed) if noise_seed is not None else None
     known_occupied, known_free = view_along_x(truth, rng)

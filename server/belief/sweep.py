@@ -85,11 +85,12 @@ HELD_OUT_MUGS = [
 ]
 
 
-def held_out(dataset: str) -> list[tuple[str, Scenario]]:
-    """The named held-out scenes of a model's dataset: deep boxes for `aab`, hidden-handle mugs for `mug`."""
+def held_out(dataset: str, voxel_size: float = 0.01) -> list[tuple[str, Scenario]]:
+    """The named held-out scenes of a model's dataset: deep boxes for `aab`, hidden-handle mugs for `mug` (at the
+    model's voxel size: their sizes are in cm)."""
     if dataset == "mug":
         return [
-            (f"mug r{o}h{h}M{a}m{b}@{sh}/noise{n}", hidden_handle(o, h, a, b, sh, noise_seed=n))
+            (f"mug r{o}h{h}M{a}m{b}@{sh}/noise{n}", hidden_handle(o, h, a, b, sh, voxel_size=voxel_size, noise_seed=n))
             for o, h, a, b, sh, n in HELD_OUT_MUGS
         ]
     return [
@@ -185,7 +186,7 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     model = load_model(args.model, args.weights_dir)
-    result = run(model, held_out(str(model.meta.get("dataset", "aab"))), args.particles)
+    result = run(model, held_out(str(model.meta.get("dataset", "aab")), model.voxel_size), args.particles)
     print(f"{'candidate':<20} {'satisfied':>9} {'CD drop':>8} {'score':>6} {'steps':>6} {'seconds':>8}")
     for name, row in result["table"].items():
         print(

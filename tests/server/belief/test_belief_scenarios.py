@@ -26,9 +26,10 @@ def test_observations_agree_with_the_truth(scene) -> None:
     assert {tuple(x) for x in touched} <= {tuple(x) for x in pad}
 
 
-def test_the_mug_handle_is_hidden_and_the_contact_is_on_it() -> None:
-    sc = hidden_handle()
-    body = hidden_handle(major=0.0, minor=0.0).truth  # no handle: the tube has no radius
+@pytest.mark.parametrize("voxel_size", [0.01, 0.007])
+def test_the_mug_handle_is_hidden_and_the_contact_is_on_it(voxel_size: float) -> None:
+    sc = hidden_handle(voxel_size=voxel_size)
+    body = hidden_handle(major=0.0, minor=0.0, voxel_size=voxel_size).truth  # no handle: the tube has no radius
     assert sc.truth.sum() > body.sum()
     seen, seen_body = view_along_x(sc.truth), view_along_x(body)
     assert np.array_equal(seen[0], seen_body[0])  # vision cannot tell the mug from its handle-less body
@@ -41,3 +42,6 @@ def test_held_out_scenes_follow_the_model_dataset() -> None:
     assert len(boxes) == len(HELD_OUT) and len(mugs) == len(HELD_OUT_MUGS)
     assert len({n for n, _ in boxes + mugs}) == len(boxes) + len(mugs)
     assert all(n.startswith("mug ") for n, _ in mugs)
+    fine = held_out("mug", voxel_size=0.007)  # the same mugs in cm, so more voxels of a finer grid
+    assert all(f.frame.voxel_size == 0.007 for _, f in fine)
+    assert all(f.truth.sum() > 1.5 * m.truth.sum() for (_, f), (_, m) in zip(fine, mugs, strict=True))
