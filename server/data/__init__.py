@@ -61,7 +61,7 @@ def make_batch(occupied: np.ndarray, rng: np.random.Generator, noise: bool) -> S
 
 def get_dataset(name: str, seed: int = 0, noise: bool = True, resolution: int = 64, voxel_size: float = 0.01):
     """Dataset by name ('aab' | 'mug'). Mugs are drawn in centimetres and rasterised at `voxel_size`; boxes are
-    drawn in voxels (2-40 per side), so AAB has no voxel size of its own."""
+    drawn in voxels (2-40 per side), the same at any voxel, so AAB takes only the default."""
     if name == "aab":
         from server.data.aab import AABDataset
 
