@@ -147,17 +147,17 @@ def record_networks(
 def chamfer_paper_scene(parts: list[tuple[np.ndarray, Frame]], truth: list[tuple[np.ndarray, Frame]]) -> float:
     """The authors' Chamfer (`server.belief.metrics.chamfer_paper`) over a scene of several object grids.
 
-    Each grid is 3× max-pooled in its own frame; pooled voxel centres are placed in pooled units
-    (origin / 3 voxels + index), so objects keep their relative positions, and the distance is scaled by the fine
-    voxel size like the authors' (about a third of the physical distance). For one object it equals
-    `chamfer_paper`: the shared origin offset cancels.
+    Each grid is 3× max-pooled in its own frame and its pooled voxels' centres are placed in the world, so objects
+    keep their relative positions even where their grids have different voxel sizes. The distance is a third of
+    the physical one: the authors' pooled index distance times the fine voxel size. For one object it equals
+    `chamfer_paper`.
     """
 
     def points(grids: list[tuple[np.ndarray, Frame]]) -> np.ndarray:
-        out = [np.argwhere(max_pool3(g)) + np.asarray(f.origin) / (3 * f.voxel_size) for g, f in grids]
+        out = [np.asarray(f.origin) + (3 * np.argwhere(max_pool3(g)) + 1.5) * f.voxel_size for g, f in grids]
         return np.concatenate(out) if out else np.zeros((0, 3))
 
-    return chamfer(points(parts), points(truth)) * truth[0][1].voxel_size
+    return chamfer(points(parts), points(truth)) / 3
 
 
 def _bbox_bound(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

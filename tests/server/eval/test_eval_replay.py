@@ -33,6 +33,16 @@ def test_scene_paper_chamfer_keeps_objects_apart() -> None:
     assert moved == pytest.approx(0.5 * 10 * 0.01)
 
 
+def test_scene_paper_chamfer_places_grids_of_different_voxels_in_the_world() -> None:
+    """A 1 cm grid and a 2 cm one (a box network's and a finer mug network's): pooled cells 3 and 6 cm wide,
+    their centres 1.5 and 3 cm from their frames' corners."""
+    g = np.zeros((3, 3, 3), dtype=bool)
+    g[0, 0, 0] = True
+    fine, coarse = Frame((0.0, 0.0, 0.0), 0.01, (3, 3, 3)), Frame((1.0, 0.0, 0.0), 0.02, (3, 3, 3))
+    gap = np.linalg.norm(np.array([1.03, 0.03, 0.03]) - 0.015)  # metres between the two pooled centres
+    assert chamfer_paper_scene([(g, fine)], [(g, coarse)]) == pytest.approx(2 * gap / 3)
+
+
 def test_measure_reuses_only_unchanged_particles_and_matches_the_engine(one_thread: None) -> None:
     """The replay's distances are the engine's (`SceneBelief.likelihood`, `chamfer_paper`), after reuse too, on a
     two-object scene whose frames overlap."""
