@@ -219,6 +219,8 @@ class BeliefService:
             )
         except ClaspError:
             raise
+        except engine.VoxelMismatch as exc:
+            raise InvalidInput(str(exc), code="voxel_mismatch") from exc
         except (ValueError, TypeError, KeyError) as exc:
             raise InvalidInput(f"cannot build the belief: {exc}", code="invalid_request") from exc
         frames = [(o.object_id, o.frame) for o in objects]

@@ -6,7 +6,8 @@ turns it back into the same exception with `error_from_body` whichever way it ar
     ClaspError (500, "internal")
     ├── InvalidInput (422, "invalid_input")
     │       codes: invalid_grid, invalid_points, invalid_shape, non_finite, too_large_request,
-    │              unknown_model, incompatible_models, unknown_method, invalid_request, invalid_json
+    │              unknown_model, incompatible_models, voxel_mismatch, unknown_method, invalid_request,
+    │              invalid_json
     ├── NotFound (404, "not_found")
     │   ├── SceneNotFound (404, "scene_not_found")
     │   └── ObjectNotFound (404, "object_not_found")
@@ -104,6 +105,7 @@ class InvalidInput(ClaspError):
         "too_large_request",
         "unknown_model",
         "incompatible_models",
+        "voxel_mismatch",
         "unknown_method",
         "invalid_request",
         "invalid_json",

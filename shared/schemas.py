@@ -502,10 +502,11 @@ class SceneCreate(BaseModel):
 
     Two forms: objects as ObjectViews (grids in each object's frame), or objects as LabelledObjects with a
     `depth_image` and a `segmentation` (then the server builds each object's frame around its visible points,
-    with `voxel_size`, by default the voxel its network was trained at: `ModelInfo.voxel_size`). `projection`
-    overrides the model's projection settings (lr, max_steps, delta, prior_mode, rejuvenate_steps, …); the server
-    validates its keys. `support_height` (depth form) is the world z of the table
-    top the objects rest on: the frames put it on a voxel boundary and the voxels below it are known free
+    at the voxel its network was trained at, `ModelInfo.voxel_size`). A `voxel_size` given, and each ObjectView's
+    grid voxel, must equal that network's (else voxel_mismatch: the network draws shapes in its own voxels).
+    `projection` overrides the model's projection settings (lr, max_steps, delta, prior_mode, rejuvenate_steps, …);
+    the server validates its keys. `support_height` (depth form) is the world z of the table top the objects rest
+    on: the frames put it on a voxel boundary and the voxels below it are known free
     (`shared.geometry.object_view`).
     """
 

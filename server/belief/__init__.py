@@ -7,7 +7,7 @@ boundary and calls `SceneBelief`.
 from server.belief.methods import METHODS, MethodSpec, get_method
 from server.belief.metrics import chamfer, chamfer_grids, chamfer_paper, chamfer_scene, iou
 from server.belief.projection import PRESETS, ProjectionSettings, make_settings, project, settings_for_model
-from server.belief.scene import ObjectInput, SceneBelief, UpdateResult
+from server.belief.scene import ObjectInput, SceneBelief, UpdateResult, VoxelMismatch
 
 __all__ = [
     "METHODS",
@@ -17,6 +17,7 @@ __all__ = [
     "ProjectionSettings",
     "SceneBelief",
     "UpdateResult",
+    "VoxelMismatch",
     "chamfer",
     "chamfer_grids",
     "chamfer_paper",

@@ -45,6 +45,22 @@ def per_object(value: T | Sequence[T], n: int, name: str) -> list[T]:
     return [value] * n
 
 
+class VoxelMismatch(ValueError):
+    """An object's frame is at another voxel size than its network was trained at."""
+
+
+def check_voxels(models: Sequence[Any], frames: Sequence[Frame], ids: Sequence[str]) -> None:
+    """Refuse a frame whose voxel differs from its network's: a network draws shapes in its own voxels, so at
+    another size every shape it draws (and its prior over sizes) would be silently scaled in the world."""
+    for model, frame, oid in zip(models, frames, ids, strict=True):
+        trained = getattr(model, "voxel_size", None)
+        if trained is not None and not np.isclose(frame.voxel_size, trained, rtol=1e-6, atol=0.0):
+            raise VoxelMismatch(
+                f"object {oid!r}: frame voxel {100 * frame.voxel_size:g} cm, but its network was trained at "
+                f"{100 * trained:g} cm"
+            )
+
+
 @dataclass
 class ObjectInput:
     """One object at creation: its grid's frame and the vision grids (X, Y, Z) bool in that frame."""
@@ -118,6 +134,7 @@ class SceneBelief:
             raise ValueError(f"object ids must be unique, got {ids}")
         self.object_ids = ids
         self.frames = [o.frame for o in objects]
+        check_voxels(self.models, self.frames, ids)
         self._objects = []
         for o in objects:
             occ, free = np.asarray(o.known_occupied, dtype=bool), np.asarray(o.known_free, dtype=bool)
@@ -236,6 +253,7 @@ class SceneBelief:
             Frame(tuple(float(v) for v in o["origin"]), float(o["voxel_size"]), tuple(int(v) for v in o["shape"]))
             for o in state["objects"]
         ]
+        check_voxels(self.models, self.frames, self.object_ids)
         contacts, trues = np.asarray(state["contacts"]), np.asarray(state["true_contacts"])
         self._objects = []
         for a, f in enumerate(self.frames):

@@ -79,6 +79,14 @@ def _scene_small_grid(bodies: Any) -> dict:
     return body
 
 
+def _scene_other_voxel(bodies: Any) -> dict:
+    """The box scene's grids at 2 cm for a network trained at 1 cm."""
+    body = bodies.box_scene("other")
+    for key in ("known_occupied", "known_free"):
+        body["objects"][0][key]["voxel_size"] = 0.02
+    return body
+
+
 def _oversized(bodies: Any) -> bytes:
     return b'{"seq": 9, "free": [{"points": [' + b"[0.0, 0.0, 0.0], " * (bodies.body_limit // 17 + 10) + b"[0,0,0]]}]}"
 
@@ -242,6 +250,22 @@ ROWS: list[tuple[str, str, str, Any, int, str]] = [
         lambda b: {"json": _scene_small_grid(b)},
         422,
         "invalid_shape",
+    ),
+    (
+        "create_grid_other_voxel",
+        "POST",
+        "/v1/scenes",
+        lambda b: {"json": _scene_other_voxel(b)},
+        422,
+        "voxel_mismatch",
+    ),
+    (
+        "create_depth_other_voxel",
+        "POST",
+        "/v1/scenes",
+        lambda b: {"json": {**depth_scene("other"), "voxel_size": 0.02}},
+        422,
+        "voxel_mismatch",
     ),
     (
         "create_unknown_model",

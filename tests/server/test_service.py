@@ -60,6 +60,10 @@ class FineModel(FakeModel):
     voxel_size = 0.005  # trained at a finer voxel: a depth-image creation builds its objects' frames at it
 
 
+class CoarseModel(FakeModel):
+    voxel_size = 0.02
+
+
 class FakeBelief:
     """Particles are 3-vectors; an update kills the particles whose first coordinate is below the free points' mean x
     (so outcomes depend on the input and on the seeded RNG); a point with x > 1e6 makes the update raise."""
@@ -181,7 +185,13 @@ def make(tmp_path: Path):
     def build(**kw: Any) -> BeliefService:
         store = SceneStore(tmp_path / "clasp.sqlite3")
         opened.append(store)
-        models = {"fake": FakeModel(), "mugs": FakeModel(), "wide": WideModel(), "fine": FineModel()}
+        models = {
+            "fake": FakeModel(),
+            "mugs": FakeModel(),
+            "wide": WideModel(),
+            "fine": FineModel(),
+            "coarse": CoarseModel(),
+        }
         return BeliefService(_settings(tmp_path, **kw), models, store, metrics=ServiceMetrics())
 
     yield build
@@ -441,7 +451,7 @@ def test_depth_image_creation_builds_frames_around_each_label(make) -> None:
     # a camera at the origin looking along +x (optical z -> world x, optical x -> world -y, optical y -> world -z)
     cam = Camera(w, h, 20.0, 20.0, 8.0, 8.0, (0.0, 0.0, 0.0), (0.5, -0.5, 0.5, -0.5))
     req = SceneCreate(
-        model="fake",
+        model="coarse",
         num_particles=4,
         seed=0,
         objects=[{"object_id": "a", "label": 1}, {"object_id": "b", "label": 2}],
@@ -470,8 +480,14 @@ def test_depth_image_creation_builds_frames_around_each_label(make) -> None:
     own = [{"object_id": "a", "label": 1}, {"object_id": "b", "label": 2, "model": "fine"}]
     fine = SceneCreate.model_validate({**req.model_dump(exclude={"voxel_size"}), "scene_id": "v", "objects": own})
     v = svc.create_scene(fine)
-    assert [o.voxel_size for o in v.objects] == [0.01, 0.005]
-    assert {m.name: m.voxel_size for m in svc.models()} == {"fake": 0.01, "mugs": 0.01, "wide": 0.01, "fine": 0.005}
+    assert [o.voxel_size for o in v.objects] == [0.02, 0.005]
+    assert {m.name: m.voxel_size for m in svc.models()} == {
+        "fake": 0.01,
+        "mugs": 0.01,
+        "wide": 0.01,
+        "fine": 0.005,
+        "coarse": 0.02,
+    }
 
 
 def test_concurrent_projections_are_bounded(make) -> None:

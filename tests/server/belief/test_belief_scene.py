@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -9,7 +10,7 @@ import pytest
 import torch
 from belief_fakes import R, block, box_model, obj, world
 
-from server.belief import SceneBelief, make_settings
+from server.belief import SceneBelief, VoxelMismatch, make_settings
 
 SETTINGS = make_settings("paper", lr=0.05)
 # The prior box spans x ∈ [4, 8) (± one voxel per face): contact 4 voxels behind it, free space right behind that.
@@ -268,6 +269,15 @@ def test_state_dict_round_trip_gives_identical_samples_and_updates(method: str) 
     ra, rb = s.update(nxt, []), t.update(nxt, [])
     assert ra.particles == rb.particles
     np.testing.assert_array_equal(s._state.latents, t._state.latents)
+
+
+def test_a_frame_at_another_voxel_than_the_network_is_refused() -> None:
+    """A network trained at 2 cm draws its boxes in 2 cm voxels: in a 1 cm frame they would be half their size."""
+    coarse = dataclasses.replace(box_model(sharp=1.5), voxel_size=0.02)
+    with pytest.raises(VoxelMismatch, match="frame voxel 1 cm, but its network was trained at 2 cm"):
+        SceneBelief(coarse, "clasp", [obj("a")], num_particles=2, settings=SETTINGS)
+    with pytest.raises(VoxelMismatch):
+        SceneBelief.from_state(coarse, scene(n=2).state_dict())
 
 
 def test_same_seed_same_result_different_seed_different_draws() -> None:
