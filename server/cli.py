@@ -203,7 +203,8 @@ def models(
 
 
 MODEL_HELP = (
-    "network of every object [default: aab for boxes, mug_overlap for mugs; multi: aab, mug_overlap for its mug]"
+    "network of every object [default: aab for boxes, mug_overlap_7mm for mugs; multi: aab, mug_overlap_7mm for its"
+    " mug]"
 )
 OBJECT_MODEL_HELP = "ID=NETWORK: this object's own network (repeatable), e.g. mug=mug_vae_gan; others: the scene's"
 

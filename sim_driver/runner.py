@@ -52,11 +52,11 @@ from sim_driver.world import TABLE_TOP, World
 DEFAULT_MODELS = {
     "shallow_box": "aab",
     "deep_box": "aab",
-    "mug": "mug_overlap",
-    "pybullet_mug": "mug_overlap",
+    "mug": "mug_overlap_7mm",
+    "pybullet_mug": "mug_overlap_7mm",
     "multi": "aab",
 }
-DEFAULT_OBJECT_MODELS = {"multi": {"mug": "mug_overlap"}}  # objects completed by another network than their scene's
+DEFAULT_OBJECT_MODELS = {"multi": {"mug": "mug_overlap_7mm"}}  # objects completed by another network than their scene's
 STRATEGIES = ("ig", "scripted")
 IG_BATCH_POINTS = 1_500_000  # points per information-gain request (12 bytes each, base64 adds a third)
 
@@ -79,8 +79,9 @@ class BeliefAPI(Protocol):
 
 @dataclass
 class SimConfig:
-    """One run. `model` (every object's network) defaults per scene: aab for boxes and multi, mug_overlap for mugs,
-    and then multi's mug gets mug_overlap. `object_models` (object id -> network) names single objects' instead."""
+    """One run. `model` (every object's network) defaults per scene: aab for boxes and multi, mug_overlap_7mm for
+    mugs, and then multi's mug gets mug_overlap_7mm. `object_models` (object id -> network) names single objects'
+    instead."""
 
     scene: str = "shallow_box"
     seed: int = 0

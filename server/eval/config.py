@@ -9,10 +9,11 @@ Which network each object of a scene is completed by (`SceneBelief` takes one pe
 |---|---|---|---|
 | shallow_box, deep_box | aab | aab_vae_gan | the paper's Cheezit scenes used AAB-trained networks (deep_box: 6 |
 | | | | boxes, 36 cm along the view, beyond the depths the aab prior draws for its face) |
-| mug, pybullet_mug | mug_overlap | mug_vae_gan | the mug networks (PSSNet: the overlapping decoder, closer than `mug` |
-| | | | on every held-out figure, docs/MODELS.md) |
+| mug, pybullet_mug | mug_overlap_7mm | mug_7mm_vae_gan | the mug networks at the authors' 0.7 cm voxel (PSSNet: the |
+| | | | overlapping decoder; on the mesh mug its best vision draw is 0.40 cm away, against |
+| | | | 0.72 at 1 cm, docs/MODELS.md) |
 | multi | box: aab, | box: aab_vae_gan, | box + mug 3 cm apart (so a contact can be either's): the paper |
-| | mug: mug_overlap | mug: mug_vae_gan | used its all-of-YCB network, which has no counterpart here, so each |
+| | mug: mug_overlap_7mm | mug: mug_7mm_vae_gan | used its all-of-YCB network, which has no counterpart here, so each |
 | | | | object gets the network of its own kind (`OBJECT_MODELS`) |
 
 A name that is not shipped in `server/weights` falls back (in `--quick` runs only, and said so in RESULTS.md) to
@@ -30,12 +31,12 @@ from server.belief.methods import METHODS
 SCENE_MODELS: dict[str, tuple[str, str]] = {
     "shallow_box": ("aab", "aab_vae_gan"),
     "deep_box": ("aab", "aab_vae_gan"),
-    "mug": ("mug_overlap", "mug_vae_gan"),
-    "pybullet_mug": ("mug_overlap", "mug_vae_gan"),
+    "mug": ("mug_overlap_7mm", "mug_7mm_vae_gan"),
+    "pybullet_mug": ("mug_overlap_7mm", "mug_7mm_vae_gan"),
     "multi": ("aab", "aab_vae_gan"),
 }
 # scene -> object id -> (PSSNet, VAE_GAN) for the objects whose network is not the scene's
-OBJECT_MODELS: dict[str, dict[str, tuple[str, str]]] = {"multi": {"mug": ("mug_overlap", "mug_vae_gan")}}
+OBJECT_MODELS: dict[str, dict[str, tuple[str, str]]] = {"multi": {"mug": ("mug_overlap_7mm", "mug_7mm_vae_gan")}}
 UNTRAINED = {"pssnet": "tiny", "vae_gan": "tiny_vae_gan"}  # untrained stand-ins (quick runs without weights)
 VAE_GAN_VARIANT = "clasp_vae_gan"  # the --methods name of CLASP over the scene's VAE_GAN
 
@@ -105,6 +106,11 @@ class EvalConfig:
             raise ValueError(f"unknown strategy {self.strategy!r}; one of ig+sweeps, ig, scripted")
         if self.record_particles < 1 or self.observations < 0:
             raise ValueError("record_particles must be ≥ 1 and observations ≥ 0")
+        # results.csv tells CLASP over VAE_GAN from CLASP over PSSNet by the network's name (results.variant_of)
+        if self.vae_gan_model is not None and not self.vae_gan_model.endswith("vae_gan"):
+            raise ValueError(f"--vae-gan-model {self.vae_gan_model!r}: a VAE_GAN's name must end in vae_gan")
+        if self.pssnet_model is not None and self.pssnet_model.endswith("vae_gan"):
+            raise ValueError(f"--model {self.pssnet_model!r} names a VAE_GAN; that is --vae-gan-model")
 
     def model_for(self, scene: str, family: str) -> str:
         """The network name `family` uses on `scene` (before any untrained fallback)."""

@@ -19,7 +19,7 @@ def test_an_empty_model_means_the_scenes_own_networks() -> None:
     from server.cli import _sim_config
 
     config = _sim_config(scene="multi", model="", strategy="ig", create_from="grids")
-    assert config.model is None and config.model_names() == ["aab", "mug_overlap"]
+    assert config.model is None and config.model_names() == ["aab", "mug_overlap_7mm"]
 
 
 @pytest.mark.parametrize("option", ["--merge", "--replication"])

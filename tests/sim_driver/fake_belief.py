@@ -28,8 +28,9 @@ from shared.schemas import (
     SceneSummary,
 )
 
-NAMES = ("aab", "mug", "mug_overlap", "aab_vae_gan", "mug_vae_gan", "tiny")
-FINE = "mug_fine"
+# the shipped networks' names and voxel sizes, so the driver builds each object's grid at its network's voxel
+VOXELS = {n: 0.01 for n in ("aab", "mug", "mug_overlap", "aab_vae_gan", "mug_vae_gan", "tiny")}
+VOXELS |= {"mug_overlap_7mm": 0.007, "mug_7mm_vae_gan": 0.007}
 
 
 class FakeBelief:
@@ -68,9 +69,8 @@ class FakeBelief:
         )
 
     def models(self) -> list[ModelInfo]:
-        """One 1 cm network under every name the tests use; a finer one under `FINE` to check per-object grids."""
         row = {"network": "pssnet", "resolution": 64, "latent_size": 8, "parameters": 0}
-        return [ModelInfo(name=n, **row) for n in NAMES] + [ModelInfo(name=FINE, **row, voxel_size=0.007)]
+        return [ModelInfo(name=n, **row, voxel_size=v) for n, v in VOXELS.items()]
 
     def observe(self, scene_id: str, obs: Observation) -> ObservationResult:
         self.observed.append(obs)

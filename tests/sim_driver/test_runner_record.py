@@ -26,7 +26,7 @@ from sim_driver.robot import Robot
 from sim_driver.runner import SimConfig, Simulation
 from sim_driver.world import World
 
-from .fake_belief import FINE, FakeBelief
+from .fake_belief import FakeBelief
 
 
 def _run(tmp_path: Path, name: str, observations: int = 2) -> tuple[FakeBelief, Path]:
@@ -146,11 +146,12 @@ def test_ig_strategy_moves_and_publishes() -> None:
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("mug_model", [None, FINE])
-def test_multi_object_free_space_is_consistent_in_every_frame(mug_model: str | None) -> None:
+@pytest.mark.parametrize(("mug_model", "mug_voxel"), [(None, 0.007), ("mug_overlap", 0.01)])
+def test_multi_object_free_space_is_consistent_in_every_frame(mug_model: str | None, mug_voxel: float) -> None:
     """With two objects their 64³ frames overlap: a free point of one frame must not free a true voxel of the
-    other (sim_driver.robot.frame_points keeps only points every containing frame agrees on), also where the mug's
-    network has a finer voxel than the box's, so that its frame is at that voxel."""
+    other (sim_driver.robot.frame_points keeps only points every containing frame agrees on), both where the mug's
+    network has a finer voxel than the box's (the default, mug_overlap_7mm), so that its frame is at that voxel,
+    and where both are at 1 cm."""
     fake = FakeBelief(n_particles=2)
     own = {"mug": mug_model} if mug_model else None
     config = SimConfig(scene="multi", seed=2, strategy="scripted", max_observations=1, noise=False, object_models=own)
@@ -158,7 +159,7 @@ def test_multi_object_free_space_is_consistent_in_every_frame(mug_model: str | N
         sim.run()
         truths = sim.truths
     sizes = {o.object_id: o.known_occupied.voxel_size for o in fake.created[0].objects}
-    assert sizes == {"box": 0.01, "mug": 0.007 if mug_model else 0.01}
+    assert sizes == {"box": 0.01, "mug": mug_voxel}
     assert {t.obj.object_id: t.frame.voxel_size for t in truths} == sizes
     (obs,) = fake.observed
     pts = np.concatenate([f.to_array() for f in obs.free])
@@ -174,7 +175,7 @@ def test_multi_object_free_space_is_consistent_in_every_frame(mug_model: str | N
 @pytest.mark.parametrize(
     ("model", "objects", "own"),
     [
-        (None, None, [None, "mug_overlap"]),
+        (None, None, [None, "mug_overlap_7mm"]),
         ("aab", None, [None, None]),
         (None, {"mug": "mug_vae_gan"}, [None, "mug_vae_gan"]),
     ],

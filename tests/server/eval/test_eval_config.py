@@ -27,10 +27,10 @@ def test_networks_resolve_shipped_then_fallback_else_missing() -> None:
 
 def test_multi_resolves_each_object_to_its_own_kind_of_network() -> None:
     full = EvalConfig()
-    pssnet = resolve(full, "multi", "pssnet", {"aab", "mug_overlap"})
-    assert pssnet.label == "aab+mug_overlap" and pssnet.for_objects(["box", "mug"]) == ["aab", "mug_overlap"]
-    vae_gan = resolve(full, "multi", "vae_gan", {"aab_vae_gan", "mug_vae_gan"})
-    assert vae_gan.label == "aab_vae_gan+mug_vae_gan" and variant_of("clasp", vae_gan.label) == VAE_GAN_VARIANT
+    pssnet = resolve(full, "multi", "pssnet", {"aab", "mug_overlap_7mm"})
+    assert pssnet.label == "aab+mug_overlap_7mm" and pssnet.for_objects(["box", "mug"]) == ["aab", "mug_overlap_7mm"]
+    vae_gan = resolve(full, "multi", "vae_gan", {"aab_vae_gan", "mug_7mm_vae_gan"})
+    assert vae_gan.label == "aab_vae_gan+mug_7mm_vae_gan" and variant_of("clasp", vae_gan.label) == VAE_GAN_VARIANT
     assert resolve(full, "multi", "pssnet", {"aab"}) is None, "the mug's network is missing: so is the row"
     one = resolve(EvalConfig(pssnet_model="aab"), "multi", "pssnet", {"aab"})
     assert one.label == "aab" and one.for_objects(["box", "mug"]) == ["aab", "aab"], "an override names every object's"
@@ -41,3 +41,7 @@ def test_config_rejects_unknown_names() -> None:
         EvalConfig(scenes=("kitchen",))
     with pytest.raises(ValueError, match="unknown methods"):
         EvalConfig(variants=("magic",))
+    with pytest.raises(ValueError, match="must end in vae_gan"):
+        EvalConfig(vae_gan_model="mug_overlap")
+    with pytest.raises(ValueError, match="names a VAE_GAN"):
+        EvalConfig(pssnet_model="mug_vae_gan")
