@@ -206,10 +206,15 @@ MODEL_HELP = (
     "network of every object [default: aab for boxes, mug_overlap_7mm for mugs; multi: aab, mug_overlap_7mm for its"
     " mug]"
 )
+SENSOR_HELP = (
+    "the robot's contact sensor: touch (PyBullet's surfaces meet, or a true voxel inside; the CHS takes every voxel"
+    " overlapping the robot) | voxel (the paper's: a true voxel inside; the CHS takes the voxels inside the robot)"
+)
 OBJECT_MODEL_HELP = "ID=NETWORK: this object's own network (repeatable), e.g. mug=mug_vae_gan; others: the scene's"
 
 
 def _sim_config(object_model: list[str] | None = None, **kw: object) -> object:
+    from sim_driver.robot import SENSORS
     from sim_driver.runner import STRATEGIES, SimConfig
     from sim_driver.world import SCENES
 
@@ -217,6 +222,8 @@ def _sim_config(object_model: list[str] | None = None, **kw: object) -> object:
         raise typer.BadParameter(f"unknown scene {kw['scene']!r}; one of {', '.join(SCENES)}", param_hint="--scene")
     if kw["strategy"] not in STRATEGIES:
         raise typer.BadParameter(f"one of {', '.join(STRATEGIES)}", param_hint="--strategy")
+    if kw.get("sensor", "touch") not in SENSORS:
+        raise typer.BadParameter(f"one of {', '.join(SENSORS)}", param_hint="--sensor")
     if kw.get("create_from", "grids") not in ("grids", "depth"):
         raise typer.BadParameter("grids or depth", param_hint="--create-from")
     pairs = [item.split("=", 1) for item in object_model or []]
@@ -241,6 +248,7 @@ def sim(
     record: str | None = typer.Option(None, help="write the run as JSONL here (for exact replay)"),
     output: str | None = typer.Option(None, help="directory for summary.json and the PNGs"),
     strategy: str = typer.Option("ig", help="ig (roadmap + information gain) | scripted (sweeps)"),
+    sensor: str = typer.Option("touch", help=SENSOR_HELP),
     model: str | None = typer.Option(None, help=MODEL_HELP),
     object_model: list[str] | None = typer.Option(None, "--object-model", help=OBJECT_MODEL_HELP),
     method: str = typer.Option("clasp", help="belief update method of the scene"),
@@ -264,6 +272,7 @@ def sim(
         num_particles=particles,
         max_observations=max_observations,
         strategy=strategy,
+        sensor=sensor,
         noise=noise,
         gui=gui,
         create_from=create_from,
@@ -336,6 +345,7 @@ def evaluate(
     strategy: str = typer.Option(
         "ig+sweeps", help="recording: ig+sweeps (IG, then scripted sweeps once IG is done) | ig | scripted"
     ),
+    sensor: str = typer.Option("touch", help=SENSOR_HELP),
     jobs: int = typer.Option(1, help="worker processes, one trial each"),
     model: str | None = typer.Option(None, help="PSSNet for every scene instead of the per-scene table"),
     vae_gan_model: str | None = typer.Option(None, help="VAE_GAN for every scene instead of the table"),
@@ -389,7 +399,12 @@ def evaluate(
     try:
         config = quick_config(**given) if quick else EvalConfig(**{k: v for k, v in given.items() if v is not None})
         config = replace(
-            config, seed=seed, jobs=jobs, strategy=strategy, allow_untrained=config.allow_untrained or allow_untrained
+            config,
+            seed=seed,
+            jobs=jobs,
+            strategy=strategy,
+            sensor=sensor,
+            allow_untrained=config.allow_untrained or allow_untrained,
         )
         evaluate(config, out, typer.echo, command=shlex.join(["clasp", *sys.argv[1:]]))
     except ValueError as exc:

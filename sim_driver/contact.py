@@ -2,8 +2,9 @@
 
 Two checks are made and both recorded: PyBullet's own distance query between the robot and each object body
 (distance ≤ 0: the surfaces meet), and the voxel overlap of the robot with the object's ground-truth voxels in the
-object's frame (the paper's simulated sensor). A waypoint is "in contact" if either says so, which keeps the
-observations consistent with the truth grid: a waypoint reported free never has a true voxel inside the robot.
+object's frame (the paper's simulated sensor). With the "touch" sensor a waypoint is in contact if either says so;
+with "voxel", only the second (`sim_driver.robot.SENSORS`). Both keep the observations consistent with the truth
+grid: a waypoint reported free never has a true voxel inside the robot.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import numpy as np
 import pybullet as p
 
 from shared.geometry import Frame
-from sim_driver.robot import Robot
+from sim_driver.robot import SENSORS, Robot
 from sim_driver.world import SceneObject, World
 
 VOXEL_CHECK_RANGE = 0.02  # metres: beyond this PyBullet distance no voxel can be inside both robot and object
@@ -35,12 +36,13 @@ class Contact:
 
     touching: bool  # PyBullet: some object within distance 0
     voxel_overlap: bool  # the robot's centre-inside voxels meet an object's true voxels
-    objects: tuple[str, ...]  # ids of the objects touched by either check
-    true_points: np.ndarray  # (N, 3) world centres of true object voxels overlapping the robot (baselines only)
+    objects: tuple[str, ...]  # ids of the objects the sensor felt
+    true_points: np.ndarray  # (N, 3) world centres of the true voxels in the sensor's CHS (baselines only)
+    sensor: str = "touch"
 
     @property
     def in_contact(self) -> bool:
-        return self.touching or self.voxel_overlap
+        return self.voxel_overlap or (self.sensor == "touch" and self.touching)
 
 
 def touching(world: World, body: int, margin: float = 0.0) -> bool:
@@ -48,13 +50,15 @@ def touching(world: World, body: int, margin: float = 0.0) -> bool:
     return bool(p.getClosestPoints(world.robot, body, margin, physicsClientId=world.cid))
 
 
-def sense(world: World, robot: Robot, q: np.ndarray, truths: list[ObjectTruth]) -> Contact:
-    """Check contact at configuration `q` against every object (PyBullet and voxel truth).
+def sense(world: World, robot: Robot, q: np.ndarray, truths: list[ObjectTruth], sensor: str = "touch") -> Contact:
+    """Check contact at configuration `q` against every object (PyBullet and voxel truth), as `sensor` would.
 
     The voxel check runs only for objects within `VOXEL_CHECK_RANGE` of the robot (a centre inside both the
     interpolated robot field and the object needs the surfaces that close), which keeps a waypoint to a
     millisecond when nothing is near.
     """
+    if sensor not in SENSORS:
+        raise ValueError(f"unknown sensor {sensor!r}; one of {', '.join(SENSORS)}")
     world.set_configuration(q)
     touched: list[str] = []
     overlap = False
@@ -65,11 +69,12 @@ def sense(world: World, robot: Robot, q: np.ndarray, truths: list[ObjectTruth]) 
             continue
         pb = touching(world, t.obj.body)
         centre = (robot.occupied_in_frame(q, t.frame) & t.occupied).any()
-        if pb or centre:
+        if centre or (pb and sensor == "touch"):
             touched.append(t.obj.object_id)
-            near = robot.occupied_in_frame(q, t.frame, robot.chs_inflation(t.frame)) & t.occupied
+            inflate = robot.chs_inflation(t.frame) if sensor == "touch" else 0.0
+            near = robot.occupied_in_frame(q, t.frame, inflate) & t.occupied
             true_points.append(t.frame.to_world(np.argwhere(near)))
         is_touching |= pb
         overlap |= bool(centre)
     pts = np.concatenate(true_points) if true_points else np.zeros((0, 3))
-    return Contact(is_touching, overlap, tuple(touched), pts)
+    return Contact(is_touching, overlap, tuple(touched), pts, sensor)

@@ -305,6 +305,7 @@ class Context:
     q: np.ndarray  # current configuration
     samples: Callable[[int], list[list[np.ndarray]]] | None = None  # n -> per particle, per object, world points
     information_gain: Callable[[list[list[np.ndarray]]], list[float]] | None = None  # per candidate, IG
+    sensor: str = "touch"  # the contact sensor (sim_driver.robot.SENSORS): which voxels a waypoint's collision uses
 
 
 class ScriptedStrategy:
@@ -422,7 +423,7 @@ class IGStrategy:
         candidates = []
         for b in out:
             wp = roadmap.edges[(self.node, b)]
-            candidates.append([frame_points(ctx.robot, q, ctx.frames, overlap=True) for q in _thin(wp)])
+            candidates.append([frame_points(ctx.robot, q, ctx.frames, ctx.sensor) for q in _thin(wp)])
         gains = ctx.information_gain(candidates)
         best = int(np.argmax(gains))
         if gains[best] <= 0.0:

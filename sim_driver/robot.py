@@ -7,11 +7,11 @@ collision shapes is handled by PyBullet. The sampled field is cached per voxel s
 which gives (a) the occupied voxel centres of a link (field ≤ 0) and (b) an inside test for arbitrary points, used
 to voxelize the robot directly into an object's grid (as the paper did: the robot voxels in the object's frame).
 
-Occupancy conventions (why two thresholds):
+Occupancy conventions:
 - free space uses voxels whose centre is inside the robot, the same rule as the ground truth, so a configuration
   that does not touch an object never marks one of its true voxels free;
-- a contact's CHS uses voxels that overlap the robot (centre within half a voxel diagonal), so it contains the
-  voxel where the touch happened even when only the surfaces meet.
+- a contact's CHS (and the IG's predicted collisions) use the voxels the contact sensor counts as the robot's
+  (`SENSORS`), so the CHS always holds the voxel where the contact happened.
 """
 
 from __future__ import annotations
@@ -27,6 +27,15 @@ from sim_driver.world import World
 FIELD_CLIP = 0.03  # metres: the sampled field saturates here; beyond it only "far" matters
 PAD_VOXELS = 2
 HALF_DIAGONAL = 0.5 * np.sqrt(3.0)
+
+# The simulated contact sensor (`sim_driver.contact.sense`), and with it which voxels a contact's CHS holds:
+# - "touch" (default): contact when PyBullet says the surfaces meet, or a true voxel's centre is inside the robot.
+#   A touch can leave every true voxel's centre outside, so the CHS takes every voxel that overlaps the robot
+#   (centre within half a voxel diagonal). Like a real arm's torque sensing, it feels the first touch.
+# - "voxel": the paper's simulated sensor, contact when a true voxel's centre is inside the robot, so the CHS
+#   takes the voxels whose centre is. The arm only feels contact a waypoint deeper, but its CHS loses the shell of
+#   overlapping voxels around every link (at 0.7 cm three quarters of the touch CHS, and never carved free).
+SENSORS = ("touch", "voxel")
 
 
 @dataclass(frozen=True)
@@ -198,10 +207,12 @@ def _cross(a: Frame, b: Frame) -> tuple[np.ndarray, np.ndarray]:
     return _CROSS[key]
 
 
-def frame_grids(robot: Robot, q: np.ndarray, frames: list[Frame], overlap: bool = False) -> list[np.ndarray]:
+def frame_grids(robot: Robot, q: np.ndarray, frames: list[Frame], sensor: str | None = None) -> list[np.ndarray]:
     """Per object frame, the dense grid of voxels the robot occupies at `q` (see `frame_points` for the rules)."""
-    grids = [robot.occupied_in_frame(q, f, robot.chs_inflation(f) if overlap else 0.0) for f in frames]
-    if overlap or len(frames) < 2:
+    if sensor is not None and sensor not in SENSORS:
+        raise ValueError(f"unknown sensor {sensor!r}; one of {', '.join(SENSORS)}")
+    grids = [robot.occupied_in_frame(q, f, robot.chs_inflation(f) if sensor == "touch" else 0.0) for f in frames]
+    if sensor is not None or len(frames) < 2:
         return grids
     kept = []
     for i, (fi, gi) in enumerate(zip(frames, grids, strict=True)):
@@ -220,13 +231,13 @@ def grid_points(frames: list[Frame], grids: list[np.ndarray]) -> np.ndarray:
     return np.concatenate(pts) if pts else np.zeros((0, 3))
 
 
-def frame_points(robot: Robot, q: np.ndarray, frames: list[Frame], overlap: bool = False) -> np.ndarray:
+def frame_points(robot: Robot, q: np.ndarray, frames: list[Frame], sensor: str | None = None) -> np.ndarray:
     """(N, 3) world centres of the object-frame voxels the robot occupies at `q`, over every object's frame.
 
     Points are voxel centres of the objects' own grids, so the server floors them back into exactly those voxels.
-    With `overlap` (CHS, IG waypoints) a voxel counts if it overlaps the robot. Without it (free space) the voxel's
-    centre must be inside the robot, and where frames overlap a voxel is kept only if, in every other frame
-    containing its centre, that frame's voxel is inside the robot too (a centre of one grid may fall in a voxel
-    of another that is not).
+    With a `sensor` (CHS, IG waypoints) a voxel counts if that sensor counts it as the robot's (`SENSORS`), in every
+    frame. Without one (free space) the voxel's centre must be inside the robot, and where frames overlap a voxel is
+    kept only if, in every other frame containing its centre, that frame's voxel is inside the robot too (a centre
+    of one grid may fall in a voxel of another that is not).
     """
-    return grid_points(frames, frame_grids(robot, q, frames, overlap))
+    return grid_points(frames, frame_grids(robot, q, frames, sensor))

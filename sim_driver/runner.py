@@ -6,8 +6,9 @@ The belief is reached through any client with the `BeliefAPI` methods (`client.B
 ``clasp/scenes/{id}/observations`` and waits for the scene's ``belief`` publication of that seq).
 
 One motion is one observation: `free` = the object-grid voxels inside the robot at every waypoint executed before
-a contact (one deduplicated PointSet), `contacts` = the voxels overlapping the robot at the contact waypoint (its
-CHS, one PointSet), `true_contacts` = the true object voxels there (only the direct_edit / ood baselines read it).
+a contact (one deduplicated PointSet), `contacts` = the voxels the contact sensor counts as the robot's at the
+contact waypoint (its CHS once the server removes known free, one PointSet; `robot.SENSORS`), `true_contacts` =
+the true object voxels there (only the direct_edit / ood baselines read it).
 After a contact the arm backs off along the waypoints it came by (known free, so nothing new is observed).
 """
 
@@ -45,7 +46,7 @@ from sim_driver.camera import ObjectView as SimView
 from sim_driver.contact import Contact, ObjectTruth, sense
 from sim_driver.planner import HOME, Context, IGStrategy, Motion, ScriptedStrategy
 from sim_driver.record import Recorder
-from sim_driver.robot import Robot, frame_grids, frame_points, grid_points
+from sim_driver.robot import SENSORS, Robot, frame_grids, frame_points, grid_points
 from sim_driver.world import TABLE_TOP, World
 
 # the evaluation's networks (server/eval/config.py SCENE_MODELS), so a recorded trial is the robot's own run
@@ -99,6 +100,7 @@ class SimConfig:
     table_known: bool = True  # the table top is a voxel boundary and voxels below it are known free (both forms;
     # shared.geometry.object_view)
     columns_free: bool = True  # grids: DESIGN §3's column rule on top of the perspective carving (ditto)
+    sensor: str = "touch"  # the contact sensor, and so which voxels a CHS holds: touch | voxel (robot.SENSORS)
 
     def model_name(self) -> str:
         return self.model or DEFAULT_MODELS[self.scene]
@@ -183,7 +185,7 @@ def observation_of(
     free_pts = grid_points(frames, union)
     body: dict = {"seq": seq, "free": [PointSet.from_array(free_pts)] if len(free_pts) else []}
     if contact is not None:
-        chs = frame_points(robot, waypoints[-1], frames, overlap=True)
+        chs = frame_points(robot, waypoints[-1], frames, contact.sensor)
         body["contacts"] = [PointSet.from_array(chs)]
         body["true_contacts"] = [PointSet.from_array(contact.true_points)]
     return Observation(**body), n_free
@@ -195,6 +197,8 @@ class Simulation:
     def __init__(self, config: SimConfig, client: BeliefAPI, recorder: Recorder | None = None) -> None:
         if config.create_from not in ("grids", "depth"):
             raise ValueError(f"create_from is 'grids' or 'depth', not {config.create_from!r}")
+        if config.sensor not in SENSORS:
+            raise ValueError(f"unknown sensor {config.sensor!r}; one of {', '.join(SENSORS)}")
         if config.strategy not in STRATEGIES:
             raise ValueError(f"unknown strategy {config.strategy!r}; one of {', '.join(STRATEGIES)}")
         self.config = config
@@ -327,6 +331,7 @@ class Simulation:
             self.q.copy(),
             samples=self._samples,
             information_gain=self._information_gain,
+            sensor=self.config.sensor,
         )
 
     def _samples(self, n: int) -> list[list[np.ndarray]]:
@@ -362,7 +367,7 @@ class Simulation:
     def execute(self, motion: Motion) -> tuple[np.ndarray, Contact | None]:
         """Run the waypoints until the first contact; (executed waypoints, the contact or None)."""
         for i, q in enumerate(motion.waypoints):
-            contact = sense(self.world, self.robot, q, self.truths)
+            contact = sense(self.world, self.robot, q, self.truths, self.config.sensor)
             if contact.in_contact:
                 return motion.waypoints[: i + 1], contact
         return motion.waypoints, None

@@ -84,6 +84,7 @@ class EvalConfig:
     record_particles: int = 10  # of the CLASP belief the robot plans with while recording (authors: 10)
     observations: int = 5  # robot motions per trial after the vision-only step
     strategy: str = "ig+sweeps"  # how the robot moves while recording (server.eval.recording.STRATEGIES)
+    sensor: str = "touch"  # the recording robot's contact sensor (sim_driver.robot.SENSORS)
     seed: int = 0  # trial t uses seed + t for the scene placement, camera noise, planner and belief draws
     jobs: int = 1  # worker processes, one (scene, trial) each
     pssnet_model: str | None = None  # override the tables' PSSNet for every object of every scene
@@ -104,6 +105,8 @@ class EvalConfig:
                 raise ValueError(f"{name} must be at least 1, got {value}")
         if self.strategy not in ("ig+sweeps", "ig", "scripted"):
             raise ValueError(f"unknown strategy {self.strategy!r}; one of ig+sweeps, ig, scripted")
+        if self.sensor not in ("touch", "voxel"):
+            raise ValueError(f"unknown sensor {self.sensor!r}; one of touch, voxel")
         if self.record_particles < 1 or self.observations < 0:
             raise ValueError("record_particles must be ≥ 1 and observations ≥ 0")
         # results.csv tells CLASP over VAE_GAN from CLASP over PSSNet by the network's name (results.variant_of)

@@ -62,6 +62,7 @@ def record_trial(
     tick: Callable[[int], None] | None = None,
     strategy: str = "ig+sweeps",
     object_models: dict[str, str] | None = None,
+    sensor: str = "touch",
 ) -> Path:
     """Run the robot on `scene` with a CLASP belief over `model` (and `object_models`, object id -> network, for
     the objects that have their own) and write the record to `path`; returns `path`.
@@ -84,6 +85,7 @@ def record_trial(
         max_observations=observations,
         strategy="scripted" if strategy == "scripted" else "ig",
         noise=True,
+        sensor=sensor,
     )
     if strategy not in STRATEGIES:
         raise ValueError(f"unknown recording strategy {strategy!r}; one of {', '.join(STRATEGIES)}")

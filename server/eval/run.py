@@ -90,6 +90,7 @@ def run_unit(
         tick,
         config.strategy,
         dict(unit.record.objects),
+        config.sensor,
     )
     trial = load_trial(path, unit.scene, unit.trial)
     if tick:  # a recording that stopped early (the strategy had nothing left) skips its remaining steps

@@ -28,3 +28,10 @@ def test_report_options_need_report_only(option: str, tmp_path) -> None:
     result = CliRunner().invoke(app, ["eval", option, str(tmp_path), "--output", str(tmp_path / "out")])
     assert result.exit_code == 2 and "--report-only" in result.output
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("command", [["sim", "--server", "http://0:1"], ["eval", "--quick"]])
+def test_an_unknown_sensor_is_refused_before_anything_starts(command: list[str], tmp_path) -> None:
+    result = CliRunner().invoke(app, [*command, "--sensor", "sonar", "--output", str(tmp_path / "out")])
+    assert result.exit_code == 2 and "sensor" in result.output
+    assert not (tmp_path / "out").exists()

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pybullet as p
+import pytest
 
 from sim_driver.camera import object_views, render
 from sim_driver.contact import ObjectTruth, sense
-from sim_driver.robot import FIELD_CLIP, Robot, frame_points
+from sim_driver.robot import FIELD_CLIP, SENSORS, Robot, frame_points
 from sim_driver.world import World
 
 
@@ -77,9 +78,43 @@ def test_configuration_inside_the_object_is_in_contact_and_home_is_not(world: Wo
     assert len(hit.true_points) > 0
     assert np.all(world.signed_distance(hit.true_points, obj.body, max_distance=0.02) <= 0.002)
     # free space at the contact configuration would overlap the truth; the CHS contains true voxels
-    chs = frame_points(robot, q, [view.frame], overlap=True)
+    chs = frame_points(robot, q, [view.frame], "touch")
     idx = view.frame.to_index(chs)
     assert truth.occupied[idx[:, 0], idx[:, 1], idx[:, 2]].any()
     free = frame_points(robot, home, [view.frame])
     fidx = view.frame.to_index(free)
     assert not truth.occupied[fidx[:, 0], fidx[:, 1], fidx[:, 2]].any()
+
+
+def test_both_sensors_free_no_true_voxel_before_contact_and_hold_one_in_its_chs(world: World, robot: Robot) -> None:
+    """Along a fine descent onto the object, for each sensor: every waypoint before its first contact frees no true
+    voxel, and that contact's CHS (the sensor's voxels there minus all of that free space) holds one, including
+    every true voxel the baselines are given. The touch sensor feels the surfaces meet first; the paper's voxel
+    sensor a few waypoints deeper, with a CHS a fraction of the size."""
+    (view,) = object_views(world, render(world))
+    obj = world.objects[0]
+    truth = ObjectTruth(obj, view.frame, world.truth_grid(obj, view.frame))
+    top = np.asarray(obj.position) + np.array([0.0, 0.0, 0.2])
+    path = np.linspace(_ik(world, robot, top), _ik(world, robot, np.asarray(obj.position)), 80)
+
+    def grid(points: np.ndarray) -> np.ndarray:
+        g = np.zeros(view.frame.shape, dtype=bool)
+        idx = view.frame.to_index(points)
+        g[tuple(idx[view.frame.inside(idx)].T)] = True
+        return g
+
+    firsts, sizes = {}, {}
+    for sensor in SENSORS:
+        senses = [sense(world, robot, q, [truth], sensor) for q in path]
+        first = next(i for i, s in enumerate(senses) if s.in_contact)
+        free = np.zeros(view.frame.shape, dtype=bool)
+        for q in path[:first]:
+            free |= grid(frame_points(robot, q, [view.frame]))
+        assert not (free & truth.occupied).any()
+        chs = grid(frame_points(robot, path[first], [view.frame], sensor)) & ~free
+        assert (chs & truth.occupied).any()
+        assert chs[tuple(view.frame.to_index(senses[first].true_points).T)].all()
+        firsts[sensor], sizes[sensor] = first, int(chs.sum())
+    assert 0 < firsts["touch"] < firsts["voxel"] and sizes["voxel"] < sizes["touch"], (firsts, sizes)
+    with pytest.raises(ValueError, match="unknown sensor"):
+        sense(world, robot, path[0], [truth], "sonar")

@@ -45,3 +45,5 @@ def test_config_rejects_unknown_names() -> None:
         EvalConfig(vae_gan_model="mug_overlap")
     with pytest.raises(ValueError, match="names a VAE_GAN"):
         EvalConfig(pssnet_model="mug_vae_gan")
+    with pytest.raises(ValueError, match="unknown sensor"):
+        EvalConfig(sensor="sonar")
