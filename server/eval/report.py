@@ -220,6 +220,10 @@ def _seeds(cfg: dict) -> str:
     return f"seeds {cfg['seed']}…{cfg['seed'] + cfg['trials'] - 1}"
 
 
+def _sensor(cfg: dict) -> str:
+    return cfg.get("sensor", "touch")  # runs from before the choice used the touch sensor
+
+
 def _network_names(info: dict) -> set[str]:
     """Every network a run used, the objects' own included."""
     names = set()
@@ -234,17 +238,20 @@ def _network_names(info: dict) -> set[str]:
 def _replication(own: list[Check], info: dict, runs: Sequence[Path]) -> list[str]:
     """This run's verdicts beside the same checks computed on other runs (other seeds): five trials are one draw,
     and a check between two near-equal methods can go either way on the next draw. A column whose run used other
-    networks names the ones not common to every run, so a network comparison on the same seeds reads as one."""
+    networks names the ones not common to every run, so a network comparison on the same seeds reads as one; where
+    the runs' contact sensors differ, each column names its own."""
     others = []
     for d in runs:
         other = json.loads((d / "run.json").read_text())
         found = {(c.criterion, c.scene): c for c in checks(read_results(d / "results.csv"), other)}
         others.append((other, found))
     common = _network_names(info).intersection(*(_network_names(i) for i, _ in others))
+    sensors = {_sensor(run["config"]) for run in [info, *(i for i, _ in others)]}
 
     def label(run: dict) -> str:
         extra = sorted(_network_names(run) - common)
-        return _seeds(run["config"]) + ("; " + ", ".join(f"`{n}`" for n in extra) if extra else "")
+        sensor = f", {_sensor(run['config'])} sensor" if len(sensors) > 1 else ""
+        return _seeds(run["config"]) + sensor + ("; " + ", ".join(f"`{n}`" for n in extra) if extra else "")
 
     lines = [
         "",
@@ -313,7 +320,7 @@ def write_report(output: Path, prefix: str = "eval_", replications: Sequence[Pat
         + f"; {done}",
         f"- scenes {', '.join(cfg['scenes'])}; trials {cfg['trials']}; particles {cfg['particles']} (recording: "
         f"{cfg['record_particles']}); up to {cfg['observations']} motions per trial; {_seeds(cfg)}; "
-        f"recording strategy `{cfg.get('strategy', 'ig')}`; jobs {cfg['jobs']}",
+        f"recording strategy `{cfg.get('strategy', 'ig')}`, contact sensor `{_sensor(cfg)}`; jobs {cfg['jobs']}",
         "",
         *([f"**Note:** {info['note']}", ""] if info.get("note") else []),
         "Networks (`server/eval/config.py` SCENE_MODELS, and in brackets OBJECT_MODELS' objects with their own):",

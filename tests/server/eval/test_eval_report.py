@@ -84,3 +84,15 @@ def test_a_replication_sets_each_verdict_beside_the_other_seeds(tmp_path: Path) 
     md = write_report(run, replications=[other]).read_text()
     assert "| criterion | scene | this run (seeds 0…0; `m`) | seeds 0…0; `m2` |" in md
     assert "- seeds 0…0; `m2`: `clasp eval --scenes deep_box` at `abc`" in md
+    # the same seeds with the other contact sensor: the columns name their sensors; a run from before the choice
+    # (no `sensor` in its config) used the touch sensor
+    voxel = small_run(tmp_path / "voxel", "deep_box", [(0, 0.02), (1, 0.03)])
+    info = json.loads((voxel / "run.json").read_text())
+    info["config"]["sensor"] = "voxel"
+    (voxel / "run.json").write_text(json.dumps(info))
+    old = json.loads((run / "run.json").read_text())
+    del old["config"]["sensor"]
+    (run / "run.json").write_text(json.dumps(old))
+    md = write_report(run, replications=[voxel]).read_text()
+    assert "| criterion | scene | this run (seeds 0…0, touch sensor) | seeds 0…0, voxel sensor |" in md
+    assert "recording strategy `ig+sweeps`, contact sensor `touch`" in md
