@@ -71,8 +71,7 @@ def sense(world: World, robot: Robot, q: np.ndarray, truths: list[ObjectTruth], 
         centre = (robot.occupied_in_frame(q, t.frame) & t.occupied).any()
         if centre or (pb and sensor == "touch"):
             touched.append(t.obj.object_id)
-            inflate = robot.chs_inflation(t.frame) if sensor == "touch" else 0.0
-            near = robot.occupied_in_frame(q, t.frame, inflate) & t.occupied
+            near = robot.occupied_in_frame(q, t.frame, robot.chs_inflation(t.frame, sensor)) & t.occupied
             true_points.append(t.frame.to_world(np.argwhere(near)))
         is_touching |= pb
         overlap |= bool(centre)

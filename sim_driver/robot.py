@@ -187,9 +187,11 @@ class Robot:
             grid[hit[:, 0], hit[:, 1], hit[:, 2]] = True
         return grid
 
-    def chs_inflation(self, frame: Frame) -> float:
-        """How far outside the robot a voxel centre may be while the voxel still overlaps it (CHS convention)."""
-        return HALF_DIAGONAL * frame.voxel_size
+    def chs_inflation(self, frame: Frame, sensor: str) -> float:
+        """How far outside the robot a voxel centre may be while `sensor` still counts the voxel in a CHS."""
+        if sensor not in SENSORS:
+            raise ValueError(f"unknown sensor {sensor!r}; one of {', '.join(SENSORS)}")
+        return HALF_DIAGONAL * frame.voxel_size if sensor == "touch" else 0.0
 
 
 _CROSS: dict[tuple[Frame, Frame], tuple[np.ndarray, np.ndarray]] = {}
@@ -209,9 +211,7 @@ def _cross(a: Frame, b: Frame) -> tuple[np.ndarray, np.ndarray]:
 
 def frame_grids(robot: Robot, q: np.ndarray, frames: list[Frame], sensor: str | None = None) -> list[np.ndarray]:
     """Per object frame, the dense grid of voxels the robot occupies at `q` (see `frame_points` for the rules)."""
-    if sensor is not None and sensor not in SENSORS:
-        raise ValueError(f"unknown sensor {sensor!r}; one of {', '.join(SENSORS)}")
-    grids = [robot.occupied_in_frame(q, f, robot.chs_inflation(f) if sensor == "touch" else 0.0) for f in frames]
+    grids = [robot.occupied_in_frame(q, f, 0.0 if sensor is None else robot.chs_inflation(f, sensor)) for f in frames]
     if sensor is not None or len(frames) < 2:
         return grids
     kept = []
