@@ -34,7 +34,7 @@ HALF_DIAGONAL = 0.5 * np.sqrt(3.0)
 #   (centre within half a voxel diagonal). Like a real arm's torque sensing, it feels the first touch.
 # - "voxel": the paper's simulated sensor, contact when a true voxel's centre is inside the robot, so the CHS
 #   takes the voxels whose centre is. The arm only feels contact a waypoint deeper, but its CHS loses the shell of
-#   overlapping voxels around every link (at 0.7 cm three quarters of the touch CHS, and never carved free).
+#   overlapping voxels around every link (most of a touch CHS, and never carved free).
 SENSORS = ("touch", "voxel")
 
 
