@@ -13,6 +13,8 @@ standard belief did; tests/server/belief/test_belief_decode.py bounds the fracti
 
 from __future__ import annotations
 
+import weakref
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -20,7 +22,9 @@ from torch import Tensor
 from server.belief.sparse import pssnet_decoder
 
 CHUNK = 4  # particles per decode: the working set of one chunk fits a CPU's L2/L3 (see module docstring)
-_VERIFIED: dict[int, bool] = {}  # id(decoder) -> whether the fast path reproduced model.decode's signs
+# decoder -> whether the fast path reproduced model.decode's signs
+# (weak keys: a freed network's verdict never passes to a new one that reuses its address)
+_VERIFIED: weakref.WeakKeyDictionary[torch.nn.Module, bool] = weakref.WeakKeyDictionary()
 
 
 def occupied(model: object, z: Tensor, chunk: int = CHUNK) -> Tensor:
@@ -42,10 +46,9 @@ def _fast_decoder(model: object):
     dec = pssnet_decoder(model)
     if dec is None or not getattr(dec, "extra", 0):
         return None
-    key = id(dec)
-    if key not in _VERIFIED:
-        _VERIFIED[key] = _verify(model, dec)
-    return dec if _VERIFIED[key] else None
+    if dec not in _VERIFIED:
+        _VERIFIED[dec] = _verify(model, dec)
+    return dec if _VERIFIED[dec] else None
 
 
 def _logits(dec, z: Tensor) -> Tensor:

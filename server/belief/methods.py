@@ -296,6 +296,10 @@ def direct_edit(ctx: Context, st: BeliefState, rows: np.ndarray) -> None:
     if rows.size == 0:
         return
     st.edited[:, rows] = True
+    for j in range(st.num_objects):  # a voxel added for a contact that the robot has since passed through is gone:
+        free = ctx.objects[j].robot_free.ravel()  # the contact is then explained again below, from what is left
+        for i in rows:
+            st.added[j][i] = st.added[j][i][~free[st.added[j][i]]]
     n_contacts = st.assign.shape[0]
     for k in range(n_contacts):
         truth = [j for j in range(st.num_objects) if ctx.objects[j].true_contacts[k].any()]  # packed: any bit

@@ -198,9 +198,10 @@ def points_on_lattice(points: np.ndarray, frame: Frame, tol: float = 1e-6) -> np
 
 
 def max_pool3(grid: np.ndarray) -> np.ndarray:
-    """(X, Y, Z) bool -> (⌈X/3⌉, ⌈Y/3⌉, ⌈Z/3⌉) bool: 3× max-pool, a partial last window counts (TF 'SAME')."""
+    """(X, Y, Z) bool -> (⌊X/3⌋, ⌊Y/3⌋, ⌊Z/3⌋) bool: 3× max-pool with the authors' `padding="VALID"`
+    (`voxelgrid/conversions.downsample`), so a partial last window is dropped: at 64³, index 63 of each axis."""
     t = torch.as_tensor(np.asarray(grid, dtype=np.float32))[None, None]
-    return torch.nn.functional.max_pool3d(t, kernel_size=3, stride=3, ceil_mode=True)[0, 0].numpy() > 0
+    return torch.nn.functional.max_pool3d(t, kernel_size=3, stride=3)[0, 0].numpy() > 0
 
 
 def chamfer_paper(a: np.ndarray, b: np.ndarray, voxel_size: float) -> float:

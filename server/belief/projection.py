@@ -36,6 +36,9 @@ PRIOR_MODES = ("paper", "hinge", "none")
 BACKENDS = ("reference", "batched")
 
 
+_FIELD_KINDS = {"float": (int, float), "int": (int,), "bool": (bool,), "str": (str,)}  # annotation -> accepted
+
+
 @dataclass(frozen=True)
 class ProjectionSettings:
     """Every knob of one projection. Defaults are the paper's preset; models ship tuned values (`for_model`)."""
@@ -67,6 +70,10 @@ class ProjectionSettings:
     rejuvenate_rho: float = 0.8  # a move's ψ' = μ + ρ(ψ − μ) + √(1 − ρ²) σ ε: smaller ρ, bigger moves
 
     def __post_init__(self) -> None:
+        for f in fields(self):  # a client's JSON reaches here: "2" or 1.5 for max_steps is an error, not a crash later
+            value, kinds = getattr(self, f.name), _FIELD_KINDS[f.type]
+            if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
+                raise ValueError(f"{f.name} must be {f.type}, got {value!r}")
         if self.prior_mode not in PRIOR_MODES:
             raise ValueError(f"prior_mode must be one of {PRIOR_MODES}, got {self.prior_mode!r}")
         if self.backend not in BACKENDS:
@@ -77,6 +84,17 @@ class ProjectionSettings:
             raise ValueError("rejuvenate_steps is in [0, 1000] and rejuvenate_rho in (0, 1)")
         if not 0.0 <= self.box_grad_tau <= 64.0:
             raise ValueError(f"box_grad_tau is a width in voxels in [0, 64], got {self.box_grad_tau}")
+        # a client's overrides reach here (scene creation): a value that would break every later update is refused
+        if not (
+            math.isfinite(self.lr) and self.lr > 0 and self.eps > 0 and 0 <= self.beta1 < 1 and 0 <= self.beta2 < 1
+        ):
+            raise ValueError("lr and eps must be finite and > 0, beta1 and beta2 in [0, 1)")
+        if self.max_steps < 0 or self.chunk < 1 or self.active_refresh < 1:
+            raise ValueError("max_steps must be ≥ 0, chunk and active_refresh ≥ 1")
+        if not (0.0 < self.hinge_quantile < 1.0 and self.alpha >= 0 and self.hinge_weight >= 0):
+            raise ValueError("hinge_quantile is in (0, 1); alpha and hinge_weight are ≥ 0")
+        if not math.isfinite(self.active_margin):
+            raise ValueError("active_margin is a finite logit margin")
 
     def asdict(self) -> dict:
         return asdict(self)

@@ -179,8 +179,8 @@ class SceneBelief:
             st.latents[k] = ctx.draw_prior(st, k, n)
         return st
 
-    def _context(self, objects: list[ObjectConstraints], true_given: bool = False) -> Context:
-        return Context(self.models, self.settings, self.rng, self.device, objects, true_given)
+    def _context(self, objects: list[ObjectConstraints]) -> Context:
+        return Context(self.models, self.settings, self.rng, self.device, objects)
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to restore this belief exactly: numpy arrays and JSON-able values."""
@@ -311,7 +311,7 @@ class SceneBelief:
             st = self._state.copy()
             st.add_contacts(len(contacts))
             before = int(st.valid.sum())
-            ctx = self._context(objects, truth is not None)
+            ctx = self._context(objects)
             st, failed = update(self.spec, ctx, st, list(range(k0, k0 + len(contacts))))
         except BaseException:
             self.rng.bit_generator.state = rng_state

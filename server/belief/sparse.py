@@ -26,6 +26,7 @@ change can cost speed, never accuracy.
 from __future__ import annotations
 
 import itertools
+import weakref
 from dataclasses import dataclass
 
 import torch
@@ -47,7 +48,9 @@ def pssnet_decoder(model: object):
     return dec
 
 
-_VERIFIED: dict[int, bool] = {}  # id(decoder) -> whether the sparse decode reproduced the dense one
+# decoder -> whether the sparse decode reproduced the dense one
+# (weak keys: a freed network's verdict never passes to a new one that reuses its address)
+_VERIFIED: weakref.WeakKeyDictionary[torch.nn.Module, bool] = weakref.WeakKeyDictionary()
 
 
 def _tconv2(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
@@ -145,7 +148,8 @@ class _OverlapLevel(torch.autograd.Function):
             for s in range(0, pos.shape[0], CHUNK):
                 p = pos[s : s + CHUNK]
                 g = gy[start + s : start + s + p.shape[0]]  # (n, D, B)
-                if gx is not None:
+                if gx is not None:  # repeated indices: on CUDA the sums' order (so the last bits) varies run to run,
+                    # so bit-for-bit replays of the overlapping networks hold on the CPU, and to rounding on a GPU
                     gx.index_add_(0, p.flatten(), (wc.T @ g).view(p.shape[0] * p.shape[1], c, -1))
                 if gw is not None:
                     gwc = gwc + torch.einsum("ndb,nkb->dk", g, xp[p].flatten(1, 2))
@@ -191,10 +195,9 @@ class SparseDecode:
         dec = pssnet_decoder(model)
         if dec is None:
             return None
-        key = id(dec)
-        if key not in _VERIFIED:
-            _VERIFIED[key] = _verify(model, dec)
-        return SparseDecode(dec, idx, box_grad_tau=box_grad_tau) if _VERIFIED[key] else None
+        if dec not in _VERIFIED:
+            _VERIFIED[dec] = _verify(model, dec)
+        return SparseDecode(dec, idx, box_grad_tau=box_grad_tau) if _VERIFIED[dec] else None
 
     def __call__(self, z: Tensor) -> Tensor:
         from server.nets.pssnet import render_box
@@ -238,21 +241,21 @@ class SparseDecode:
 def _box_at(box: Tensor, u: Tensor, side: int, tau_voxels: float, grad_tau_voxels: float = 0.0) -> Tensor:
     """(B, 24), (N, 3) coordinates at `side` -> (B, N): pssnet.render_box at those voxels only.
 
-    Mirrors render_box's formula, sigmoid(min over axes of the signed distance to the faces / τ), written as the
-    min over axes of per-axis sigmoids (sigmoid is monotone, so the two are equal) to do the sigmoid on (B, 3, side)
-    instead of (B, N). `_verify` compares with the real render_box through the dense decode, so a change there
-    turns the sparse path off instead of making it wrong.
+    render_box's formula, sigmoid of the min over axes of the signed distance to the faces, with the min taken on
+    distances as there. A min of per-axis sigmoids has the same values but not the same gradient: deep inside a box
+    the sharp sigmoids all round to 1.0, and the min then splits the wide step's gradient (`box_step`) between the
+    tied axes instead of giving it all to the nearest face. `_verify` compares values with the real render_box
+    through the dense decode, so a change there turns the sparse path off instead of making it wrong.
     """
     from server.nets.pssnet import box_extents, box_step
 
     lo, hi = box_extents(box)
     t = (torch.arange(side, device=box.device, dtype=box.dtype) + 0.5) / side * 2 - 1  # (side,)
     d = torch.minimum(t[None, None] - lo[..., None], hi[..., None] - t[None, None])  # (B, 3, side), inside > 0
-    p = box_step(d, tau_voxels * 2 / side, grad_tau_voxels * 2 / side)  # (B, 3, side)
-    px = torch.index_select(p[:, 0], 1, u[:, 0])  # (B, N)
-    py = torch.index_select(p[:, 1], 1, u[:, 1])
-    pz = torch.index_select(p[:, 2], 1, u[:, 2])
-    return torch.minimum(torch.minimum(px, py), pz)
+    dx = torch.index_select(d[:, 0], 1, u[:, 0])  # (B, N)
+    dy = torch.index_select(d[:, 1], 1, u[:, 1])
+    dz = torch.index_select(d[:, 2], 1, u[:, 2])
+    return box_step(torch.minimum(torch.minimum(dx, dy), dz), tau_voxels * 2 / side, grad_tau_voxels * 2 / side)
 
 
 def _coords(flat: Tensor, r: int) -> Tensor:

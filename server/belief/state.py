@@ -63,7 +63,6 @@ class Context:
     rng: np.random.Generator
     device: torch.device
     objects: list[ObjectConstraints]
-    true_given: bool = False  # whether the observation carried true contact voxels
     steps: list[int] = field(default_factory=list)  # Adam steps of every particle projection of this update
     _free: dict[int, np.ndarray] = field(default_factory=dict)
     _chs: dict[int, list[np.ndarray]] = field(default_factory=dict)

@@ -108,7 +108,8 @@ def evaluate(
         obj = ObjectInput("object", sc.frame, sc.known_occupied, sc.known_free)
         b = SceneBelief(model, "clasp", [obj], num_particles=particles, seed=seed, settings=settings)
         truth = {"object": sc.truth_points()}
-        _, _, before = b.likelihood(truth)
+        prior = np.asarray(b.likelihood(truth)[1], dtype=np.float64)
+        prior = prior[np.isfinite(prior)]  # a prior draw that decodes empty has no CD to lower
         t0 = time.perf_counter()
         r = b.update([sc.sweep], [sc.contacts[0]])
         seconds = time.perf_counter() - t0
@@ -121,17 +122,18 @@ def evaluate(
                 "scene": name,
                 "satisfied": len(shaped) / particles,
                 "steps_mean": r.steps_mean,
-                "cd_before_cm": 100 * before,
+                "cd_before_cm": 100 * float(prior.mean()) if len(prior) else None,
                 "cd_after_cm": 100 * float(shaped.mean()) if len(shaped) else None,
                 "seconds": seconds,
             }
         )
     sat = float(np.mean([x["satisfied"] for x in rows]))
     # pooled over scenes (a scene with no survivor keeps its CD): one scene whose prior was already good cannot
-    # dominate the way a mean of per-scene ratios lets it
-    before = sum(x["cd_before_cm"] for x in rows)
-    after = sum(x["cd_after_cm"] if x["cd_after_cm"] is not None else x["cd_before_cm"] for x in rows)
-    drop = 1 - after / before
+    # dominate the way a mean of per-scene ratios lets it; a scene whose every prior draw is empty has no CD to drop
+    scored = [x for x in rows if x["cd_before_cm"] is not None]
+    before = sum(x["cd_before_cm"] for x in scored)
+    after = sum(x["cd_after_cm"] if x["cd_after_cm"] is not None else x["cd_before_cm"] for x in scored)
+    drop = 1 - after / before if before else 0.0
     return {
         "satisfied": sat,
         "cd_drop": float(drop),

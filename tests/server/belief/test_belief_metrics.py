@@ -122,6 +122,10 @@ def test_chamfer_paper_pools_three_times_and_scales_by_the_fine_voxel() -> None:
     assert max_pool3(a).shape == (4, 4, 4)
     assert chamfer_paper(a, b, 0.01) == pytest.approx(2 * 2 * 0.01)  # both directions 2 pooled cells × 1 cm
     assert chamfer_grids(a, b, F) == pytest.approx(2 * 0.06)  # the physical distance is three times larger
+    # the authors pool with padding="VALID": at 64³ the partial last window (index 63) is dropped
+    edge = np.zeros((64, 64, 64), bool)
+    edge[63, 63, 63] = True
+    assert max_pool3(edge).shape == (21, 21, 21) and not max_pool3(edge).any()
 
 
 def test_iou() -> None:

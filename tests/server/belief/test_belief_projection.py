@@ -171,3 +171,29 @@ def test_settings_come_from_the_model() -> None:
     assert (s.lr, s.free_on_logits, s.max_steps) == (0.1, True, 40)
     with pytest.raises(ValueError):
         make_settings("paper", nonsense=1)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"active_refresh": 0},
+        {"chunk": 0},
+        {"beta1": 1.0},
+        {"eps": 0.0},
+        {"lr": float("nan")},
+        {"lr": -0.1},
+        {"hinge_quantile": 2.0},
+        {"max_steps": -1},
+        {"alpha": -1.0},
+        {"active_margin": float("inf")},
+        {"max_steps": 1.5},
+        {"max_steps": "2"},
+        {"max_steps": None},
+        {"lr": "abc"},
+        {"sparse": 1},
+        {"alpha": True},
+    ],
+)
+def test_settings_that_would_break_every_update_are_refused(bad: dict) -> None:
+    with pytest.raises(ValueError):
+        make_settings("paper", **bad)

@@ -129,6 +129,11 @@ def test_direct_edit_never_drops_and_ood_resamples() -> None:
     d2 = scene("direct_edit")
     d2.update([FAR_FREE], [FAR_CONTACT])
     assert (grids(d2) & d2.voxelize("a", FAR_CONTACT)).sum(axis=(1, 2, 3)).min() >= 1
+    # the robot then passes through the CHS's near half: what was added there goes, the far half explains it
+    d2.update([TRUE_VOXELS], [])
+    free, left = d2.constraints("a").robot_free, d2.voxelize("a", FAR_CONTACT) & ~d2.voxelize("a", TRUE_VOXELS)
+    assert not (grids(d2) & free).any()
+    assert (grids(d2) & left).any(axis=(1, 2, 3)).all()
     o = scene("ood")
     before = o._state.latents.copy()
     r = o.update([FAR_FREE], [FAR_CONTACT], true_contacts=[TRUE_VOXELS])
