@@ -36,7 +36,7 @@ from client.zenoh_client import ZenohBeliefClient
 from server.service import BeliefService
 from server.settings import Settings
 from shared import keys
-from shared.errors import ClaspError, InvalidInput, SceneExists, SceneNotFound, Unavailable
+from shared.errors import ClaspError, InvalidInput, PayloadTooLarge, SceneExists, SceneNotFound, Unavailable
 from shared.schemas import (
     InformationGainRequest,
     InformationGainResult,
@@ -77,6 +77,7 @@ class Peers:
         self.zid = str(session.zid())
         self._http_url = settings.public_url or f"http://{settings.host}:{settings.port}"
         self._timeout = float(settings.peer_timeout)
+        self._max_payload = int(settings.max_body_bytes)  # a forwarded observation is bounded as HTTP's body is
         # lookups answer in milliseconds or the peer is gone; forwarded updates may project for minutes
         self._quick = ZenohBeliefClient(
             session=session, prefix=self._prefix, timeout=self._timeout, discovery_timeout=self._timeout
@@ -103,7 +104,7 @@ class Peers:
                 session.declare_queryable(keys.all_peer_queries_key(name, self._prefix), self._on_peer_query)
             )
         self.sync()
-        service.create_guard = self.claim
+        service.create_guard, service.create_release = self.claim, self.release
         service.owner = self.zid
         self._thread = threading.Thread(target=self._run, name="clasp-peers", daemon=True)
         self._thread.start()
@@ -118,7 +119,7 @@ class Peers:
         self._stop.set()
         self._thread.join(timeout=5)
         self._pool.shutdown(wait=True, cancel_futures=True)
-        self._service.create_guard = None
+        self._service.create_guard = self._service.create_release = None
         self._service.owner = None
         with self._lock:
             entities = list(reversed(self._declared))
@@ -289,6 +290,11 @@ class Peers:
                 keys.validate_scene_id(scene_id)
                 if name == "observe":
                     payload = query.payload.to_bytes() if query.payload is not None else b""
+                    if len(payload) > self._max_payload:
+                        raise PayloadTooLarge(
+                            f"observation of {len(payload)} bytes above the {self._max_payload}-byte limit",
+                            {"limit": self._max_payload},
+                        )
                     result = self._service.observe(scene_id, Observation.model_validate_json(payload))
                     query.reply(key, result.model_dump_json(by_alias=True).encode())
                 else:
@@ -406,14 +412,7 @@ class FederatedService:
         return self.local.models()
 
     def create_scene(self, req: SceneCreate) -> SceneSummary:
-        try:
-            return self.local.create_scene(req)
-        except SceneExists:
-            raise  # the id is someone else's (or ours): not our claim to give back
-        except Exception:
-            if self.peers is not None and req.scene_id is not None:
-                self.peers.release(req.scene_id)
-            raise
+        return self.local.create_scene(req)
 
     def list_scenes(self) -> SceneList:
         """Every scene on the network with its owner; a server that does not answer in time is left out."""

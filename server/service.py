@@ -34,6 +34,7 @@ from server.store import SceneStore, StoredScene, decode_state, encode_state
 from shared.errors import (
     ClaspError,
     InvalidInput,
+    ObjectNotFound,
     SceneExists,
     SceneNotFound,
     SeqConflict,
@@ -110,6 +111,13 @@ class _Scene:
         if self.results and self.last_seq is None:
             self.last_seq = max(self.results)
 
+    def current(self) -> Any:
+        """The belief now. It is never mutated, so queries compute on it without holding the lock, and an update
+        or another query on the scene never waits for them (first queries that race may each fill its decode cache,
+        with the same result)."""
+        with self.lock:
+            return self.belief
+
 
 class BeliefService:
     """Holds the loaded models and every scene; the facade both transports call."""
@@ -133,8 +141,10 @@ class BeliefService:
         self._listeners: list[Listener] = []
         self._closed = False
         # called with a new scene's id before its belief is built; server/peers.py raises SceneExists there when
-        # another server on the Zenoh network holds the id, so two servers never own one scene
+        # another server on the Zenoh network holds the id, so two servers never own one scene. A creation that then
+        # fails calls create_release, so the id is free again at once, whichever transport asked
         self.create_guard: Callable[[str], None] | None = None
+        self.create_release: Callable[[str], None] | None = None
         self.owner: str | None = None  # this server's Zenoh id, once peers.py knows it: each summary's `owner`
         self._restore()
 
@@ -204,6 +214,15 @@ class BeliefService:
             self._check_free(scene_id)
         if self.create_guard is not None:
             self.create_guard(scene_id)
+        try:
+            return self._build_scene(request, models)
+        except BaseException:
+            if self.create_release is not None:
+                self.create_release(scene_id)
+            raise
+
+    def _build_scene(self, request: SceneCreate, models: list[Any]) -> SceneSummary:
+        scene_id, seed = request.scene_id, request.seed
         objects = self._object_inputs(request, models)
         engine = _engine()
         projection = [self._projection(m, request.projection) for m in models] if request.projection else None
@@ -327,8 +346,7 @@ class BeliefService:
 
     def _working_copy(self, scene: _Scene) -> Any:
         """An independent belief to update: built from a deep copy of the state, exactly as a restart would."""
-        with scene.lock:
-            state = copy.deepcopy(scene.belief.state_dict())
+        state = copy.deepcopy(scene.current().state_dict())
         return _engine().SceneBelief.from_state(self._models_of(scene.request), state)
 
     def _notify(self, result: ObservationResult) -> None:
@@ -358,8 +376,8 @@ class BeliefService:
             raise InvalidInput(f"format must be 'grid' or 'points', got {format!r}", code="invalid_request")
         scene = self._scene(scene_id)
         frames = dict(scene.frames)
-        with scene.lock:
-            version, alive, drawn = scene.belief.version, scene.belief.particles_alive, scene.belief.samples(n)
+        belief = scene.current()
+        version, alive, drawn = belief.version, belief.particles_alive, belief.samples(n)
         out = [
             Sample(
                 particle=position,
@@ -376,8 +394,8 @@ class BeliefService:
         """Per object, the mean over particles of thresholded occupancy."""
         scene = self._scene(scene_id)
         frames = dict(scene.frames)
-        with scene.lock:
-            version, mean = scene.belief.version, scene.belief.occupancy()
+        belief = scene.current()
+        version, mean = belief.version, belief.occupancy()
         objects = [OccupancyObject.from_array(oid, frames[oid], grid) for oid, grid in mean.items()]
         return Occupancy(scene_id=scene_id, belief_version=int(version), objects=objects)
 
@@ -387,11 +405,11 @@ class BeliefService:
         known = {oid for oid, _ in scene.frames}
         unknown = [o.object_id for o in req.objects if o.object_id not in known]
         if unknown:
-            raise InvalidInput(f"unknown object ids {unknown}; the scene has {sorted(known)}", code="invalid_request")
+            raise ObjectNotFound(f"unknown object ids {unknown}; the scene has {sorted(known)}")
         truth = {o.object_id: _points(o.occupied) for o in req.objects}
-        with scene.lock:
-            version = scene.belief.version
-            value, chamfer, mean = scene.belief.likelihood(truth)
+        belief = scene.current()
+        version = belief.version
+        value, chamfer, mean = belief.likelihood(truth)
         return LikelihoodResult(
             scene_id=scene_id,
             belief_version=int(version),
@@ -404,8 +422,8 @@ class BeliefService:
         """Entropy of each candidate motion's first-contact outcome over the particles."""
         scene = self._scene(scene_id)
         motions = [[w.to_array() for w in c.waypoints] for c in req.candidates]
-        with scene.lock:
-            version, gains = scene.belief.version, scene.belief.information_gain(motions)
+        belief = scene.current()
+        version, gains = belief.version, belief.information_gain(motions)
         out = [
             CandidateGain(id=c.id, information_gain=float(ig), p_contact=float(p), histogram=[int(h) for h in hist])
             for c, (ig, p, hist) in zip(req.candidates, gains, strict=True)

@@ -54,10 +54,10 @@ CREATE TABLE IF NOT EXISTS beliefs (
 
 @dataclass(frozen=True)
 class StoredObservation:
-    """One acknowledged observation: what was asked and what was answered (the answer to a repeated seq)."""
+    """One acknowledged observation's answer (to a repeated seq). What was asked stays in the store, as the scene's
+    log, but is not loaded: a restart needs only the answers and the belief."""
 
     seq: int
-    request: str
     result: str
 
 
@@ -162,9 +162,9 @@ class SceneStore:
             if row is None:
                 return None
             log = [
-                StoredObservation(seq=r[0], request=r[1], result=r[2])
+                StoredObservation(seq=r[0], result=r[1])
                 for r in self._db.execute(
-                    "SELECT seq, request, result FROM observations WHERE scene_id = ? ORDER BY seq", (scene_id,)
+                    "SELECT seq, result FROM observations WHERE scene_id = ? ORDER BY seq", (scene_id,)
                 )
             ]
         return StoredScene(scene_id=scene_id, request=row[0], version=row[1], state=bytes(row[2]), observations=log)

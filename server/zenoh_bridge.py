@@ -66,6 +66,7 @@ log = logging.getLogger(__name__)
 M = TypeVar("M", bound=BaseModel)
 
 _MAX_PENDING_OBSERVATIONS = 10_000  # across all scenes; beyond it a robot is flooding us and we drop (and count)
+_PENDING_PAYLOADS = 8  # queued bytes across all scenes: at most this many full-size (max_body_bytes) observations
 # the seq of a payload too large to parse, read where every client here writes it: first (pydantic's field order)
 _LEADING_SEQ = re.compile(rb'\A\s*\{\s*"seq"\s*:\s*(\d{1,18})\s*[,}]')
 
@@ -167,6 +168,7 @@ class ZenohBridge:
         self._queues: dict[str, deque[bytes]] = {}
         self._draining: set[str] = set()
         self._pending = 0
+        self._pending_bytes = 0
         self._local = threading.local()
         self._listening = False
         # set by server/peers.py: for a scene not held here, the error to answer with, or None when another
@@ -288,16 +290,26 @@ class ZenohBridge:
             log.warning("observation on an unusable key %s", sample.key_expr)
             return
         payload = sample.payload.to_bytes()
+        if len(payload) > self._max_payload:  # refused before it is queued: an oversize flood holds no memory
+            self._submit(self._reject_oversize, scene_id, len(payload), payload[:64])
+            return
         with self._lock:
-            if self._pending >= _MAX_PENDING_OBSERVATIONS:
+            full = self._pending >= _MAX_PENDING_OBSERVATIONS
+            full |= self._pending_bytes + len(payload) > _PENDING_PAYLOADS * self._max_payload
+            if full:
                 self.stats["observations_dropped"] += 1
-                log.error("observation queue full; dropped one for scene %s", scene_id)
-                return
-            self._queues.setdefault(scene_id, deque()).append(payload)
-            self._pending += 1
-            if scene_id in self._draining:
-                return
-            self._draining.add(scene_id)
+            else:
+                self._queues.setdefault(scene_id, deque()).append(payload)
+                self._pending += 1
+                self._pending_bytes += len(payload)
+                if scene_id in self._draining:
+                    return
+                self._draining.add(scene_id)
+        if full:  # told, so the robot can slow down and resend instead of waiting out its timeout
+            log.error("observation queue full; dropped one for scene %s", scene_id)
+            busy = Unavailable("the observation queue is full; resend later", code="overloaded")
+            self._submit(self._reject, scene_id, _leading_seq(payload), busy)
+            return
         if not self._submit(self._drain, scene_id, updates=True):
             with self._lock:
                 self._draining.discard(scene_id)
@@ -311,22 +323,21 @@ class ZenohBridge:
                     self._draining.discard(scene_id)
                     dropped = self._queues.pop(scene_id, None) or ()
                     self._pending -= len(dropped)
+                    self._pending_bytes -= sum(len(p) for p in dropped)
                     return
                 payload = queue.popleft()
                 self._pending -= 1
+                self._pending_bytes -= len(payload)
             self._apply(scene_id, payload)
 
+    def _reject_oversize(self, scene_id: str, size: int, head: bytes) -> None:
+        self._count("decode_errors")
+        log.warning("observation for %s: %d bytes is above the limit", scene_id, size)
+        limit = self._max_payload
+        too_large = PayloadTooLarge(f"observation of {size} bytes above the {limit}-byte limit", {"limit": limit})
+        self._reject(scene_id, _leading_seq(head), too_large)
+
     def _apply(self, scene_id: str, payload: bytes) -> None:
-        if len(payload) > self._max_payload:
-            self._count("decode_errors")
-            log.warning("observation for %s: %d bytes is above the limit", scene_id, len(payload))
-            limit = self._max_payload
-            too_large = PayloadTooLarge(
-                f"observation of {len(payload)} bytes above the {limit}-byte limit", {"limit": limit}
-            )
-            match = _LEADING_SEQ.match(payload[:64])
-            self._reject(scene_id, int(match.group(1)) if match else None, too_large)
-            return
         try:
             obs = _parse(Observation, payload)
         except (ClaspError, ValidationError) as exc:
@@ -467,6 +478,12 @@ class ZenohBridge:
             req = _parse(InformationGainRequest, payload)
             return reply_key, _dump(service.information_gain(scene_id, req))
         raise InvalidInput(f"unknown query {name!r}", code="invalid_request")
+
+
+def _leading_seq(payload: bytes) -> int | None:
+    """The seq of a payload not worth parsing (too large, or dropped), when it comes first as our clients write it."""
+    match = _LEADING_SEQ.match(payload[:64])
+    return int(match.group(1)) if match else None
 
 
 def _seq_of(payload: bytes) -> int | None:

@@ -16,7 +16,7 @@ turns it back into the same exception with `error_from_body` whichever way it ar
     ├── PayloadTooLarge (413, "payload_too_large")
     ├── Unauthorized (401, "unauthorized")
     └── Unavailable (503, "not_ready")
-            codes: scene_unavailable
+            codes: scene_unavailable, overloaded (a Zenoh observation dropped from a full queue: resend later)
 
 The class says how a caller should react (retry, fix the request, give up); the code says precisely what was
 wrong, so one class carries several codes. A pydantic ``ValidationError`` (or FastAPI's ``RequestValidationError``)
@@ -169,7 +169,7 @@ class Unavailable(ClaspError):
 
     status = 503
     code = "not_ready"
-    codes = ("not_ready", "scene_unavailable")
+    codes = ("not_ready", "scene_unavailable", "overloaded")
 
 
 _CLASSES: tuple[type[ClaspError], ...] = (

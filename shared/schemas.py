@@ -697,7 +697,8 @@ class ObservationResult(BaseModel):
     assigned to by particle ``p``, where ``p`` indexes the particles alive after this update (the same numbering
     as `Sample.particle` at this `belief_version`, so ``len(assignments[c]) == particles_after``); ``null`` when
     the particle holds no object for it (e.g. a failed projection kept by `clasp_accept_failed`).
-    `projections_failed` counts failed (particle, object) projections. `empty` is true when no particle is left.
+    `projections_failed` counts the particles whose projection failed (onto any object's constraints; a particle
+    that fails one object is not projected for the next). `empty` is true when no particle is left.
     """
 
     scene_id: str
@@ -803,6 +804,17 @@ class LikelihoodObject(BaseModel):
     object_id: Name
     occupied: Occupied
 
+    @model_validator(mode="after")
+    def _some_bounded(self) -> LikelihoodObject:
+        """A Chamfer distance to nothing is no likelihood; a grid's voxels become points, bounded as a PointSet's."""
+        grid = isinstance(self.occupied, VoxelGrid)
+        n = int(self.occupied.to_dense().sum()) if grid else len(self.occupied)
+        if n == 0:
+            raise _fail("invalid_grid" if grid else "invalid_points", f"object {self.object_id!r} occupies nothing")
+        if n > MAX_POINTS:
+            raise _fail("too_large_request", f"object {self.object_id!r}: {n} occupied voxels, at most {MAX_POINTS}")
+        return self
+
 
 class LikelihoodRequest(BaseModel):
     """A candidate scene (ground truth in evaluation): each object's occupancy in the world frame."""
@@ -825,7 +837,8 @@ class LikelihoodRequest(BaseModel):
 class LikelihoodResult(BaseModel):
     """`chamfer[p]`: Chamfer distance (metres, DESIGN §3) of particle p to the scene; `likelihood` = mean of 1/CD.
 
-    `mean_chamfer` is null when the belief is empty.
+    `mean_chamfer` is null when the belief is empty or any particle occupies nothing (its distance is infinite, sent
+    as the largest double in `chamfer`, and its 1/CD counts as 0).
     """
 
     scene_id: str

@@ -297,6 +297,37 @@ def test_rejections_are_published_with_the_error_body_and_the_seq(fake_service, 
         assert bridge.stats["errors_published"] == len(cases)
 
 
+def test_a_full_observation_queue_drops_with_a_published_overloaded(fake_service, zenoh_endpoint, make_create):
+    from server.settings import Settings
+    from server.zenoh_bridge import ZenohBridge
+
+    fake_service.create_scene(SceneCreate.model_validate(make_create("slow1")))
+    settings = Settings(zenoh_listen=[zenoh_endpoint], max_body_bytes=2048)  # queued bytes: at most 8 × 2048
+    with (
+        ZenohBridge(fake_service, settings, workers=1) as bridge,
+        ZenohBeliefClient(connect=[zenoh_endpoint], timeout=10.0) as zc,
+    ):
+        seen: list[ObservationError] = []
+        zc.subscribe_errors("slow1", seen.append)
+        time.sleep(0.3)  # a new subscriber reaches the bridge asynchronously
+        try:
+            key = keys.observations_key("slow1")
+            big = {**_obs(1), "free": [{"points": [[0.0, 0.0, 0.0]] * 60}]}  # about 1.2 kB
+            for seq in range(1, 21):  # the first blocks in the service, the next ones wait in the queue
+                zc.session.put(key, json.dumps({**big, "seq": seq}).encode())
+            time.sleep(0.5)  # every put has arrived: the drops are counted as they do
+            dropped = bridge.stats["observations_dropped"]
+            errors = _wait_for(seen, dropped)
+            assert dropped > 0 and len(errors) == dropped and {e.code for e in errors} == {"overloaded"}, errors
+            assert all(e.seq is not None and e.seq > 10 for e in errors)  # the late ones, each told by its seq
+        finally:
+            fake_service.release.set()
+        deadline = time.monotonic() + 10  # every queued one is applied, in order
+        while fake_service.get_scene("slow1").belief_version < 20 - dropped and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert fake_service.get_scene("slow1").belief_version == 20 - dropped
+
+
 def test_observe_raises_what_the_service_raised(zc, fake_service, make_create):
     zc.create_scene(make_create("s1"))
     zc.observe("s1", _obs(3))

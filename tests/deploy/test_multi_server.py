@@ -20,7 +20,7 @@ import pytest
 from client import ZenohBeliefClient
 from client.fake_driver import BoxWorld
 from client.local_server import ServerProcess, free_port
-from shared.errors import Unavailable
+from shared.errors import InvalidInput, Unavailable
 
 from .procs import start_serve
 
@@ -80,6 +80,16 @@ def test_three_servers_share_scenes_and_survive_a_kill(cluster: list[ServerProce
         sid0 = "m00"
         again = http.post(f"{urls[(home[sid0] + 1) % 3]}/v1/scenes", json=worlds[sid0].create_body(sid0, **FAST))
         assert again.status_code == 409 and again.json()["code"] == "scene_exists"
+        # a creation refused after its id was claimed (over Zenoh, which calls the facade directly) frees the id:
+        # another server takes it as soon as it has seen the claim go (a deletion), not after the claim's 120 s expiry
+        with ZenohBeliefClient(connect=[cluster[0].zenoh_endpoint], timeout=60.0) as zc:
+            too_long = worlds[sid0].create_body("reused", **{**FAST, "projection": {"max_steps": 10**6}})
+            with pytest.raises(InvalidInput) as refused:
+                zc.create_scene(too_long)
+            assert refused.value.code == "too_large_request"
+        body = worlds[sid0].create_body("reused", **FAST)
+        _wait(lambda: http.post(f"{urls[1]}/v1/scenes", json=body).status_code == 201, 5, "the id is free again")
+        assert http.delete(f"{urls[1]}/v1/scenes/reused").status_code == 204
 
         owners = {sid: zids[i] for sid, i in home.items()}
         for url in urls:

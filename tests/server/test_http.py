@@ -205,8 +205,8 @@ ROWS: list[tuple[str, str, str, Any, int, str]] = [
         "POST",
         f"/v1/scenes/{SCENE}/likelihood",
         {"json": {"objects": [{"object_id": "mug", "occupied": {"points": [[0, 0, 0]]}}]}},
-        422,
-        "invalid_request",
+        404,
+        "object_not_found",
     ),
     (
         "information_gain_too_many_candidates",

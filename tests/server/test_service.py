@@ -18,7 +18,7 @@ from server.metrics import ServiceMetrics
 from server.service import BeliefService
 from server.settings import Settings
 from server.store import SceneStore
-from shared.errors import InvalidInput, SceneExists, SceneNotFound, SeqConflict, Unavailable
+from shared.errors import InvalidInput, ObjectNotFound, SceneExists, SceneNotFound, SeqConflict, Unavailable
 from shared.geometry import Camera
 from shared.schemas import (
     DepthImage,
@@ -406,7 +406,7 @@ def test_queries_and_bounds(make) -> None:
     assert isinstance(p, PointSet) and np.allclose(p.to_array(), [[0.005, 0.005, 0.005]])
     g = svc.samples("s1", 2, "grid").samples[1].objects[0].occupied
     assert isinstance(g, VoxelGrid) and g.to_dense().sum() == 1 and g.shape == (R, R, R)
-    with pytest.raises(InvalidInput):
+    with pytest.raises(ObjectNotFound):
         svc.likelihood(
             "s1",
             LikelihoodRequest.model_validate({"objects": [{"object_id": "mug", "occupied": {"points": [[0, 0, 0]]}}]}),

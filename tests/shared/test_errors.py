@@ -52,6 +52,7 @@ def test_codes_and_statuses_are_the_documented_ones() -> None:
         "unauthorized": 401,
         "not_ready": 503,
         "scene_unavailable": 503,
+        "overloaded": 503,
     }
     for code, status in expected.items():
         assert CODE_TO_CLASS[code].status == status, code

@@ -339,6 +339,13 @@ def test_likelihood_and_samples_bounds() -> None:
     assert S.LikelihoodRequest.model_validate({"objects": [obj]}).objects[0].occupied.to_array().shape == (1, 3)
     assert code(S.LikelihoodRequest, {"objects": []}) == "invalid_request"
     assert code(S.LikelihoodRequest, {"objects": [obj, obj]}) == "invalid_request"
+    # a distance to nothing is no likelihood, and a grid is bounded by its voxels as points are by their count
+    assert code(S.LikelihoodRequest, {"objects": [{"object_id": "a", "occupied": {"points": []}}]}) == "invalid_points"
+    empty_grid = {"object_id": "a", "occupied": grid_body(indices=[])}
+    assert code(S.LikelihoodRequest, {"objects": [empty_grid]}) == "invalid_grid"
+    side = 101  # 101³ > MAX_POINTS voxels, all occupied: 129 kB packed
+    full = grid_body((side,) * 3, indices=None, packed=base64.b64encode(b"\xff" * ((side**3 + 7) // 8)).decode())
+    assert code(S.LikelihoodRequest, {"objects": [{"object_id": "a", "occupied": full}]}) == "too_large_request"
     assert code(S.SamplesQuery, {"n": limits.MAX_SAMPLES + 1}) == "too_large_request"
     assert code(S.SamplesQuery, {"n": 0}) == "invalid_request"
     assert code(S.SamplesQuery, {"format": "mesh"}) == "invalid_request"
