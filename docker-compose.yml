@@ -30,10 +30,11 @@ x-server-env: &server-env
   CLASP_DEVICE: ${CLASP_DEVICE:-cpu}
   CLASP_ZENOH_MODE: peer
   CLASP_ZENOH_LISTEN: tcp/0.0.0.0:7447
-  CLASP_ZENOH_CONNECT: tcp/zenoh:7447
+  CLASP_ZENOH_CONNECT: ${CLASP_ZENOH_CONNECT:-tcp/zenoh:7447}
   CLASP_ZENOH_PREFIX: ${CLASP_ZENOH_PREFIX:-clasp}
   CLASP_API_TOKEN: ${CLASP_API_TOKEN:-}
   CLASP_LOG_LEVEL: ${CLASP_LOG_LEVEL:-info}
+  ZENOH_CONFIG: ${ZENOH_CONFIG:-}
 
 services:
   zenoh:
@@ -70,12 +71,15 @@ services:
     command:
       - sim
       - --scene=${CLASP_SIM_SCENE:-deep_box}
-      - --zenoh-connect=tcp/zenoh:7447
+      - --zenoh-connect=${CLASP_SIM_ZENOH_CONNECT:-tcp/zenoh:7447}
       - --model=${CLASP_SIM_MODEL:-}
       - --particles=${CLASP_SIM_PARTICLES:-100}
       - --max-observations=${CLASP_SIM_MAX_OBSERVATIONS:-5}
       - --strategy=${CLASP_SIM_STRATEGY:-ig}
       - --output=/home/clasp/out
+    environment:
+      CLASP_ZENOH_PREFIX: ${CLASP_ZENOH_PREFIX:-clasp}
+      ZENOH_CONFIG: ${ZENOH_CONFIG:-}
     depends_on:
       zenoh:
         condition: service_started

@@ -203,8 +203,8 @@ def models(
 
 
 MODEL_HELP = (
-    "network of every object [default: aab for boxes, mug_overlap_7mm for mugs; multi: aab, mug_overlap_7mm for its"
-    " mug]"
+    "network of every object (default: aab for boxes, mug_overlap_7mm for mugs; multi: aab, mug_overlap_7mm for its"
+    " mug)"
 )
 SENSOR_HELP = (
     "the robot's contact sensor: touch (PyBullet's surfaces meet, or a true voxel inside; the CHS takes every voxel"
@@ -238,12 +238,18 @@ def sim(
     scene: str = typer.Option("shallow_box", help="shallow_box | deep_box | mug | pybullet_mug | multi"),
     seed: int = typer.Option(0, help="scene placement, camera noise and planner seed"),
     zenoh_connect: list[str] | None = typer.Option(
-        None, "--zenoh-connect", help="Zenoh endpoint of the server, repeatable [default tcp/127.0.0.1:7447]"
+        None, "--zenoh-connect", help="Zenoh endpoint of the server, repeatable (default tcp/127.0.0.1:7447)"
     ),
     zenoh_config: str | None = typer.Option(
         None, "--zenoh-config", envvar="ZENOH_CONFIG", help="Zenoh JSON5 config file (TLS, auth); --zenoh-connect wins"
     ),
+    zenoh_prefix: str = typer.Option(
+        "clasp", "--zenoh-prefix", envvar="CLASP_ZENOH_PREFIX", help="first chunk of every key, as the server's"
+    ),
     server: str | None = typer.Option(None, "--server", help="use HTTP at this URL instead of Zenoh"),
+    token: str | None = typer.Option(
+        None, "--token", envvar="CLASP_API_TOKEN", help="with --server: the server's API token (Bearer)"
+    ),
     max_observations: int = typer.Option(5, help="motions (observations) after the vision-only step"),
     record: str | None = typer.Option(None, help="write the run as JSONL here (for exact replay)"),
     output: str | None = typer.Option(None, help="directory for summary.json and the PNGs"),
@@ -279,20 +285,23 @@ def sim(
     )
     out = Path(output) if output else None
     rec = Path(record) if record else None
-    if server:
-        from client import BeliefClient
+    from client import BeliefClient, ZenohBeliefClient
+    from shared.errors import ClaspError  # TransportError included: the server is unreachable
 
-        with BeliefClient(server, timeout=300.0) as client:
-            run_sim(config, client, out, rec, typer.echo)
-    else:
-        from client import ZenohBeliefClient
-
+    try:
+        if server:
+            with BeliefClient(server, token=token, timeout=300.0) as client:
+                run_sim(config, client, out, rec, typer.echo)
+            return
         connect = zenoh_connect or ["tcp/127.0.0.1:7447"]
-        with ZenohBeliefClient(connect=connect, timeout=300.0, config_file=zenoh_config) as client:
+        with ZenohBeliefClient(connect=connect, prefix=zenoh_prefix, timeout=300.0, config_file=zenoh_config) as client:
             if not client.servers(wait=True):
                 typer.echo(f"no CLASP server visible over Zenoh at {', '.join(connect)}", err=True)
                 raise typer.Exit(1)
             run_sim(config, client, out, rec, typer.echo)
+    except (ClaspError, ValueError) as exc:
+        typer.echo(f"clasp sim: {exc}", err=True)
+        raise typer.Exit(1) from None
 
 
 @app.command()
@@ -322,9 +331,11 @@ def demo(
         noise=True,
         gui=False,
     )
+    from shared.errors import ClaspError
+
     try:
         run_demo(config, Path(output), typer.echo)
-    except RuntimeError as exc:
+    except (RuntimeError, ClaspError, ValueError) as exc:
         typer.echo(f"demo failed: {exc}", err=True)
         raise typer.Exit(1) from None
 
@@ -343,7 +354,9 @@ def evaluate(
     observations: int | None = typer.Option(None, help="robot motions per trial (default 5; --quick 3)"),
     seed: int = typer.Option(0, help="seed of trial 0"),
     strategy: str = typer.Option(
-        "ig+sweeps", help="recording: ig+sweeps (IG, then scripted sweeps once IG is done) | ig | scripted"
+        "ig+sweeps",
+        help="recording: ig+sweeps (IG, then scripted sweeps once IG is done or has made 2 motions in a row without a"
+        " contact) | ig | scripted",
     ),
     sensor: str = typer.Option("touch", help=SENSOR_HELP),
     jobs: int = typer.Option(1, help="worker processes, one trial each"),
@@ -375,9 +388,13 @@ def evaluate(
         from server.eval.report import write_report
         from server.eval.run import merge_runs
 
-        if merge:
-            merge_runs([Path(m) for m in merge], out)
-        typer.echo(f"wrote {write_report(out, replications=[Path(r) for r in replication or ()])}")
+        try:
+            if merge:
+                merge_runs([Path(m) for m in merge], out)
+            typer.echo(f"wrote {write_report(out, replications=[Path(r) for r in replication or ()])}")
+        except (ValueError, FileNotFoundError) as exc:
+            typer.echo(f"clasp eval: {exc}", err=True)
+            raise typer.Exit(2) from None
         return
     from dataclasses import replace
 

@@ -87,6 +87,12 @@ class Settings(BaseSettings):
             return [part.strip() for part in text.split(",") if part.strip()]
         return value
 
+    @field_validator("zenoh_config", mode="before")
+    @classmethod
+    def _empty_is_none(cls, value: Any) -> Any:
+        """An empty ZENOH_CONFIG (compose's `${ZENOH_CONFIG:-}` when unset) means no file, not the current directory."""
+        return None if isinstance(value, str) and not value.strip() else value
+
     @field_validator("device")
     @classmethod
     def _resolve_device(cls, value: str) -> str:

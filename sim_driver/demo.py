@@ -89,13 +89,15 @@ def run_sim(
 def demo(config: SimConfig, output: Path, echo: Callable[[str], None] = print) -> list[Step]:
     """Server subprocess + simulated robot over Zenoh; the outputs go to `output`."""
     from client import BeliefClient, ZenohBeliefClient
-    from client.local_server import ServerProcess
+    from client.local_server import ServerProcess, isolated_env
 
     output.mkdir(parents=True, exist_ok=True)
     log_path = output / "server.log"
     log_path.unlink(missing_ok=True)  # the log is appended to; this one is of this run only
-    # the user's own environment (CLASP_DEVICE, …) applies; SIGINT is how a user would stop it by hand
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    # the demo's own client sends no token and uses the default prefix and Zenoh config, so of the user's CLASP_*
+    # settings only where the networks run passes on; SIGINT is how a user would stop it by hand
+    kept = {k: os.environ[k] for k in ("CLASP_DEVICE", "CLASP_TORCH_THREADS") if k in os.environ}
+    env = isolated_env({**kept, "PYTHONUNBUFFERED": "1"})
     server = ServerProcess.serve(
         "--models",
         ",".join(config.model_names()),

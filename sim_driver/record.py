@@ -2,7 +2,8 @@
 
 One JSON object per line, each with a `kind`:
 
-- ``meta``: scene, seed, strategy, voxel size, versions: what produced the run;
+- ``meta``: the SimConfig (scene, seed, strategy, sensor, …), the scene id and each object's voxel size: what
+  produced the run;
 - ``create``: the SceneCreate body exactly as sent;
 - ``truth``: per object, the ground-truth occupancy as a VoxelGrid in the object's frame;
 - ``observation``: the Observation body exactly as sent, plus what the simulator knew about it (`contact`,

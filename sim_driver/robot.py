@@ -2,7 +2,8 @@
 
 A link's geometry is sampled from PyBullet itself: the world's probe measures the signed distance to that link at
 the centres of a lattice fixed to the link frame (the URDF link frame PyBullet reports as `worldLinkFramePosition`,
-or the base's pose), at the scene's voxel size. So no mesh is parsed and the centre-of-mass offset of PyBullet's
+or the base's pose), on a lattice of the robot's own `voxel_size` (1 cm, whatever the objects' grids: the field is
+interpolated at any grid's voxel centres). So no mesh is parsed and the centre-of-mass offset of PyBullet's
 collision shapes is handled by PyBullet. The sampled field is cached per voxel size and interpolated trilinearly,
 which gives (a) the occupied voxel centres of a link (field ≤ 0) and (b) an inside test for arbitrary points, used
 to voxelize the robot directly into an object's grid (as the paper did: the robot voxels in the object's frame).

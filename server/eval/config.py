@@ -16,13 +16,13 @@ Which network each object of a scene is completed by (`SceneBelief` takes one pe
 | | mug: mug_overlap_7mm | mug: mug_7mm_vae_gan | used its all-of-YCB network, which has no counterpart here, so each |
 | | | | object gets the network of its own kind (`OBJECT_MODELS`) |
 
-A name that is not shipped in `server/weights` falls back (in `--quick` runs only, and said so in RESULTS.md) to
-the untrained `tiny` network of the same family, so CI needs no trained weights.
+A name that is not shipped in `server/weights` falls back (in `--quick` runs, or with `--allow-untrained`, and said
+so in RESULTS.md) to the untrained `tiny` network of the same family, so CI needs no trained weights.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 from server.belief.methods import METHODS
@@ -91,7 +91,6 @@ class EvalConfig:
     vae_gan_model: str | None = None  # override the tables' VAE_GAN for every object of every scene
     allow_untrained: bool = False  # fall back to the untrained tiny networks when weights are missing
     quick: bool = False
-    extra: dict[str, Any] = field(default_factory=dict)  # free-form facts for RESULTS.md (command line, ...)
 
     def __post_init__(self) -> None:
         unknown = [s for s in self.scenes if s not in SCENE_MODELS]

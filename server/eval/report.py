@@ -127,18 +127,33 @@ def checks(results: Results, info: dict) -> list[Check]:
             fig = f"{n} valid (observations × particles), in {len(kept)} of {len({k[0] for k in c.slots})} trials"
             out.append(Check("rejection keeps no valid particle by 2 contacts", "deep_box", fig, n == 0))
     if "multi" in results.scenes() and {"clasp", "clasp_no_disambiguation"} <= set(results.variants("multi")):
-        mine = results.pooled("multi", "clasp", 2)
-        pair = paired(mine, results.pooled("multi", "clasp_no_disambiguation", 2))
+        mine, rival = results.pooled("multi", "clasp", 2), results.pooled("multi", "clasp_no_disambiguation", 2)
+        pair = paired(mine, rival)
         if not mine.slots:
             ok, fig = None, "no trial reached 2"
+        elif pair is not None:
+            ok, fig = pair.a < pair.b, _vs(pair, "CLASP", "no disambiguation")
+        elif mine.mean() is None:
+            ok, fig = False, "CLASP kept nothing"
+        elif rival.mean() is None:
+            ok, fig = True, "no disambiguation kept nothing"
         else:
-            ok = pair is None or pair.a < pair.b
-            fig = _vs(pair, "CLASP", "no disambiguation") if pair else "no disambiguation kept nothing"
+            ok, fig = None, "no trial where both kept shapes"
         out.append(Check("disambiguation beats clasp_no_disambiguation after 2 contacts", "multi", fig, ok))
     cfg = info.get("config", {})
     minutes = info.get("busy_seconds", info.get("seconds", 0)) / 60  # merged parts: while any part ran
-    full = set(cfg.get("scenes", [])) >= FULL_SCENES and cfg.get("trials", 0) >= 5 and cfg.get("particles", 0) >= 100
-    what = "full configuration" if full else "not the full configuration (5 scenes, ≥ 5 trials, 100 particles)"
+    full = (
+        set(cfg.get("scenes", [])) >= FULL_SCENES
+        and set(cfg.get("variants", [])) >= set(VARIANTS)
+        and cfg.get("trials", 0) >= 5
+        and cfg.get("particles", 0) >= 100
+        and cfg.get("observations", 0) >= 5
+    )
+    what = (
+        "full configuration"
+        if full
+        else "not the full configuration (5 scenes, every method, ≥ 5 trials, 100 particles, 5 motions)"
+    )
     if "busy_seconds" in info:
         what += f"; the time any part was running (the parts' wall times sum to {info['seconds'] / 60:.1f} min)"
     out.append(Check("the full run takes ≤ 60 minutes", "all", f"{minutes:.1f} min, {what}", full and minutes <= 60))
@@ -298,7 +313,7 @@ def write_report(output: Path, prefix: str = "eval_", replications: Sequence[Pat
         "# CLASP evaluation results",
         "",
         "Reproduces the paper's §5 and appendix on this project's simulated scenes: each (scene, trial) is recorded "
-        "once by the simulated robot (IG strategy, a CLASP belief of "
+        f"once by the simulated robot (strategy `{cfg.get('strategy', 'ig+sweeps')}`, a CLASP belief of "
         f"{cfg['record_particles']} particles, seeded), then the same observation sequence is replayed into a fresh "
         f"belief of {cfg['particles']} particles for every method and network.",
         "",

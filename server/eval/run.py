@@ -352,6 +352,8 @@ def merge_runs(sources: list[Path], into: Path) -> dict:
     """
     if not sources:
         raise ValueError("nothing to merge")
+    if any(s.resolve() == into.resolve() for s in sources):
+        raise ValueError(f"cannot merge into {into}, one of the merged runs: writing it would erase its rows first")
     into.mkdir(parents=True, exist_ok=True)
     infos = [json.loads((s / RUN_INFO).read_text()) for s in sources]
     seen: dict[tuple[str, str, str], Path] = {}
@@ -389,7 +391,8 @@ def merge_runs(sources: list[Path], into: Path) -> dict:
                     written.add(key)
     scenes = list(dict.fromkeys(sc for i in infos for sc in i["config"]["scenes"]))
     merged = dict(infos[0])
-    merged["config"] = {**infos[0]["config"], "scenes": scenes}
+    variants = list(dict.fromkeys(v for i in infos for v in i["config"].get("variants", [])))
+    merged["config"] = {**infos[0]["config"], "scenes": scenes, "variants": variants}
     merged["networks"] = {}
     for i in infos:
         for scene, fams in i["networks"].items():

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from server.eval.config import VAE_GAN_VARIANT
+from server.eval.config import SCENE_MODELS, VAE_GAN_VARIANT, VARIANTS
 from server.eval.results import read_results
 
 from .eval_helpers import png_size, small_run, write_csv
@@ -47,6 +47,10 @@ def test_runs_over_different_scenes_merge_into_one_report(tmp_path: Path) -> Non
     assert "| CLASP lowers the mean CD from obs 0 to the last | deep_box | 2.00 → 1.50 cm | met |" in md
     with pytest.raises(ValueError, match="overlap"):
         merge_runs([parts[0], parts[0]], tmp_path / "again")
+    before = (parts[0] / "results.csv").read_text()
+    with pytest.raises(ValueError, match="one of the merged runs"):
+        merge_runs(parts, parts[0])  # writing into a source would erase its rows before reading them
+    assert (parts[0] / "results.csv").read_text() == before
     # a later run of another variant on a scene already run merges in, if it replayed the same recordings
     extra = tmp_path / "extra"
     extra.mkdir()
@@ -96,3 +100,30 @@ def test_a_replication_sets_each_verdict_beside_the_other_seeds(tmp_path: Path) 
     md = write_report(run, replications=[voxel]).read_text()
     assert "| criterion | scene | this run (seeds 0…0, touch sensor) | seeds 0…0, voxel sensor |" in md
     assert "recording strategy `ig+sweeps`, contact sensor `touch`" in md
+
+
+def test_the_time_check_needs_every_scene_method_and_motion(tmp_path: Path) -> None:
+    from server.eval.report import write_report
+
+    run = small_run(tmp_path / "run", "deep_box", [(0, 0.02), (1, 0.015)])
+    info = json.loads((run / "run.json").read_text())
+    full = {"scenes": list(SCENE_MODELS), "variants": list(VARIANTS), "trials": 5, "particles": 100}
+    for change, verdict in (({}, "met"), ({"variants": ["clasp"]}, "**missed**"), ({"observations": 3}, "**missed**")):
+        info["config"].update({**full, "observations": 5, **change})
+        (run / "run.json").write_text(json.dumps(info))
+        md = write_report(run).read_text()
+        line = next(x for x in md.splitlines() if x.startswith("| the full run takes ≤ 60 minutes"))
+        assert line.endswith(f"| {verdict} |"), (change, line)
+        assert ("not the full configuration" in line) == bool(change)
+
+
+def test_disambiguation_is_missed_when_clasp_itself_kept_nothing(tmp_path: Path) -> None:
+    from server.eval.report import write_report
+
+    run = small_run(tmp_path / "run", "multi", [(0, 0.05)])
+    rows = [("multi", 0, "clasp", "m", 0, 0, 0, 0.05, 0.01, 1), ("multi", 0, "clasp", "m", 2, 2, 0, "nan", "nan", 0)]
+    rows += [("multi", 0, "clasp_no_disambiguation", "m", o, o, 0, 0.05, 0.01, 1) for o in (0, 2)]
+    write_csv(run / "results.csv", rows)
+    md = write_report(run).read_text()
+    line = next(x for x in md.splitlines() if x.startswith("| disambiguation beats"))
+    assert "CLASP kept nothing" in line and line.endswith("| **missed** |"), line
