@@ -21,7 +21,7 @@ MAX_ID_LENGTH                  64         characters of a scene id (charset in s
 MAX_NAME_LENGTH                128        characters of an object id, candidate id, model or method name
 MAX_SEQ                        2**63 - 1  observation seq (stored as int64)
 MAX_SEED                       2**63 - 1  scene seed
-DEFAULT_MAX_BODY_BYTES         64 MiB     request body (the server's setting; DESIGN §4)
+DEFAULT_MAX_BODY_BYTES         64 MiB     request body (the server's setting; DESIGN §4); a samples reply's shapes too
 =============================  =========  =====================================================================
 """
 

@@ -387,6 +387,15 @@ def test_scene_of_unloaded_model_is_unavailable_not_lost(make, tmp_path: Path) -
     store.close()
 
 
+def test_a_samples_reply_is_bounded_as_a_request_is(make) -> None:
+    svc = make(max_samples=3, max_body_bytes=R**3 // 6 * 2)  # a packed R³ grid in base64 is R³/6 bytes
+    svc.create_scene(_create())
+    assert len(svc.samples("s1", 2, "grid").samples) == 2
+    with pytest.raises(InvalidInput) as big:
+        svc.samples("s1", 3, "grid")
+    assert big.value.code == "too_large_request" and "fewer" in big.value.message
+
+
 def test_queries_and_bounds(make) -> None:
     svc = make(max_samples=3)
     svc.create_scene(_create())
