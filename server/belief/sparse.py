@@ -241,21 +241,26 @@ class SparseDecode:
 def _box_at(box: Tensor, u: Tensor, side: int, tau_voxels: float, grad_tau_voxels: float = 0.0) -> Tensor:
     """(B, 24), (N, 3) coordinates at `side` -> (B, N): pssnet.render_box at those voxels only.
 
-    render_box's formula, sigmoid of the min over axes of the signed distance to the faces, with the min taken on
-    distances as there. A min of per-axis sigmoids has the same values but not the same gradient: deep inside a box
-    the sharp sigmoids all round to 1.0, and the min then splits the wide step's gradient (`box_step`) between the
-    tied axes instead of giving it all to the nearest face. `_verify` compares values with the real render_box
-    through the dense decode, so a change there turns the sparse path off instead of making it wrong.
+    render_box's formula is sigmoid of the min over axes of the signed distance to the faces. Here each axis's
+    step is computed on (B, 3, side), and each voxel takes the step of its nearest face, the axis chosen on the
+    distances: the same value (sigmoid is monotone) and the dense render's gradient. Choosing by the steps instead
+    would not do: deep inside a box the sharp steps all round to 1.0, and a min would split the wide step's gradient
+    (`box_step`) between the tied axes. At an exact tie of distances the gradient goes to the first axis, where the
+    dense min splits it; a particle's box is continuous, so that is a set of measure zero. `_verify` compares values
+    with the real render_box through the dense decode, so a change there turns the sparse path off instead of
+    making it wrong.
     """
     from server.nets.pssnet import box_extents, box_step
 
     lo, hi = box_extents(box)
     t = (torch.arange(side, device=box.device, dtype=box.dtype) + 0.5) / side * 2 - 1  # (side,)
     d = torch.minimum(t[None, None] - lo[..., None], hi[..., None] - t[None, None])  # (B, 3, side), inside > 0
-    dx = torch.index_select(d[:, 0], 1, u[:, 0])  # (B, N)
-    dy = torch.index_select(d[:, 1], 1, u[:, 1])
-    dz = torch.index_select(d[:, 2], 1, u[:, 2])
-    return box_step(torch.minimum(torch.minimum(dx, dy), dz), tau_voxels * 2 / side, grad_tau_voxels * 2 / side)
+    p = box_step(d, tau_voxels * 2 / side, grad_tau_voxels * 2 / side)  # (B, 3, side)
+    px, py, pz = (torch.index_select(p[:, a], 1, u[:, a]) for a in range(3))  # (B, N) each
+    with torch.no_grad():  # which face is nearest: chosen, not differentiated
+        dx, dy, dz = (torch.index_select(d[:, a], 1, u[:, a]) for a in range(3))
+        x_nearer, xy_nearer = dx <= dy, torch.minimum(dx, dy) <= dz
+    return torch.where(xy_nearer, torch.where(x_nearer, px, py), pz)
 
 
 def _coords(flat: Tensor, r: int) -> Tensor:

@@ -91,15 +91,20 @@ def test_sparse_decode_gradients_match(tiny) -> None:
 
 def test_sparse_box_render_sends_the_wide_step_to_the_nearest_face() -> None:
     """Deep inside a box every sharp per-axis step rounds to 1.0; the gradient must still go to the nearest face
-    alone, as the dense render's does, not be split between the axes that tie."""
+    alone, as the dense render's does, not be split between the axes whose steps tie."""
     from server.belief.sparse import _box_at, _coords
     from server.nets.pssnet import box_corners, render_box
 
-    box = box_corners(torch.tensor([[10, 10, 10]]), torch.tensor([[50, 50, 50]]), 64).requires_grad_(True)
-    idx = torch.tensor([(30 * 64 + 28) * 64 + 26, (20 * 64 + 33) * 64 + 40, (12 * 64 + 30) * 64 + 30])
+    gen = torch.Generator().manual_seed(0)
+    corners = box_corners(torch.tensor([[10, 10, 10]]), torch.tensor([[50, 50, 50]]), 64)
+    box = (corners + 0.003 * torch.randn(corners.shape, generator=gen)).requires_grad_(True)  # a particle's: no ties
+    idx = torch.tensor([(30 * 64 + 28) * 64 + 26, (20 * 64 + 33) * 64 + 40, (12 * 64 + 30) * 64 + 30, 5, 262143])
     for grad_tau in (0.0, 4.0):
-        (dense,) = torch.autograd.grad(render_box(box, 64, 0.5, grad_tau)[0, 0].reshape(-1)[idx].sum(), box)
-        (sparse,) = torch.autograd.grad(_box_at(box, _coords(idx, 64), 64, 0.5, grad_tau).sum(), box)
+        dense_value = render_box(box, 64, 0.5, grad_tau)[0, 0].reshape(-1)[idx]
+        sparse_value = _box_at(box, _coords(idx, 64), 64, 0.5, grad_tau)[0]
+        assert torch.equal(sparse_value, dense_value)
+        (dense,) = torch.autograd.grad(dense_value.sum(), box)
+        (sparse,) = torch.autograd.grad(sparse_value.sum(), box)
         torch.testing.assert_close(sparse, dense, rtol=1e-5, atol=1e-7)
     assert dense.abs().sum() > 0.1  # the wide step does carry a gradient this deep
 
