@@ -59,9 +59,14 @@ def standard_belief(
 
 
 def scenario_for(model) -> Scenario:
-    """The deep box at the model's resolution: the standard 32×20×20 box at 64³, half its size (12×10×10) at 32³."""
+    """The deep box at the model's resolution: the standard 32×20×20 box at 64³, half its size (12×10×10) at 32³.
+    Its frame has the voxel the model was trained at (the belief refuses any other), so a 0.7 cm network sees
+    the same voxels as a 1 cm one, in a smaller box."""
     r = int(getattr(model, "resolution", 64))
-    return deep_box() if r == 64 else deep_box(depth=r * 3 // 8, width=r * 5 // 16, height=r * 5 // 16, resolution=r)
+    voxel = getattr(model, "voxel_size", None) or 0.01
+    if r == 64:
+        return deep_box(voxel_size=voxel)
+    return deep_box(depth=r * 3 // 8, width=r * 5 // 16, height=r * 5 // 16, resolution=r, voxel_size=voxel)
 
 
 def run_backend(model, backend: str, particles: int, seed: int, device: str, **overrides) -> BackendRun:

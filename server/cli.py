@@ -376,8 +376,12 @@ def evaluate(
         "beside OUTPUT's",
     ),
 ) -> None:
-    """Reproduce the paper's evaluation: record each (scene, trial) with the simulated robot, replay the same
-    observations for every method and network, write results.csv, boxplots, likelihood plots and RESULTS.md."""
+    """Reproduce the paper's evaluation: record with the simulated robot, replay every method and network.
+
+    Each (scene, trial) is recorded once; every method then sees the same observations, as in the paper.
+
+    Writes results.csv, boxplots, likelihood plots and RESULTS.md to --output.
+    """
     import shlex
     import sys
 
@@ -459,8 +463,10 @@ def decode(
     device: str = DEVICE_OPTION,
     threads: int = typer.Option(1, help="torch intra-op threads (0: torch's default)."),
 ) -> None:
-    """Time the decode one projection step runs: dense, then indexed at the constrained voxels, against the
-    sparse decode of those voxels only; forward alone and forward + backward, with their ratio."""
+    """Time a projection step's decode: the sparse decode of the constrained voxels against the dense one.
+
+    The dense decode is indexed at the same voxels; forward alone and forward + backward, and their ratio.
+    """
     import json
 
     from server.bench import decode_bench, format_decode

@@ -35,9 +35,10 @@ def test_projection_bench_reports_flops_and_fraction_of_peak() -> None:
     json.dumps(r)
 
 
-def test_decode_bench_times_both_paths_of_the_shipped_overlapping_net() -> None:
-    r = decode_bench("mug_overlap", particles=2, repeats=1, threads=1)
-    assert r["model"] == "mug_overlap" and r["sparse_levels"] == 4  # every level, the three 4³ ones included
+@pytest.mark.parametrize("model", ["mug_overlap", "mug_overlap_7mm"])  # the 0.7 cm net gets a 0.7 cm frame
+def test_decode_bench_times_both_paths_of_the_shipped_overlapping_net(model: str) -> None:
+    r = decode_bench(model, particles=2, repeats=1, threads=1)
+    assert r["model"] == model and r["sparse_levels"] == 4  # every level, the three 4³ ones included
     assert 0 < r["voxels"] < 64**3
     for path in ("dense", "sparse"):
         assert r[f"{path}_forward_s"] > 0 and r[f"{path}_forward_backward_s"] > 0
