@@ -68,7 +68,11 @@ def checks(results: Results, info: dict) -> list[Check]:
             ok = None if a is None or b is None else b < a
             if b is None:
                 ok = False
-            out.append(Check("CLASP lowers the mean CD from obs 0 to the last", s, f"{_cm(a)} → {_cm(b)} cm", ok))
+            fig = f"{_cm(a)} → {_cm(b)} cm"
+            course = paired(results.cell(s, "clasp", FINAL), results.cell(s, "clasp", 0))
+            if course is not None:  # the pooled means weigh trials by survivors; how many trials rise tells more
+                fig += f"; trial means {_vs(course, 'final', 'obs 0')}"
+            out.append(Check("CLASP lowers the mean CD from obs 0 to the last", s, fig, ok))
             mine = results.pooled(s, "clasp", 2)
             if not mine.slots:
                 out.append(Check(lowest, s, "no trial reached 2", None))

@@ -44,7 +44,11 @@ def test_runs_over_different_scenes_merge_into_one_report(tmp_path: Path) -> Non
     assert _busy_seconds(gap) == 120.0 + 90.0  # a pause between parts is not run time
     md = write_report(tmp_path / "all").read_text()
     assert "## mug" in md and "## deep_box" in md and "`clasp eval --scenes mug` (started" in md
-    assert "| CLASP lowers the mean CD from obs 0 to the last | deep_box | 2.00 → 1.50 cm | met |" in md
+    assert (
+        "| CLASP lowers the mean CD from obs 0 to the last | deep_box | 2.00 → 1.50 cm; trial means final 1.50 vs"
+        " obs 0 2.00 cm over 1 trial(s) (per trial final − obs 0: -0.500 … -0.500 cm; lower in 1, same in 0,"
+        " higher in 0) | met |"
+    ) in md
     with pytest.raises(ValueError, match="overlap"):
         merge_runs([parts[0], parts[0]], tmp_path / "again")
     before = (parts[0] / "results.csv").read_text()
