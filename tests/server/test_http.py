@@ -542,21 +542,30 @@ def test_schemathesis_finds_no_5xx_and_no_schema_violation(http_server: Any, bod
 
 
 def test_not_ready_until_the_lifespan_has_run(tmp_path: Path) -> None:
-    """Before startup (or after shutdown) the app answers 503 not_ready rather than failing inside a route."""
-    from fastapi.testclient import TestClient
+    """Before startup (or after shutdown) the app answers 503 not_ready rather than failing inside a route.
+
+    httpx's ASGI transport never runs a lifespan, so the test enters the app's own lifespan where it wants one
+    (Starlette's TestClient over httpx is deprecated)."""
+    import asyncio
+
+    import httpx
 
     from server.app import create_app
     from server.settings import Settings
 
     app = create_app(Settings(state_dir=tmp_path, models=["tiny"], zenoh_enabled=False))
-    client = TestClient(app)  # not entered: the lifespan does not run
-    assert client.get("/healthz").status_code == 200
-    for path in ("/readyz", "/v1/models", "/v1/scenes"):
-        r = client.get(path)
-        assert r.status_code == 503 and r.json()["code"] == "not_ready", path
-    with TestClient(app) as running:
-        assert running.get("/readyz").status_code == 200
-    assert client.get("/readyz").status_code == 503, "not ready again once shut down"
+
+    async def run() -> None:
+        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://clasp") as client:
+            assert (await client.get("/healthz")).status_code == 200
+            for path in ("/readyz", "/v1/models", "/v1/scenes"):
+                r = await client.get(path)
+                assert r.status_code == 503 and r.json()["code"] == "not_ready", path
+            async with app.router.lifespan_context(app):
+                assert (await client.get("/readyz")).status_code == 200
+            assert (await client.get("/readyz")).status_code == 503, "not ready again once shut down"
+
+    asyncio.run(run())
 
 
 def test_each_object_keeps_its_own_network_over_a_restart(launch: Any, tmp_path: Path, bodies: Any) -> None:
