@@ -98,7 +98,7 @@ def load_record(path: Path) -> Trial:
 
 
 def record_parser(doc: str, particles: int, methods: bool = False) -> argparse.ArgumentParser:
-    """The command line the diagnostics on records share (`course`, `reach`, `ambiguity`, `contacts`)."""
+    """The command line the diagnostics on records share (`course`, `reach`, `ambiguity`, `contacts`, `split`)."""
     parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     parser.add_argument("records", nargs="+", type=Path, help="sim driver records (clasp eval's records/*.jsonl)")
     if methods:

@@ -1,4 +1,4 @@
-"""The record diagnostics: course, ambiguity, reach and contacts replay a recorded trial."""
+"""The record diagnostics: course, ambiguity, reach, contacts and split replay a recorded trial."""
 
 from __future__ import annotations
 
@@ -163,3 +163,40 @@ def test_shape_fit_counts_a_filled_cavity_apart_from_what_lies_outside() -> None
     fit = shape_fit([solid, beside, beside], shell)
     assert (fit.volume, fit.true, fit.extra_in_box, fit.truth) == (65, 56, 8, 56)
     assert shape_fit([], shell).volume == 0.0
+
+
+def test_split_replays_each_part_of_an_observation_from_the_same_belief(one_thread: None) -> None:
+    """`server.eval.split` on the box model: a contact-only observation's "contacts alone" is its whole update (same
+    state, same random stream); an observation without contacts has no parts; and the parts never disturb the
+    course, whose rows are a plain replay's."""
+    from server.belief import ObjectInput, SceneBelief
+    from server.eval.replay import Measure, Step, Trial
+    from server.eval.split import _mean_cd, split_table
+
+    f = Frame((0.0, 0.0, 0.0), 0.01, (16, 16, 16))
+    empty = np.zeros((16, 16, 16), dtype=bool)
+    seen, truth = empty.copy(), empty.copy()
+    seen[4, 4:12, 4:12] = True
+    truth[4:10, 4:12, 4:12] = True
+    contact = f.to_world(np.array([[9, 8, 8]]))
+    behind = f.to_world(np.argwhere(np.pad(np.ones((3, 8, 8), bool), ((11, 2), (4, 4), (4, 4)))))  # x 11…13
+    steps = [Step([], [contact], None), Step([behind], [], None), Step([behind], [contact], None)]
+    objects = [ObjectInput("box", f, seen, empty)]
+    trial = Trial("deep_box", 0, 1, objects, {"box": (truth, f)}, steps, ["goal*", "sweep", "goal*"])
+    table = split_table(trial, [BoxModel()], "clasp", 40, "synthetic")
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in table.splitlines() if re.match(r"\| \d", line)]
+    assert [r[:3] for r in rows] == [
+        ["0", "vision", "0"],
+        ["1", "goal*", "1"],
+        ["2", "sweep", "1"],
+        ["3", "goal*", "2"],
+    ]
+    assert rows[1][5] == rows[1][3], "contacts alone, from the same state and stream, is the whole update"
+    assert rows[2][4:] == ["–", "–"] and rows[3][4] != "–" and rows[3][5] != "–"
+    plain = SceneBelief([BoxModel()], "clasp", objects, 40, seed=1)
+    measure = Measure(trial, plain)
+    course = [_mean_cd(measure, plain)]
+    for step in steps:
+        plain.update(step.free, step.contacts, step.true_contacts)
+        course.append(_mean_cd(measure, plain))
+    assert [r[3] for r in rows] == course
