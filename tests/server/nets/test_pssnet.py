@@ -122,7 +122,8 @@ def test_surface_weight_adds_the_seen_surface_voxels_loss_again(batch) -> None:
         torch.manual_seed(0)
         net = PSSNet(cfg)
         torch.manual_seed(1)  # the same reparameterisation and teacher noise for both
-        logits, losses = net(batch.inputs(), batch.occupied, batch.box)
+        with torch.no_grad():  # only the loss's value is compared
+            logits, losses = net(batch.inputs(), batch.occupied, batch.box)
         recon[w] = float(losses["recon"])
     seen = (torch.cumsum(batch.occupied.int(), dim=1) == 1) & batch.occupied.bool()
     assert seen.any()
