@@ -21,10 +21,12 @@ from server.eval.replay import Measure, Trial, record_main
 
 
 def _mean_cd(measure: Measure, belief: Any) -> str:
-    """'mean CD (cm), valid' of the belief's valid particles."""
+    """'mean CD (cm), valid' of the belief's valid particles, as `server.eval.course` prints it (the mean over the
+    finite distances: a particle that decodes to nothing is valid but has none)."""
     measure.reset(belief)
-    cds = [d[0] for d in measure(belief).values() if d[0] is not None and np.isfinite(d[0])]
-    return ("–" if not cds else f"{100 * float(np.mean(cds)):.4f}") + f", {len(cds)}"
+    distances = measure(belief)
+    cds = [d[0] for d in distances.values() if d[0] is not None and np.isfinite(d[0])]
+    return ("–" if not cds else f"{100 * float(np.mean(cds)):.4f}") + f", {len(distances)}"
 
 
 def split_table(trial: Trial, models: list[Any], method: str | None, particles: int, name: str) -> str:
