@@ -93,19 +93,29 @@ def agreement(a: BackendRun, b: BackendRun, particles: int, tolerance: float = 0
 
 
 def projection_bench(
-    model_name: str = "aab", particles: int = 100, seed: int = 0, device: str = "cpu", threads: int = 0
+    model_name: str = "aab",
+    particles: int = 100,
+    seed: int = 0,
+    device: str = "cpu",
+    threads: int = 0,
+    repeats: int = 5,
 ) -> dict:
     """Run both backends; returns the figures (JSON keys reference_s, batched_s, ratio, agreement, ...).
 
     `threads` > 0 sets torch's intra-op threads for both runs: on a shared 2-core machine, OpenMP's spinning
     threads made small ops up to 50× slower under contention, so the thread count is part of every figure.
+    The batched update takes 1-2 s, short enough that a neighbour's burst on a shared VM moved a single run by
+    up to 50 %, so it runs `repeats` times from the same seed (the same work each time) and its median counts;
+    the reference takes 20× as long, which averages such bursts out, and runs once.
     """
     if threads > 0:
         torch.set_num_threads(threads)
     device = str(resolve_device(device))
     model, label = load_bench_model(model_name, device)
-    runs = {b: run_backend(model, b, particles, seed, device) for b in ("reference", "batched")}
-    ref, bat = runs["reference"], runs["batched"]
+    ref = run_backend(model, "reference", particles, seed, device)
+    batched = sorted((run_backend(model, "batched", particles, seed, device) for _ in range(repeats)),
+                     key=lambda run: run.seconds)  # fmt: skip
+    bat = batched[len(batched) // 2]
     flops = update_flops(model, "batched", particles, seed, device)
     peak = peak_sgemm(device)
     return {
@@ -117,6 +127,7 @@ def projection_bench(
         "settings": settings_for_model(model).asdict(),
         "reference_s": round(ref.seconds, 4),
         "batched_s": round(bat.seconds, 4),
+        "batched_all_s": [round(run.seconds, 4) for run in batched],
         "ratio": round(ref.seconds / bat.seconds, 3) if bat.seconds > 0 else None,
         "agreement": agreement(ref, bat, particles),
         "kept_reference": len(ref.kept),
@@ -194,6 +205,9 @@ def format_projection(r: dict) -> str:
         cd = r[f"mean_cd_{b}"]
         cd_text = f"{100 * cd:13.3f}" if cd is not None else f"{'-':>13}"
         lines.append(f"{b:<10} {r[f'{b}_s']:9.3f} {r[f'kept_{b}']:5d} {cd_text} {r[f'steps_mean_{b}']:6.1f}")
+    runs = r.get("batched_all_s", [])
+    if len(runs) > 1:
+        lines.append(f"batched: median of {len(runs)} runs (all: {', '.join(f'{t:.3f}' for t in runs)})")
     lines.append(f"ratio (reference / batched): {r['ratio']}x   agreement: {r['agreement']:.3f}")
     if r.get("fraction_of_peak") is not None:
         lines.append(

@@ -443,13 +443,14 @@ def projection(
     threads: int = typer.Option(
         1, help="torch intra-op threads for both backends (0: torch's default; 1 resists a shared, busy CPU)."
     ),
+    repeats: int = typer.Option(5, min=1, help="Batched runs, of which the median counts (the reference runs once)."),
 ) -> None:
     """Time one standard CLASP update on the reference and batched backends; FLOPs and fraction of sgemm peak."""
     import json
 
     from server.bench import format_projection, projection_bench
 
-    result = projection_bench(model, particles=particles, seed=seed, device=device, threads=threads)
+    result = projection_bench(model, particles=particles, seed=seed, device=device, threads=threads, repeats=repeats)
     typer.echo(json.dumps(result) if json_out else format_projection(result))
 
 

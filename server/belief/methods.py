@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from server.belief.assignment import candidates, disambiguate
-from server.belief.projection import ProjectionSettings, project
+from server.belief.projection import ProjectionSettings, Satisfaction, project
 from server.belief.state import BeliefState, Context
 
 
@@ -195,7 +195,8 @@ def _rejuvenate(ctx: Context, st: BeliefState) -> None:
     shapes that satisfy every constraint, of which rejection's survivors are exact draws) reaches past it. A
     preconditioned Crank–Nicolson proposal ψ' = μ + ρ(ψ − μ) + √(1 − ρ²) σ ε leaves the prior N(μ, σ²) invariant,
     so taking ψ' exactly when it still satisfies every constraint leaves that posterior invariant (Metropolis–
-    Hastings with a hard likelihood), in any latent dimension. Each move costs one decode of the constrained voxels.
+    Hastings with a hard likelihood), in any latent dimension. Each move decodes the CHSs and the free voxels near δ,
+    and every constrained voxel only for the proposals that pass there (`Satisfaction`).
     Contact assignments stay fixed; a particle that does not satisfy (accept_failed's) is not moved.
     """
     for j in range(st.num_objects):
@@ -203,17 +204,17 @@ def _rejuvenate(ctx: Context, st: BeliefState) -> None:
         rows = np.flatnonzero(st.alive)
         if not s.rejuvenate_steps or rows.size == 0 or (ctx.free(j).size == 0 and not st.assign[:, rows, j].any()):
             continue  # no moves asked for this network, or unconstrained: the particles are prior draws already
-        check = replace(s, max_steps=0)  # a projection allowed no step only tests satisfaction
         spread = math.sqrt(1.0 - s.rejuvenate_rho**2)
         problem = ctx.problem(st, j, rows)
-        ok = project(model, ctx.latents(st, j, rows), problem, check).success
-        rows, problem = rows[ok], problem.rows(torch.as_tensor(np.flatnonzero(ok), device=ctx.device))
+        satisfies = Satisfaction(model, problem, s)
+        ok = satisfies(ctx.latents(st, j, rows))  # the first call also sets its screen from the satisfying particles
+        rows, at = rows[ok], torch.as_tensor(np.flatnonzero(ok), device=ctx.device)
         mean, sigma = st.prior_mean[j], np.exp(0.5 * st.prior_logvar[j])
         for _ in range(s.rejuvenate_steps if rows.size else 0):
             z = st.latents[j, rows]
             eps = ctx.rng.standard_normal(z.shape)
             proposal = (mean + s.rejuvenate_rho * (z - mean) + spread * sigma * eps).astype(np.float32)
-            take = project(model, torch.as_tensor(proposal, device=ctx.device), problem, check).success
+            take = satisfies(torch.as_tensor(proposal, device=ctx.device), at)
             st.latents[j, rows[take]] = proposal[take]
 
 

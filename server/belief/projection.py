@@ -317,6 +317,60 @@ class _SparseView:
         return _SparseView(voxels, decode, sub)
 
 
+class Satisfaction:
+    """Whether latents satisfy one problem, asked again and again of the same constraints (resample-move).
+
+    A no-step projection decodes every constrained voxel, tens of thousands once a few sweeps have cleared free
+    space, while a proposal that fails nearly always fails at a CHS or at a free voxel near δ for the particle it
+    was drawn from. So the first call notes the free voxels whose logit is within `active_margin` of logit δ for
+    any particle that satisfies (as the projection's active set does); each later call first judges every row on
+    those voxels and the CHSs only, and decodes every constrained voxel just for the rows that pass there. A row
+    that fails the screen fails the full test too, so the answer is the full test's. The reference backend
+    answers as a projection allowed no step.
+    """
+
+    def __init__(self, model: Decoder, problem: Problem, settings: ProjectionSettings) -> None:
+        self.model, self.problem, self.settings, self.screen = model, problem, settings, None
+        fast = settings.backend == "batched" and settings.sparse
+        self.view = _SparseView.build(model, problem, settings.box_grad_tau) if fast else None
+        self.full = (
+            (lambda q: _decode_flat(model, q, settings.box_grad_tau), problem)
+            if self.view is None
+            else (self.view.decode, self.view.problem)
+        )
+        hinge = settings.prior_mode == "hinge"
+        self.tau = prior_log_density_quantile(problem.prior_logvar, settings.hinge_quantile) if hinge else 0.0
+
+    def __call__(self, z: torch.Tensor, rows: torch.Tensor | None = None) -> np.ndarray:
+        """(n, L) latents of the problem's particles `rows` (default: all, in order) -> (n,) bool: satisfied."""
+        rows = torch.arange(z.shape[0], device=z.device) if rows is None else rows
+        if self.settings.backend == "reference":  # the authors' design: a dense decode of one particle at a time
+            return project(self.model, z, self.problem.rows(rows), replace(self.settings, max_steps=0)).success
+        at = torch.arange(z.shape[0], device=z.device)  # positions in z of the rows still in question
+        if self.screen is not None:
+            at = at[self._judge(self.screen.decode, self.screen.problem, z, rows)]
+        ok = np.zeros(z.shape[0], dtype=bool)
+        ok[at.cpu().numpy()] = self._judge(*self.full, z[at], rows[at], note=self.screen is None).cpu().numpy()
+        return ok
+
+    def _judge(self, decode, problem: Problem, z: torch.Tensor, rows: torch.Tensor, note: bool = False):
+        """(n,) bool tensor: satisfied on `problem`'s voxels; with `note`, the screen is set from the satisfying."""
+        s = self.settings
+        hot = torch.zeros(problem.free_idx.numel(), dtype=torch.bool, device=z.device)
+        sat = [torch.zeros(0, dtype=torch.bool, device=z.device)]
+        with torch.no_grad():
+            for start in range(0, len(rows), s.chunk):
+                zc, rc = z[start : start + s.chunk], rows[start : start + s.chunk]
+                logits = decode(zc)
+                sat.append(losses(logits, zc, problem.rows(rc), s, self.tau)[1])
+                if note:
+                    near = logits[sat[-1]][:, problem.free_idx] > math.log(s.delta / (1 - s.delta)) - s.active_margin
+                    hot |= near.any(0)
+        if note and self.view is not None:
+            self.screen = self.view.active(hot)
+        return torch.cat(sat)
+
+
 def _reindex(problem: Problem, voxels: torch.Tensor, free_idx: torch.Tensor) -> Problem:
     """`problem` with `free_idx` and its CHS indices mapped to positions in the sorted `voxels` (all present)."""
     free = torch.searchsorted(voxels, free_idx)

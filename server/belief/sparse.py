@@ -17,7 +17,8 @@ kernel k, stride 2, padding p gives output o from the inputs m = (o + p − t) /
 Rows are voxels with the batch last, (N, C, B): a gather then moves whole contiguous (C, B) blocks, and the narrow
 channels (8 to 65) multiply as (D, P·C) @ (P·C, B) with the batch as the long side. The overlapping levels run in
 chunks of output voxels so each chunk's gathered inputs stay in cache; `_OverlapLevel` writes their backward pass
-by hand for the same reason. By default every level runs sparsely (`sparse_levels`); the ones above run densely.
+by hand for the same reason; they gather with `index_select`, several times faster than indexing with a tensor.
+By default every level runs sparsely (`sparse_levels`); the ones above run densely.
 The result equals the dense decode at S up to float rounding; `for_model` checks that once per network against a
 dense decode and falls back to the dense path (returns None) for anything it does not reproduce, so an architecture
 change can cost speed, never accuracy.
@@ -126,7 +127,8 @@ class _OverlapLevel(torch.autograd.Function):
             wc = w[:, :, taps].permute(1, 2, 0).reshape(w.shape[1], -1)  # (D, P·C): pairs along the channels
             out = x.new_empty(pos.shape[0], w.shape[1], x.shape[2])
             for s in range(0, pos.shape[0], CHUNK):
-                g = xp[pos[s : s + CHUNK]].flatten(1, 2)  # (n, P·C, B)
+                p = pos[s : s + CHUNK]
+                g = torch.index_select(xp, 0, p.flatten()).view(p.shape[0], -1, xp.shape[2])  # (n, P·C, B)
                 torch.matmul(wc, g, out=out[s : s + CHUNK])
             outs.append(out)
         ctx.save_for_backward(x, weight)
@@ -152,7 +154,8 @@ class _OverlapLevel(torch.autograd.Function):
                     # so bit-for-bit replays of the overlapping networks hold on the CPU, and to rounding on a GPU
                     gx.index_add_(0, p.flatten(), (wc.T @ g).view(p.shape[0] * p.shape[1], c, -1))
                 if gw is not None:
-                    gwc = gwc + torch.einsum("ndb,nkb->dk", g, xp[p].flatten(1, 2))
+                    xg = torch.index_select(xp, 0, p.flatten()).view(p.shape[0], -1, xp.shape[2])
+                    gwc = gwc + torch.einsum("ndb,nkb->dk", g, xg)
             if gw is not None:
                 gw[:, :, taps] += gwc.view(w.shape[1], len(taps), c).permute(2, 0, 1)
             start += pos.shape[0]
@@ -241,14 +244,14 @@ class SparseDecode:
 def _box_at(box: Tensor, u: Tensor, side: int, tau_voxels: float, grad_tau_voxels: float = 0.0) -> Tensor:
     """(B, 24), (N, 3) coordinates at `side` -> (B, N): pssnet.render_box at those voxels only.
 
-    render_box's formula is sigmoid of the min over axes of the signed distance to the faces. Here each axis's
-    step is computed on (B, 3, side), and each voxel takes the step of its nearest face, the axis chosen on the
+    render_box's formula is sigmoid of the min over axes of the signed distance to the faces. Here each axis's step
+    is computed on (B, 3, side), and each voxel takes the step of its nearest face, the axis chosen on the
     distances: the same value (sigmoid is monotone) and the dense render's gradient. Choosing by the steps instead
     would not do: deep inside a box the sharp steps all round to 1.0, and a min would split the wide step's gradient
-    (`box_step`) between the tied axes. At an exact tie of distances the gradient goes to the first axis, where the
-    dense min splits it; a particle's box is continuous, so that is a set of measure zero. `_verify` compares values
-    with the real render_box through the dense decode, so a change there turns the sparse path off instead of
-    making it wrong.
+    (`box_step`) between the tied axes. Without a gradient to route, that min is the value, at half the cost. At an
+    exact tie of distances the gradient goes to the first axis, where the dense min splits it; a particle's box is
+    continuous, so that is a set of measure zero. `_verify` compares values with the real render_box through the
+    dense decode, so a change there turns the sparse path off instead of making it wrong.
     """
     from server.nets.pssnet import box_extents, box_step
 
@@ -257,6 +260,8 @@ def _box_at(box: Tensor, u: Tensor, side: int, tau_voxels: float, grad_tau_voxel
     d = torch.minimum(t[None, None] - lo[..., None], hi[..., None] - t[None, None])  # (B, 3, side), inside > 0
     p = box_step(d, tau_voxels * 2 / side, grad_tau_voxels * 2 / side)  # (B, 3, side)
     px, py, pz = (torch.index_select(p[:, a], 1, u[:, a]) for a in range(3))  # (B, N) each
+    if not p.requires_grad:  # only the value is needed: the nearest face's step is the smallest step
+        return torch.minimum(torch.minimum(px, py), pz)
     with torch.no_grad():  # which face is nearest: chosen, not differentiated
         dx, dy, dz = (torch.index_select(d[:, a], 1, u[:, a]) for a in range(3))
         x_nearer, xy_nearer = dx <= dy, torch.minimum(dx, dy) <= dz

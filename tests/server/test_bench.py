@@ -23,9 +23,11 @@ def _one_thread():
 
 
 def test_projection_bench_reports_flops_and_fraction_of_peak() -> None:
-    r = projection_bench("no-such-model", particles=3, seed=0, threads=1)
+    r = projection_bench("no-such-model", particles=3, seed=0, threads=1, repeats=3)
     for key in ("reference_s", "batched_s", "ratio", "agreement"):  # the keys scripts already read
         assert key in r
+    runs = r["batched_all_s"]
+    assert len(runs) == 3 and runs == sorted(runs) and r["batched_s"] == runs[1]  # the median counts
     assert r["model"].startswith("untrained tiny")
     assert r["batched_flops"] > 0 and r["peak_sgemm_flops_per_s"] > 0
     assert r["fraction_of_peak"] == pytest.approx(

@@ -142,30 +142,73 @@ def test_sweep_reports_every_candidate_and_writes_a_loadable_entry(tiny) -> None
     assert s.lr == candidates[result["chosen"]].lr and s.max_steps == 5
 
 
-def test_active_set_exits_are_confirmed_on_every_constrained_voxel(tiny) -> None:
-    """With a margin that never marks a free voxel "near δ", the active steps see only the CHS: every apparent
-    success must be re-checked on all voxels, and whatever is reported satisfied is satisfied on the dense decode."""
-    from server.belief.projection import Problem, project
+def through_the_back_face(tiny, n: int):
+    """deep_box's first sweep and contact as one Problem for `n` particles, and latents whose boxes reach through
+    the back face into the swept space: the contact is explained, the free space is not. -> (problem, z0, truth)
+    where truth(z) is the dense decode's satisfaction test."""
+    from server.belief.projection import Problem
+    from server.nets.pssnet import box_corners
 
     sc = deep_box()
     c = ObjectInput("box", sc.frame, sc.known_occupied, sc.known_free)
-    b = SceneBelief(tiny, "clasp", [c], num_particles=6, seed=1, settings=make_settings("cpu"))
+    b = SceneBelief(tiny, "clasp", [c], num_particles=n, seed=1, settings=make_settings("cpu"))
     b.update([sc.sweep], [])  # only to map the observation into the grid
     o = b.constraints("box")
     o.add_observation([], [sc.contacts[0]], None)
-    prob = Problem.build(o.free_flat(), o.chs_flat(), np.ones((6, 1), bool), torch.zeros(200), torch.zeros(200))
-    from server.nets.pssnet import box_corners
-
-    # boxes reaching through the back face into the swept space: the contact is explained, the free space is not
+    prob = Problem.build(o.free_flat(), o.chs_flat(), np.ones((n, 1), bool), torch.zeros(200), torch.zeros(200))
     z0 = torch.as_tensor(b._state.latents[0]).clone()
-    depth = torch.arange(6)[:, None]
-    z0[:, -24:] = box_corners(torch.tensor([[16, 22, 22]]) + 0 * depth, torch.tensor([[52, 42, 42]]) + depth, 64)
+    z0[:, -24:] = box_corners(torch.tensor([[16, 22, 22]]), torch.tensor([[52, 42, 42]]) + torch.arange(n)[:, None], 64)
+
+    def truth(z: torch.Tensor) -> np.ndarray:
+        with torch.no_grad():
+            w = torch.sigmoid(tiny.decode(z)).reshape(z.shape[0], -1).numpy()
+        return (w[:, o.free_flat()].max(1) <= 0.4) & (w[:, o.chs_flat()[0]].max(1) >= 0.5)
+
+    return prob, z0, truth
+
+
+def test_active_set_exits_are_confirmed_on_every_constrained_voxel(tiny) -> None:
+    """With a margin that never marks a free voxel "near δ", the active steps see only the CHS: every apparent
+    success must be re-checked on all voxels, and whatever is reported satisfied is satisfied on the dense decode."""
+    from server.belief.projection import project
+
+    prob, z0, truth = through_the_back_face(tiny, 6)
     s = make_settings("cpu", occ_on_logits=True, max_steps=30, active_margin=-100.0, active_refresh=1000)
     res = project(tiny, z0, prob, s)
-    with torch.no_grad():
-        w = torch.sigmoid(tiny.decode(res.z)).reshape(6, -1).numpy()
-    ok = (w[:, o.free_flat()].max(1) <= 0.4) & (w[:, o.chs_flat()[0]].max(1) >= 0.5)
-    assert (ok[res.success]).all()
-    with torch.no_grad():
-        w0 = torch.sigmoid(tiny.decode(z0)).reshape(6, -1).numpy()
-    assert (w0[:, o.free_flat()].max(1) > 0.4).any(), "the scenario must start with a free-space violation"
+    assert truth(res.z)[res.success].all()
+    assert not truth(z0).all(), "the scenario must start with a free-space violation"
+
+
+def test_sparse_box_render_without_autograd_gives_the_same_values() -> None:
+    """Without a gradient to route, the render takes the smallest per-axis step: it must be the routed value."""
+    from server.belief.sparse import _box_at, _coords
+    from server.nets.pssnet import box_corners
+
+    gen = torch.Generator().manual_seed(1)
+    corners = box_corners(torch.tensor([[8, 20, 12], [30, 2, 40]]), torch.tensor([[40, 50, 30], [60, 33, 63]]), 64)
+    box = (corners + 0.01 * torch.randn(corners.shape, generator=gen)).requires_grad_(True)
+    u = _coords(torch.randint(0, 64**3, (5000,), generator=gen), 64)
+    for grad_tau in (0.0, 4.0):
+        routed = _box_at(box, u, 64, 0.5, grad_tau)
+        with torch.no_grad():
+            assert torch.equal(_box_at(box, u, 64, 0.5, grad_tau), routed.detach())
+
+
+@pytest.mark.parametrize(("margin", "backend"), [(3.0, "batched"), (-100.0, "batched"), (3.0, "reference")])
+def test_satisfaction_answers_as_the_full_test_whatever_its_screen(tiny, margin: float, backend: str) -> None:
+    """The screen only rejects early: with a margin that marks no free voxel (a screen of the CHS alone), a latent
+    that enters free space must still be found unsatisfied, and each answer must be the dense decode's, on the
+    reference backend (no screen) too."""
+    from server.belief.projection import Satisfaction, project
+
+    prob, z0, truth = through_the_back_face(tiny, 8)
+    s = make_settings("cpu", occ_on_logits=True, max_steps=40, active_margin=margin, backend=backend)
+    projected = project(tiny, z0, prob, s).z
+    check = Satisfaction(tiny, prob, s)
+    first = check(projected)
+    np.testing.assert_array_equal(first, truth(projected))
+    assert first.any() and (check.screen is not None) == (backend == "batched"), "the screen: from those that satisfy"
+    rows = torch.tensor([5, 0, 3, 6])
+    later = torch.cat([projected[rows[:2]], z0[rows[2:]]])  # satisfying and free-space-violating, in any row order
+    np.testing.assert_array_equal(check(later, rows), truth(later))
+    assert not truth(later).all() and truth(later).any()
