@@ -26,6 +26,7 @@ or failed; a per-row Adam so a row leaving never disturbs the others).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Protocol
 
@@ -353,7 +354,14 @@ class Satisfaction:
         ok[at.cpu().numpy()] = self._judge(*self.full, z[at], rows[at], note=self.screen is None).cpu().numpy()
         return ok
 
-    def _judge(self, decode, problem: Problem, z: torch.Tensor, rows: torch.Tensor, note: bool = False):
+    def _judge(
+        self,
+        decode: Callable[[torch.Tensor], torch.Tensor],
+        problem: Problem,
+        z: torch.Tensor,
+        rows: torch.Tensor,
+        note: bool = False,
+    ) -> torch.Tensor:
         """(n,) bool tensor: satisfied on `problem`'s voxels; with `note`, the screen is set from the satisfying."""
         s = self.settings
         hot = torch.zeros(problem.free_idx.numel(), dtype=torch.bool, device=z.device)
