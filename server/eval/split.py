@@ -7,7 +7,7 @@ space alone, one with its contacts alone. Without that free space a contact's CH
 CHS is the robot's voxels minus all known free space). The `whole` column is the trial's course as `clasp eval`
 wrote it (with one torch thread).
 
-    python -m server.eval.split runs/eval-s21-seed5/records/mug_trial4.jsonl
+    python -m server.eval.split runs/eval-s23-seed5/records/mug_trial4.jsonl
 """
 
 from __future__ import annotations
