@@ -282,16 +282,18 @@ class Measure:
         return out
 
     def _decode(self, belief: Any, latents: np.ndarray, rows: list[int], chunk: int = 32):
-        """Yield lists of (row, {object id: bool grid}) for `rows`, `chunk` rows at a time (bounded memory)."""
+        """Yield lists of (row, {object id: bool grid}) for `rows`, `chunk` rows at a time (bounded memory), with
+        the dense decode that fills the engine's cache."""
         import torch
+
+        from server.belief.decode import occupied
 
         for s in range(0, len(rows), chunk):
             r = rows[s : s + chunk]
             grids = {}
-            with torch.no_grad():
-                for j, oid in enumerate(belief.object_ids):
-                    z = torch.as_tensor(latents[j, r], device=belief.device)
-                    grids[oid] = (belief.models[j].decode(z) > 0).cpu().numpy()
+            for j, oid in enumerate(belief.object_ids):
+                z = torch.as_tensor(latents[j, r], device=belief.device)
+                grids[oid] = occupied(belief.models[j], z).view(len(r), *belief.frames[j].shape).cpu().numpy()
             yield [(row, {oid: g[b] for oid, g in grids.items()}) for b, row in enumerate(r)]
 
 
