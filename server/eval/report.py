@@ -199,7 +199,12 @@ def _scene_tables(results: Results, scene: str, updates: dict, trials: list[dict
     lines += [head, rule, contacts]
     for v in results.variants(scene):
         lines.append(f"| {VARIANTS[v].label} | " + " | ".join(_cm(_mean(results, scene, v, k)) for k in cols) + " |")
-    lines += ["", "Mean `chamfer_paper` (cm; the authors' pooled metric, about a third of the physical distance):", ""]
+    lines += [
+        "",
+        "Mean `chamfer_paper` (cm; the authors' pooled metric, about a third of the physical distance; a"
+        " shape whose voxels all lie in the last slice that its 3× VALID pooling drops has none and is left out):",
+        "",
+    ]
     lines += [head, rule]
     for v in results.variants(scene):
         vals = [results.cell(scene, v, k).mean("chamfer_paper") if results.cell(scene, v, k) else None for k in cols]

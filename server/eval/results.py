@@ -32,7 +32,7 @@ class Cell:
     for a pooled cell)."""
 
     cds: dict = field(default_factory=dict)  # trial -> finite CDs (m) of its valid particles
-    paper: dict = field(default_factory=dict)  # trial -> chamfer_paper of the same particles
+    paper: dict = field(default_factory=dict)  # trial -> finite chamfer_paper of the same particles
     valid: dict = field(default_factory=dict)  # trial -> valid particles (empty ones included)
     empty: dict = field(default_factory=dict)  # trial -> valid particles with no occupied voxel
     slots: dict = field(default_factory=dict)  # trial -> particle slots
@@ -204,7 +204,10 @@ def read_results(path: Path) -> Results:
             c.valid[trial] += 1
             if np.isfinite(cd):
                 c.cds[trial].append(cd)
-                c.paper[trial].append(float(r["chamfer_paper"]))
+                # inf where every voxel lies in the last slice that the authors' VALID pooling drops
+                paper = float(r["chamfer_paper"])
+                if np.isfinite(paper):
+                    c.paper[trial].append(paper)
             else:
                 c.empty[trial] += 1
     plain = {s: {v: dict(obs) for v, obs in vs.items()} for s, vs in cells.items()}

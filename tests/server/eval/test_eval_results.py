@@ -23,7 +23,7 @@ def test_results_pool_valid_particles_and_keep_empties_out_of_means(tmp_path: Pa
             ("deep_box", 0, "clasp", "aab", 1, 1, 0, 0.01, 0.005, 1),
             ("deep_box", 0, "clasp", "aab", 1, 1, 1, "", "", 0),
             ("deep_box", 1, "clasp", "aab", 0, 0, 0, 0.04, 0.02, 1),
-            ("deep_box", 1, "clasp", "aab", 0, 0, 1, 0.04, 0.02, 1),
+            ("deep_box", 1, "clasp", "aab", 0, 0, 1, 0.04, "inf", 1),
             ("deep_box", 0, "clasp", "aab_vae_gan", 0, 0, 0, 0.03, 0.01, 1),
             ("deep_box", 0, "clasp", "aab_vae_gan", 0, 0, 1, "", "", 0),
         ],
@@ -33,6 +33,7 @@ def test_results_pool_valid_particles_and_keep_empties_out_of_means(tmp_path: Pa
     assert r.variants("deep_box") == ["clasp", VAE_GAN_VARIANT]
     c0 = r.cell("deep_box", "clasp", 0)
     assert c0.mean() == pytest.approx((0.02 + 0.04 + 0.04) / 3) and c0.empties() == 1
+    assert c0.mean("chamfer_paper") == pytest.approx((0.01 + 0.02) / 2)  # a pooled grid with nothing left: out
     assert c0.survivors() == 1.0
     # likelihood: trial 0 = (1/0.02 + 0) / 2 valid, trial 1 = 1/0.04; averaged over trials
     assert c0.likelihood() == pytest.approx(((50 + 0) / 2 + 25) / 2)
