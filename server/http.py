@@ -5,6 +5,8 @@ plain ``def`` routes, which FastAPI runs on its worker threads, so the event loo
 and every other scene) stays responsive while a scene projects. FastAPI decodes and validates a body before the
 route's thread, on the loop, so a body of tens of MB of JSON number lists stalls the others for seconds (15 MiB:
 about 5 s and 0.5 GB): large point sets belong in the `b64` form (12 bytes a point, decoded in milliseconds).
+Decoding on a worker thread first would not help: `json.loads` and pydantic each hold the GIL for the whole call
+(tried: /healthz still stalled 0.8 s behind an 8 MiB body, against 0.9 s on the loop).
 
 The gate is one ASGI middleware rather than dependencies because FastAPI parses the JSON body before it runs any
 dependency: auth must refuse an unauthenticated request before its body is even read, and the byte limit must be
