@@ -200,3 +200,25 @@ def test_split_replays_each_part_of_an_observation_from_the_same_belief(one_thre
         plain.update(step.free, step.contacts, step.true_contacts)
         course.append(_mean_cd(measure, plain))
     assert [r[3] for r in rows] == course
+
+
+def test_chs_counts_each_contact_when_it_arrives_less_every_free_voxel_so_far(one_thread: None) -> None:
+    """`server.eval.chs`: a 3×3 contact on x = 8…10 against a truth ending at x = 9, one voxel of it seen free,
+    holds 8 voxels, 5 of them true; a later sweep of x = 10 does not change what it held when it arrived, and the
+    contact of that observation (x = 11, behind the truth) holds 1 voxel and none of the object's."""
+    from server.belief import ObjectInput
+    from server.eval.chs import ContactSet, contact_sets
+    from server.eval.replay import Step, Trial
+
+    f = Frame((0.0, 0.0, 0.0), 0.01, (16, 16, 16))
+    empty = np.zeros((16, 16, 16), dtype=bool)
+    seen, seen_free, truth = empty.copy(), empty.copy(), empty.copy()
+    seen[4, 4:12, 4:12] = True
+    seen_free[9, 7, 8] = True
+    truth[4:10, 4:12, 4:12] = True
+    block = lambda xs, ys: f.to_world(np.array([[x, y, 8] for x in xs for y in ys]))  # noqa: E731
+    first, sweep, behind = block((8, 9, 10), (7, 8, 9)), block((10,), (7, 8, 9)), block((11,), (8,))
+    steps = [Step([], [first], None), Step([sweep], [behind], None)]
+    objects = [ObjectInput("box", f, seen, seen_free)]
+    trial = Trial("deep_box", 0, 1, objects, {"box": (truth, f)}, steps, ["goal*"] * 2)
+    assert contact_sets(trial, BoxModel()) == [ContactSet(1, 0, 8, 5), ContactSet(2, 1, 1, 0)]
