@@ -389,7 +389,8 @@ def write_report(output: Path, prefix: str = "eval_", replications: Sequence[Pat
         "draws that explain each contact: `server.eval.reach`; which objects can explain each contact: "
         "`server.eval.ambiguity`; where the particles explain each contact and where their shapes err: "
         "`server.eval.contacts`; whether an observation's free space or its contacts moved the CD: "
-        "`server.eval.split` (each takes the same record). A run's records are 3-4 MB per trial; to get some "
+        "`server.eval.split`; how large each contact's CHS is and how much of it is the object: `server.eval.chs` "
+        "(each takes the same record). A run's records are 3-4 MB per trial; to get some "
         "back, rerun its command for those scenes alone (`--scenes SCENE --methods clasp`): a trial's record and "
         "every method's rows depend only on the trial's seed, the commit and the CPU's floating-point kernels.",
         "",
