@@ -1,7 +1,8 @@
 # A Zenoh router, belief servers and the simulated robot (docs/DEPLOYMENT.md). Everything is configured by
 # environment: CLASP_* for the server (server/settings.py), CLASP_SIM_* for the robot, ZENOH_CONFIG for a Zenoh
 # config file (TLS, access control). Validated in tests/deploy/test_compose.py against the Compose Specification
-# schema, which also runs these commands as plain subprocesses (no Docker engine on the CI machines).
+# schema, which also runs these commands as plain subprocesses (no Docker engine on the CI machines). With
+# `-f deploy/zenoh/compose.acl.yml` after this file, every session logs in and robots cannot act as servers.
 name: clasp
 
 x-server: &server

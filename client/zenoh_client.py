@@ -72,18 +72,28 @@ class NotSupported(ClaspError):
 
 def client_config(
     *,
-    connect: Sequence[str] = DEFAULT_CONNECT,
-    listen: Sequence[str] = (),
-    mode: str = "peer",
-    scouting: bool = False,
+    connect: Sequence[str] | None = None,
+    listen: Sequence[str] | None = None,
+    mode: str | None = None,
+    scouting: bool | None = None,
     config_file: Path | str | None = None,
 ) -> zenoh.Config:
-    """A loopback-friendly session config: file first, then these options (which win)."""
+    """A loopback-friendly session config: the file first, then the options given (which win).
+
+    Without a file, an option left out takes the loopback default (peer mode, `DEFAULT_CONNECT`, no listening, no
+    scouting). With one, it keeps the file's value, as the server does with its flags: a file that logs a robot
+    into a router as a client (deploy/zenoh/robot.json5) is not turned back into a loopback peer.
+    """
     conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
-    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(scouting))
+    defaults = config_file is None
+    for key, value, default in (
+        ("mode", mode, "peer"),
+        ("connect/endpoints", None if connect is None else list(connect), list(DEFAULT_CONNECT)),
+        ("listen/endpoints", None if listen is None else list(listen), []),
+        ("scouting/multicast/enabled", scouting, False),
+    ):
+        if value is not None or defaults:
+            conf.insert_json5(key, json.dumps(default if value is None else value))
     return conf
 
 
@@ -176,7 +186,7 @@ class BeliefSubscription:
 
 
 class ZenohBeliefClient:
-    """Zenoh client. Opens its own peer session (or uses `session=`, which it then does not close).
+    """Zenoh client. Opens its own session from `client_config` (or uses `session=`, which it then does not close).
 
     `timeout` bounds one query's answer (an update or IG over many candidates takes seconds);
     `discovery_timeout` bounds the wait for a server's declarations to reach this session.
@@ -185,11 +195,11 @@ class ZenohBeliefClient:
     def __init__(
         self,
         *,
-        connect: Sequence[str] = DEFAULT_CONNECT,
-        listen: Sequence[str] = (),
+        connect: Sequence[str] | None = None,
+        listen: Sequence[str] | None = None,
         prefix: str = keys.DEFAULT_PREFIX,
-        mode: str = "peer",
-        scouting: bool = False,
+        mode: str | None = None,
+        scouting: bool | None = None,
         config_file: Path | str | None = None,
         timeout: float = 60.0,
         discovery_timeout: float = 10.0,

@@ -238,10 +238,15 @@ def sim(
     scene: str = typer.Option("shallow_box", help="shallow_box | deep_box | mug | pybullet_mug | multi"),
     seed: int = typer.Option(0, help="scene placement, camera noise and planner seed"),
     zenoh_connect: list[str] | None = typer.Option(
-        None, "--zenoh-connect", help="Zenoh endpoint of the server, repeatable (default tcp/127.0.0.1:7447)"
+        None,
+        "--zenoh-connect",
+        help="Zenoh endpoint of the server, repeatable (default: the config file's, else tcp/127.0.0.1:7447)",
     ),
     zenoh_config: str | None = typer.Option(
-        None, "--zenoh-config", envvar="ZENOH_CONFIG", help="Zenoh JSON5 config file (TLS, auth); --zenoh-connect wins"
+        None,
+        "--zenoh-config",
+        envvar="ZENOH_CONFIG",
+        help="Zenoh JSON5 config file (TLS, auth, client mode: deploy/zenoh/robot.json5); --zenoh-connect wins",
     ),
     zenoh_prefix: str = typer.Option(
         "clasp", "--zenoh-prefix", envvar="CLASP_ZENOH_PREFIX", help="first chunk of every key, as the server's"
@@ -293,10 +298,12 @@ def sim(
             with BeliefClient(server, token=token, timeout=300.0) as client:
                 run_sim(config, client, out, rec, typer.echo)
             return
-        connect = zenoh_connect or ["tcp/127.0.0.1:7447"]
-        with ZenohBeliefClient(connect=connect, prefix=zenoh_prefix, timeout=300.0, config_file=zenoh_config) as client:
+        with ZenohBeliefClient(
+            connect=zenoh_connect or None, prefix=zenoh_prefix, timeout=300.0, config_file=zenoh_config
+        ) as client:
             if not client.servers(wait=True):
-                typer.echo(f"no CLASP server visible over Zenoh at {', '.join(connect)}", err=True)
+                where = ", ".join(zenoh_connect) if zenoh_connect else zenoh_config or "tcp/127.0.0.1:7447"
+                typer.echo(f"no CLASP server visible over Zenoh at {where}", err=True)
                 raise typer.Exit(1)
             run_sim(config, client, out, rec, typer.echo)
     except (ClaspError, ValueError) as exc:

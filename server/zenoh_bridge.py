@@ -75,17 +75,20 @@ def zenoh_config(settings: Settings) -> zenoh.Config:
     """The session config: the file (if any) first, then the settings, so flags override the file.
 
     With a file, only the settings that were explicitly given (env or flags) override it, so a file that
-    configures e.g. scouting or a router is not silently undone by our loopback defaults.
+    configures e.g. scouting or a router is not silently undone by our loopback defaults. A client session
+    listens only where it is told to: the default listen endpoint is a peer's, and a client behind a router that
+    accepted sessions of its own would let them bypass the router's access control (deploy/zenoh/).
     """
     conf = zenoh.Config.from_file(str(settings.zenoh_config)) if settings.zenoh_config else zenoh.Config()
-    given = settings.model_fields_set if settings.zenoh_config else None
+    given = settings.model_fields_set
 
     def wanted(field: str) -> bool:
-        return given is None or field in given
+        return settings.zenoh_config is None or field in given
 
     if wanted("zenoh_mode"):
         conf.insert_json5("mode", json.dumps(settings.zenoh_mode))
-    if wanted("zenoh_listen"):
+    client = json.loads(conf.get_json("mode")) == "client"
+    if wanted("zenoh_listen") and ("zenoh_listen" in given or not client):
         conf.insert_json5("listen/endpoints", json.dumps(list(settings.zenoh_listen)))
     if wanted("zenoh_connect"):
         conf.insert_json5("connect/endpoints", json.dumps(list(settings.zenoh_connect)))
@@ -207,8 +210,9 @@ class ZenohBridge:
             return
         self._pool = ThreadPoolExecutor(max_workers=self._workers, thread_name_prefix="zenoh-query")
         self._update_pool = ThreadPoolExecutor(max_workers=self._update_workers, thread_name_prefix="zenoh-update")
+        conf = zenoh_config(self._settings)
         try:
-            session = zenoh.open(zenoh_config(self._settings))
+            session = zenoh.open(conf)
         except Exception:  # e.g. the listen port is taken: leave nothing running behind
             self._shutdown_pools()
             raise
@@ -218,7 +222,11 @@ class ZenohBridge:
         except Exception:
             self.close()
             raise
-        log.info("zenoh bridge up: zid %s, listen %s", session.zid(), list(self._settings.zenoh_listen))
+        log.info(
+            "zenoh bridge up: zid %s, mode %s, listen %s, connect %s",
+            session.zid(),
+            *(conf.get_json(key) for key in ("mode", "listen/endpoints", "connect/endpoints")),
+        )
 
     def _declare(self, session: zenoh.Session) -> None:
         p = self._prefix

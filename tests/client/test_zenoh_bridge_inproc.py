@@ -201,6 +201,34 @@ def test_config_file_then_settings(tmp_path, zenoh_endpoint):
     assert get(conf, "listen/endpoints") == [zenoh_endpoint]
     plain = zenoh_config(Settings(zenoh_listen=[zenoh_endpoint]))
     assert get(plain, "mode") == "peer" and get(plain, "scouting/multicast/enabled") is False
+    # a client listens only where told: the default endpoint is a peer's, and a listening client behind a router
+    # would take sessions that bypass the router's access control
+    assert _listens(zenoh_config(Settings(zenoh_mode="client"))) == []
+    assert _listens(zenoh_config(Settings(zenoh_config=conf_file))) == []
+    assert _listens(zenoh_config(Settings(zenoh_mode="client", zenoh_listen=[zenoh_endpoint]))) == [zenoh_endpoint]
+    assert _listens(zenoh_config(Settings())) == ["tcp/127.0.0.1:7447"]
+
+
+def _listens(conf: zenoh.Config) -> list[str]:
+    """The endpoints a session opened with `conf` listens on (Zenoh's defaults are per mode)."""
+    endpoints = json.loads(conf.get_json("listen/endpoints"))
+    return endpoints.get(json.loads(conf.get_json("mode")), []) if isinstance(endpoints, dict) else endpoints
+
+
+def test_client_config_keeps_what_the_file_says_unless_told(tmp_path):
+    conf_file = tmp_path / "robot.json5"
+    conf_file.write_text('{mode: "client", connect: {endpoints: ["tcp/127.0.0.1:7999"]}}')
+
+    def get(c, key):
+        return json.loads(c.get_json(key))
+
+    from_file = client_config(config_file=conf_file)
+    assert get(from_file, "mode") == "client" and get(from_file, "connect/endpoints") == ["tcp/127.0.0.1:7999"]
+    told = client_config(config_file=conf_file, connect=["tcp/127.0.0.1:7998"], mode="peer")
+    assert get(told, "mode") == "peer" and get(told, "connect/endpoints") == ["tcp/127.0.0.1:7998"]
+    plain = client_config()
+    assert get(plain, "mode") == "peer" and get(plain, "connect/endpoints") == ["tcp/127.0.0.1:7447"]
+    assert get(plain, "listen/endpoints") == [] and get(plain, "scouting/multicast/enabled") is False
 
 
 def test_a_taken_port_fails_start_cleanly(fake_service, bridge, zenoh_endpoint):

@@ -16,30 +16,21 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import httpx
 import pytest
 import zenoh
 
-from client.local_server import ServerProcess, free_port, log_tail
+from client.local_server import free_port
 
-from .procs import COMPOSE_FILE, ROOT, clasp_command, clean_env, load_compose, service_env
-
-# what a user would put in .env for a quick run: the untrained tiny network, a few particles, one motion
-QUICK_ENV = {
-    "CLASP_MODELS": "tiny",
-    "CLASP_SIM_MODEL": "tiny",
-    "CLASP_SIM_PARTICLES": "3",
-    "CLASP_SIM_MAX_OBSERVATIONS": "1",
-    "CLASP_SIM_STRATEGY": "scripted",
-}
+from .procs import COMPOSE_FILE, QUICK_ENV, ROOT, load_compose, run_sim_service, service_env, start_service
 
 
-def test_compose_file_matches_the_compose_specification() -> None:
+@pytest.mark.parametrize("path", [COMPOSE_FILE, ROOT / "deploy" / "zenoh" / "compose.acl.yml"], ids=lambda p: p.name)
+def test_compose_file_matches_the_compose_specification(path: Path) -> None:
     exe = shutil.which("check-jsonschema", path=str(Path(sys.executable).parent)) or "check-jsonschema"
     done = subprocess.run(
-        [exe, "--builtin-schema", "vendor.compose-spec", str(COMPOSE_FILE)], capture_output=True, text=True, timeout=60
+        [exe, "--builtin-schema", "vendor.compose-spec", str(path)], capture_output=True, text=True, timeout=60
     )
     assert done.returncode == 0, done.stdout + done.stderr
 
@@ -79,35 +70,10 @@ def router() -> Iterator[str]:
         session.close()
 
 
-def _localize(value: str, router: str, http_port: int, zenoh_port: int, state_dir: Path) -> str:
-    """Container addresses -> this machine's loopback ones."""
-    return (
-        value.replace("tcp/zenoh:7447", router)
-        .replace("tcp/0.0.0.0:7447", f"tcp/127.0.0.1:{zenoh_port}")
-        .replace("0.0.0.0", "127.0.0.1")
-        .replace("/var/lib/clasp", str(state_dir))
-        .replace(":8000", f":{http_port}")
-        .replace("8000", str(http_port))
-    )
-
-
-def _start_service(name: str, compose: dict[str, Any], router: str, tmp: Path) -> ServerProcess:
-    service = compose["services"][name]
-    port, zport = free_port(), free_port()
-    state = tmp / f"{name}-state"
-    env = {k: _localize(v, router, port, zport, state) for k, v in service_env(service).items()}
-    env["CLASP_PUBLIC_URL"] = f"http://127.0.0.1:{port}"
-    env["CLASP_LOG_LEVEL"] = "warning"
-    cmd = [_localize(a, router, port, zport, state) for a in clasp_command(service)]
-    return ServerProcess(
-        cmd, http_url=f"http://127.0.0.1:{port}", log_path=tmp / f"{name}.log", env=clean_env(env), cwd=ROOT
-    ).start()
-
-
 @pytest.mark.timeout(400)
 def test_compose_processes_run_as_subprocesses(router: str, tmp_path: Path) -> None:
     compose = load_compose(QUICK_ENV)
-    servers = [_start_service(name, compose, router, tmp_path) for name in ("server", "server-2")]
+    servers = [start_service(name, compose, router, tmp_path) for name in ("server", "server-2")]
     healthcheck = compose["services"]["server"]["healthcheck"]["test"][1:]
     try:
         for proc in servers:
@@ -125,13 +91,7 @@ def test_compose_processes_run_as_subprocesses(router: str, tmp_path: Path) -> N
             time.sleep(0.2)
         assert len(listed) == 2, listed
 
-        sim_service = compose["services"]["sim"]
-        cmd = [_localize(a, router, 0, 0, tmp_path / "sim") for a in clasp_command(sim_service)]
-        cmd = [a.replace("/home/clasp/out", str(tmp_path / "sim-out")) for a in cmd]
-        sim_env = clean_env(service_env(sim_service))
-        with (tmp_path / "sim.log").open("ab") as log:  # the robot is no server: it runs to its end
-            sim = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=sim_env, cwd=ROOT, timeout=300)
-        assert sim.returncode == 0, log_tail(tmp_path / "sim.log")
+        run_sim_service(compose, router, tmp_path)
         # the robot created its scene over Zenoh on exactly one server; both list it with that owner
         scenes = [httpx.get(f"{p.http_url}/v1/scenes", timeout=10).json()["scenes"] for p in servers]
         assert len(scenes[0]) == 1 and scenes[0] == scenes[1]
