@@ -50,13 +50,14 @@ from shared.schemas import (
     SceneSummary,
 )
 
-__all__ = ["BeliefSubscription", "NotSupported", "ZenohBeliefClient", "client_config"]
+__all__ = ["BeliefSubscription", "NotSupported", "ZenohBeliefClient", "client_config", "config_from_file"]
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
 M = TypeVar("M", bound=BaseModel)
 
 DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
+PLACEHOLDER_PASSWORD = "CHANGE-ME"  # how deploy/zenoh's shipped passwords start
 _POLL = 0.02  # seconds between matching checks while waiting for declarations to arrive
 _KEEP_RESULTS = 1024  # belief publications (and, apart, rejections) remembered per scene for wait_for_belief
 _MAX_DECLARED = 256  # queriers, and separately publishers, kept declared for reuse
@@ -68,6 +69,22 @@ class NotSupported(ClaspError):
     status = 501
     code = "not_supported"
     codes = ("not_supported",)
+
+
+def config_from_file(path: Path | str) -> zenoh.Config:
+    """A Zenoh config file, refused while it still has a shipped placeholder password (deploy/zenoh/).
+
+    The placeholders are public, so a session that logs in with one is as open as one without a password; this is
+    read by the server and by robots alike, so neither side starts with one.
+    """
+    try:
+        conf = zenoh.Config.from_file(str(path))
+    except zenoh.ZError as exc:  # missing, unreadable, or not a Zenoh config: say which file
+        raise ValueError(f"{path}: {exc}") from exc
+    password = json.loads(conf.get_json("transport/auth/usrpwd/password"))
+    if isinstance(password, str) and password.startswith(PLACEHOLDER_PASSWORD):
+        raise ValueError(f"{path}: replace the {password!r} password first (docs/DEPLOYMENT.md, Access control)")
+    return conf
 
 
 def client_config(
@@ -84,7 +101,7 @@ def client_config(
     scouting). With one, it keeps the file's value, as the server does with its flags: a file that logs a robot
     into a router as a client (deploy/zenoh/robot.json5) is not turned back into a loopback peer.
     """
-    conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+    conf = config_from_file(config_file) if config_file else zenoh.Config()
     defaults = config_file is None
     for key, value, default in (
         ("mode", mode, "peer"),
@@ -210,8 +227,13 @@ class ZenohBeliefClient:
         self._timeout = timeout
         self._discovery = discovery_timeout
         self._owns_session = session is None
-        conf = client_config(connect=connect, listen=listen, mode=mode, scouting=scouting, config_file=config_file)
-        self._session = session if session is not None else zenoh.open(conf)
+        if session is None:
+            conf = client_config(connect=connect, listen=listen, mode=mode, scouting=scouting, config_file=config_file)
+            try:
+                session = zenoh.open(conf)
+            except zenoh.ZError as exc:  # nobody at a client-mode endpoint, or a login the router refused
+                raise TransportError(f"cannot open a Zenoh session: {exc}") from exc
+        self._session = session
         self._lock = threading.Lock()
         # declared once per key and reused (declaring per call costs a round of declarations); least recently
         # used ones are undeclared beyond _MAX_DECLARED, so a client touching many scenes stays bounded

@@ -62,6 +62,14 @@ def serve(
         "log_level": log_level,
     }
     settings = Settings(**{k: v for k, v in given.items() if v is not None})
+    if settings.zenoh_enabled and settings.zenoh_config:  # a bad file says so now, not after the models load
+        from server.zenoh_bridge import zenoh_config as read_zenoh_config
+
+        try:
+            read_zenoh_config(settings)
+        except ValueError as exc:
+            typer.echo(f"clasp serve: --zenoh-config: {exc}", err=True)
+            raise typer.Exit(2) from None
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     uvicorn.run(
         create_app(settings),

@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import zenoh
 from pydantic import BaseModel, ValidationError
 
+from client.zenoh_client import config_from_file
 from shared import keys
 from shared.errors import (
     ClaspError,
@@ -79,7 +80,7 @@ def zenoh_config(settings: Settings) -> zenoh.Config:
     listens only where it is told to: the default listen endpoint is a peer's, and a client behind a router that
     accepted sessions of its own would let them bypass the router's access control (deploy/zenoh/).
     """
-    conf = zenoh.Config.from_file(str(settings.zenoh_config)) if settings.zenoh_config else zenoh.Config()
+    conf = config_from_file(settings.zenoh_config) if settings.zenoh_config else zenoh.Config()
     given = settings.model_fields_set
 
     def wanted(field: str) -> bool:

@@ -26,6 +26,7 @@ import pytest
 import zenoh
 
 from client import BeliefClient, ZenohBeliefClient
+from client.base import TransportError
 from client.fake_driver import BoxWorld, FakeDriver
 from client.local_server import ServerProcess, free_port
 from shared import keys
@@ -90,9 +91,10 @@ def test_the_overlay_servers_are_clients_that_listen_nowhere(tmp_path: Path, mon
     from server.zenoh_bridge import zenoh_config
 
     compose = load_compose({}, OVERLAY)
+    mounts = {MOUNT: _configs(tmp_path / "zenoh")}
     for name in ("server", "server-2"):
         for key, value in service_env(compose["services"][name]).items():
-            monkeypatch.setenv(key, localize(value, "tcp/127.0.0.1:7447", 0, 0, tmp_path, {MOUNT: SHIPPED}))
+            monkeypatch.setenv(key, localize(value, "tcp/127.0.0.1:7447", 0, 0, tmp_path, mounts))
         conf = zenoh_config(Settings())
         assert json.loads(conf.get_json("mode")) == "client"
         assert json.loads(conf.get_json("listen/endpoints")) == []
@@ -216,9 +218,10 @@ def test_the_servers_keep_what_they_need(deployment: Deployment) -> None:
 def test_no_login_no_session(deployment: Deployment) -> None:
     wrong = deployment.configs / "wrong.json5"
     wrong.write_text('{mode: "client", transport: {auth: {usrpwd: {user: "robot", password: "guess"}}}}')
-    for config in (wrong, None):
-        conf = zenoh.Config.from_file(str(config)) if config else zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", json.dumps([deployment.router]))
-        with pytest.raises(zenoh.ZError):
-            zenoh.open(conf)
+    with pytest.raises(TransportError, match="cannot open a Zenoh session"):
+        ZenohBeliefClient(config_file=wrong, connect=[deployment.router])
+    conf = zenoh.Config()  # no login at all
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([deployment.router]))
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(conf)

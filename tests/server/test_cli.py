@@ -35,3 +35,22 @@ def test_an_unknown_sensor_is_refused_before_anything_starts(command: list[str],
     result = CliRunner().invoke(app, [*command, "--sensor", "sonar", "--output", str(tmp_path / "out")])
     assert result.exit_code == 2 and "sensor" in result.output
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.timeout(60)  # were the file not refused, serve would start and run until killed
+@pytest.mark.parametrize(
+    ("config", "says"),
+    [("deploy/zenoh/server.json5", "CHANGE-ME-server"), ("no/such/zenoh.json5", "no/such/zenoh.json5")],
+)
+def test_serve_refuses_a_zenoh_config_it_cannot_use_before_loading_models(config: str, says: str, tmp_path) -> None:
+    result = CliRunner().invoke(app, ["serve", "--port", "0", "--state-dir", str(tmp_path), "--zenoh-config", config])
+    assert result.exit_code == 2 and says in result.output
+    assert not any(tmp_path.iterdir())
+
+
+def test_sim_refuses_the_shipped_placeholder_password(tmp_path) -> None:
+    result = CliRunner().invoke(
+        app, ["sim", "--zenoh-config", "deploy/zenoh/robot.json5", "--output", str(tmp_path / "out")]
+    )
+    assert result.exit_code == 1 and "replace the 'CHANGE-ME-robot' password" in result.output
+    assert not (tmp_path / "out").exists()
