@@ -65,13 +65,12 @@ def _configs(into: Path) -> Path:
     """The shipped files with a fresh password per user and the mount path replaced by `into`."""
     into.mkdir()
     passwords = {user: secrets.token_hex(12) for user in ("server", "robot")}
-    for path in SHIPPED.glob("*.json5"):
+    for path in [*SHIPPED.glob("*.json5"), SHIPPED / "credentials.txt"]:
         text = path.read_text().replace(MOUNT, str(into))
         for user, password in passwords.items():
             text = text.replace(f"CHANGE-ME-{user}", password)
         assert "CHANGE-ME" not in text, f"{path.name} has a placeholder this test does not know"
         (into / path.name).write_text(text)
-    (into / "credentials.txt").write_text("".join(f"{u}:{pw}\n" for u, pw in passwords.items()))
     return into
 
 
