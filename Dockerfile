@@ -47,7 +47,7 @@ VOLUME ["/var/lib/clasp"]
 EXPOSE 8000 7447
 
 HEALTHCHECK --interval=10s --timeout=5s --start-period=120s --retries=3 \
-    CMD python -c "import os, urllib.request; urllib.request.urlopen(f'http://127.0.0.1:{os.environ.get(\"CLASP_PORT\", \"8000\")}/readyz', timeout=4)"
+    CMD ["python", "-m", "server.probe"]
 
 ENTRYPOINT ["clasp"]
 CMD ["serve"]

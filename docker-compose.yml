@@ -16,7 +16,7 @@ x-server: &server
     zenoh:
       condition: service_started
   healthcheck:
-    test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=4)"]
+    test: ["CMD", "python", "-m", "server.probe"]
     interval: 10s
     timeout: 5s
     start_period: 180s
@@ -34,6 +34,8 @@ x-server-env: &server-env
   CLASP_ZENOH_CONNECT: ${CLASP_ZENOH_CONNECT:-tcp/zenoh:7447}
   CLASP_ZENOH_PREFIX: ${CLASP_ZENOH_PREFIX:-clasp}
   CLASP_API_TOKEN: ${CLASP_API_TOKEN:-}
+  CLASP_SSL_CERTFILE: ${CLASP_SSL_CERTFILE:-}
+  CLASP_SSL_KEYFILE: ${CLASP_SSL_KEYFILE:-}
   CLASP_LOG_LEVEL: ${CLASP_LOG_LEVEL:-info}
   ZENOH_CONFIG: ${ZENOH_CONFIG:-}
 

@@ -2,11 +2,14 @@
 
 Both only move bytes; every request is built and every answer read by `client.base`. httpx's own exceptions
 are translated once, in `_send`, into `TransportError`. A custom httpx transport can be passed (``transport=``)
-so tests run the real client against an in-process app without a network.
+so tests run the real client against an in-process app without a network. For an ``https://`` server whose
+certificate a private CA signed (`clasp serve --ssl-certfile`), pass that CA's PEM file as ``verify=`` or name it
+in ``SSL_CERT_FILE``, which httpx reads when ``verify`` is left at True.
 """
 
 from __future__ import annotations
 
+import ssl
 from collections.abc import Mapping
 from typing import Any, TypeVar
 
@@ -33,6 +36,11 @@ __all__ = ["AsyncBeliefClient", "BeliefClient"]
 T = TypeVar("T")
 DEFAULT_URL = "http://127.0.0.1:8000"
 DEFAULT_TIMEOUT = 60.0  # an update may project 100 particles for seconds; reads are far quicker
+
+
+def _verify(verify: ssl.SSLContext | str | bool) -> ssl.SSLContext | bool:
+    """httpx takes a context or a bool; a path is a CA bundle to trust (httpx's str form is deprecated)."""
+    return ssl.create_default_context(cafile=verify) if isinstance(verify, str) else verify
 
 
 def _translate(call: Call[Any], exc: httpx.HTTPError) -> TransportError:
@@ -64,10 +72,11 @@ class BeliefClient:
         token: str | None = None,
         timeout: float = DEFAULT_TIMEOUT,
         transport: httpx.BaseTransport | None = None,
+        verify: ssl.SSLContext | str | bool = True,
     ) -> None:
         self._calls = Calls()
         self._token = token
-        self._http = httpx.Client(base_url=base_url, timeout=timeout, transport=transport)
+        self._http = httpx.Client(base_url=base_url, timeout=timeout, transport=transport, verify=_verify(verify))
 
     def __enter__(self) -> BeliefClient:
         return self
@@ -132,10 +141,11 @@ class AsyncBeliefClient:
         token: str | None = None,
         timeout: float = DEFAULT_TIMEOUT,
         transport: httpx.AsyncBaseTransport | None = None,
+        verify: ssl.SSLContext | str | bool = True,
     ) -> None:
         self._calls = Calls()
         self._token = token
-        self._http = httpx.AsyncClient(base_url=base_url, timeout=timeout, transport=transport)
+        self._http = httpx.AsyncClient(base_url=base_url, timeout=timeout, transport=transport, verify=_verify(verify))
 
     async def __aenter__(self) -> AsyncBeliefClient:
         return self

@@ -39,11 +39,18 @@ def serve(
         None, help="torch device: cpu, cuda[:N] or auto (cuda when a GPU is visible); env CLASP_DEVICE, default cpu"
     ),
     log_level: str | None = typer.Option(None, help="log level (env CLASP_LOG_LEVEL, default info)"),
+    ssl_certfile: str | None = typer.Option(
+        None, "--ssl-certfile", help="serve HTTPS with this PEM certificate (chain); env CLASP_SSL_CERTFILE"
+    ),
+    ssl_keyfile: str | None = typer.Option(
+        None, "--ssl-keyfile", help="its PEM private key, unless the certificate file holds it; env CLASP_SSL_KEYFILE"
+    ),
 ) -> None:
     """Run the belief server (HTTP + Zenoh) in the foreground; settings come from CLASP_* env, then these flags."""
     import logging
 
     import uvicorn
+    from pydantic import ValidationError
 
     from server.app import create_app
     from server.settings import Settings
@@ -60,8 +67,15 @@ def serve(
         "zenoh_scouting": scouting,
         "device": device,
         "log_level": log_level,
+        "ssl_certfile": ssl_certfile,
+        "ssl_keyfile": ssl_keyfile,
     }
-    settings = Settings(**{k: v for k, v in given.items() if v is not None})
+    try:
+        settings = Settings(**{k: v for k, v in given.items() if v is not None})
+    except ValidationError as exc:  # one line per bad setting, not a traceback
+        problems = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'settings'}: {e['msg']}" for e in exc.errors())
+        typer.echo(f"clasp serve: {problems}", err=True)
+        raise typer.Exit(2) from None
     if settings.zenoh_enabled and settings.zenoh_config:  # a bad file says so now, not after the models load
         from server.zenoh_bridge import zenoh_config as read_zenoh_config
 
@@ -77,6 +91,8 @@ def serve(
         port=settings.port,
         log_level=settings.log_level.lower(),
         timeout_graceful_shutdown=10,
+        ssl_certfile=settings.ssl_certfile,
+        ssl_keyfile=settings.ssl_keyfile,
     )
 
 

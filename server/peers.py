@@ -75,7 +75,7 @@ class Peers:
         self._session = session
         self._prefix = self.prefix = keys.validate_prefix(settings.zenoh_prefix)
         self.zid = str(session.zid())
-        self._http_url = settings.public_url or f"http://{settings.host}:{settings.port}"
+        self._http_url = settings.public_url or f"{settings.scheme}://{settings.host}:{settings.port}"
         self._timeout = float(settings.peer_timeout)
         self._max_payload = int(settings.max_body_bytes)  # a forwarded observation is bounded as HTTP's body is
         # lookups answer in milliseconds or the peer is gone; forwarded updates may project for minutes

@@ -12,7 +12,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Any
 
-from pydantic import AliasChoices, Field, SecretStr, field_validator
+from pydantic import AliasChoices, Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from shared.limits import DEFAULT_MAX_BODY_BYTES, MAX_PARTICLES, MAX_SAMPLES
@@ -32,6 +32,8 @@ class Settings(BaseSettings):
     port: int = Field(8000, ge=0, le=65535, description="HTTP port (0 lets the OS pick)")
     api_token: SecretStr | None = Field(None, description="when set, every /v1 route needs `Bearer <token>`")
     max_body_bytes: int = Field(DEFAULT_MAX_BODY_BYTES, ge=1, description="request bodies above this get 413")
+    ssl_certfile: Path | None = Field(None, description="PEM certificate (chain) to serve HTTPS with instead of HTTP")
+    ssl_keyfile: Path | None = Field(None, description="PEM private key of ssl_certfile, unless that file holds it")
 
     # state and models
     state_dir: Path = Field(Path("clasp-state"), description="holds the SQLite store; scenes survive restarts")
@@ -87,10 +89,10 @@ class Settings(BaseSettings):
             return [part.strip() for part in text.split(",") if part.strip()]
         return value
 
-    @field_validator("zenoh_config", mode="before")
+    @field_validator("zenoh_config", "ssl_certfile", "ssl_keyfile", mode="before")
     @classmethod
     def _empty_is_none(cls, value: Any) -> Any:
-        """An empty ZENOH_CONFIG (compose's `${ZENOH_CONFIG:-}` when unset) means no file, not the current directory."""
+        """An empty file setting (compose's `${ZENOH_CONFIG:-}` when unset) means no file, not the current directory."""
         return None if isinstance(value, str) and not value.strip() else value
 
     @field_validator("device")
@@ -100,6 +102,22 @@ class Settings(BaseSettings):
         from server.models import resolve_device
 
         return str(resolve_device(value))
+
+    @model_validator(mode="after")
+    def _tls_files(self) -> Settings:
+        """A key without a certificate, or a file that is not there, would only fail once the models are loaded."""
+        if self.ssl_keyfile is not None and self.ssl_certfile is None:
+            raise ValueError("ssl_keyfile needs ssl_certfile")
+        for name in ("ssl_certfile", "ssl_keyfile"):
+            path = getattr(self, name)
+            if path is not None and not path.is_file():
+                raise ValueError(f"{name}: no file at {path}")
+        return self
+
+    @property
+    def scheme(self) -> str:
+        """What the HTTP API speaks: https when a certificate is given."""
+        return "https" if self.ssl_certfile is not None else "http"
 
     @property
     def store_path(self) -> Path:

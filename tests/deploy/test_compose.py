@@ -43,10 +43,11 @@ def test_compose_services_are_the_documented_ones() -> None:
     assert services["zenoh"]["image"] == f"eclipse/zenoh:{version}", "router image must match eclipse-zenoh"
     server = services["server"]
     assert any(str(v).endswith(":/var/lib/clasp") for v in server["volumes"])
-    assert "/readyz" in " ".join(server["healthcheck"]["test"])
+    assert server["healthcheck"]["test"] == ["CMD", "python", "-m", "server.probe"]
     assert service_env(server)["CLASP_ZENOH_CONNECT"] == "tcp/zenoh:7447"
     assert "--zenoh-connect=tcp/zenoh:7447" in services["sim"]["command"]
-    assert (ROOT / "Dockerfile").read_text().count("HEALTHCHECK") == 1
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    assert dockerfile.count("HEALTHCHECK") == 1 and 'CMD ["python", "-m", "server.probe"]' in dockerfile
 
 
 def _installed_zenoh_version() -> str:
@@ -78,10 +79,9 @@ def test_compose_processes_run_as_subprocesses(router: str, tmp_path: Path) -> N
     try:
         for proc in servers:
             proc.wait_ready()
-            # the healthcheck the compose file declares, run as is against this server's port
-            probe = [a.replace("8000", str(proc.port)) for a in healthcheck]
-            probe[0] = sys.executable if probe[0] == "python" else probe[0]
-            assert subprocess.run(probe, timeout=30).returncode == 0
+            # the healthcheck the compose file declares, run as is in this server's environment (its CLASP_PORT)
+            probe = [sys.executable if a == "python" else a for a in healthcheck]
+            assert subprocess.run(probe, env=proc.env, cwd=ROOT, timeout=30).returncode == 0
         # both servers meet through the router
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline:

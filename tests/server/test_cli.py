@@ -54,3 +54,16 @@ def test_sim_refuses_the_shipped_placeholder_password(tmp_path) -> None:
     )
     assert result.exit_code == 1 and "replace the 'CHANGE-ME-robot' password" in result.output
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize(
+    ("flags", "says"),
+    [(["--ssl-keyfile", "key.pem"], "ssl_keyfile needs ssl_certfile"), (["--ssl-certfile", "none.pem"], "no file at")],
+)
+def test_serve_refuses_tls_files_it_cannot_use(flags: list[str], says: str, tmp_path) -> None:
+    (tmp_path / "key.pem").write_text("")
+    flags = [str(tmp_path / f) if f.endswith(".pem") else f for f in flags]
+    result = CliRunner().invoke(app, ["serve", "--port", "0", "--state-dir", str(tmp_path / "state"), *flags])
+    assert result.exit_code == 2 and says in result.output
+    assert not (tmp_path / "state").exists()
