@@ -7,7 +7,8 @@ paths pointed here. A robot does all a robot does: the sim runs an episode, and 
 creates a scene, publishes observations, follows the belief and reads it back. It cannot do what only servers
 do: apply or delete through the servers-only queryables (wildcards included), answer queries, publish belief
 results or claim a scene with an owner token. The servers keep every power they need of each other, and the
-same server-only moves made with server credentials do take effect, so what stops the robot is the ACL.
+same server-only moves made with server credentials do take effect, so what stops the robot is the ACL. All of
+it runs over plain tcp as shipped and over TLS as DEPLOYMENT.md says to add it.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from typing import Any
 
 import httpx
 import pytest
+import trustme
 import zenoh
 
 from client import BeliefClient, ZenohBeliefClient
@@ -61,8 +63,12 @@ class Deployment:
         return zenoh.open(conf)
 
 
-def _configs(into: Path) -> Path:
-    """The shipped files with a fresh password per user and the mount path replaced by `into`."""
+def _configs(into: Path, tls: bool = False) -> Path:
+    """The shipped files with a fresh password per user and the mount path replaced by `into`.
+
+    With `tls`, each also gets what DEPLOYMENT.md says to add for TLS: the router a certificate for localhost
+    from a fresh CA, the servers and robots that CA to trust.
+    """
     into.mkdir()
     passwords = {user: secrets.token_hex(12) for user in ("server", "robot")}
     for path in [*SHIPPED.glob("*.json5"), SHIPPED / "credentials.txt"]:
@@ -71,7 +77,26 @@ def _configs(into: Path) -> Path:
             text = text.replace(f"CHANGE-ME-{user}", password)
         assert "CHANGE-ME" not in text, f"{path.name} has a placeholder this test does not know"
         (into / path.name).write_text(text)
+    if tls:
+        ca = trustme.CA()
+        cert = ca.issue_cert("localhost")
+        ca.cert_pem.write_to_path(into / "ca.pem")
+        cert.private_key_pem.write_to_path(into / "router-key.pem")
+        for pem in cert.cert_chain_pems:
+            pem.write_to_path(into / "router-cert.pem", append=True)
+        router = {"listen_certificate": str(into / "router-cert.pem")}
+        router["listen_private_key"] = str(into / "router-key.pem")
+        for name, settings in (("router", router), *((n, _trust(into)) for n in ("server", "robot"))):
+            conf = zenoh.Config.from_file(str(into / f"{name}.json5"))
+            conf.insert_json5("transport/link/tls", json.dumps(settings))
+            (into / f"{name}.json5").write_text(str(conf))  # the whole config, as JSON (a JSON5 subset)
     return into
+
+
+def _trust(configs: Path) -> dict[str, str]:
+    """A session's TLS settings to trust the router's CA (empty without TLS)."""
+    ca = configs / "ca.pem"
+    return {"root_ca_certificate": str(ca)} if ca.exists() else {}
 
 
 def test_the_overlay_mounts_the_shipped_files() -> None:
@@ -100,16 +125,21 @@ def test_the_overlay_servers_are_clients_that_listen_nowhere(tmp_path: Path, mon
         assert json.loads(conf.get_json("transport/auth/usrpwd/user")) == "server"
 
 
-@pytest.fixture(scope="module")
-def deployment(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]:
-    """docker-compose.yml with compose.acl.yml, as subprocesses: the router (a session here) and both servers."""
-    root = tmp_path_factory.mktemp("acl")
-    configs = _configs(root / "zenoh")
+@pytest.fixture(scope="module", params=["tcp", "tls"])
+def deployment(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]:
+    """docker-compose.yml with compose.acl.yml, as subprocesses: the router (a session here) and both servers.
+
+    Once as shipped (tcp), once with TLS added as DEPLOYMENT.md says (every endpoint tls/, the router's
+    certificate, the CA for the others).
+    """
+    root = tmp_path_factory.mktemp(f"acl-{request.param}")
+    configs = _configs(root / "zenoh", tls=request.param == "tls")
     mounts = {MOUNT: configs}
     compose = load_compose(QUICK_ENV, OVERLAY)
     flag, router_file = compose["services"]["zenoh"]["command"]
     assert flag == "-c"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    host = "localhost" if request.param == "tls" else "127.0.0.1"  # the name the certificate is for
+    endpoint = f"{request.param}/{host}:{free_port()}"
     conf = zenoh.Config.from_file(localize(router_file, endpoint, 0, 0, root, mounts))
     conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -222,5 +252,16 @@ def test_no_login_no_session(deployment: Deployment) -> None:
     conf = zenoh.Config()  # no login at all
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", json.dumps([deployment.router]))
+    conf.insert_json5("transport/link/tls", json.dumps(_trust(deployment.configs)))
     with pytest.raises(zenoh.ZError):
         zenoh.open(conf)
+
+
+@pytest.mark.parametrize("deployment", ["tls"], indirect=True)
+def test_over_tls_a_robot_that_does_not_trust_the_ca_cannot_connect(deployment: Deployment) -> None:
+    untrusting = deployment.configs / "untrusting.json5"
+    conf = zenoh.Config.from_file(str(deployment.robot_config))  # the robot's right login, but no CA
+    conf.insert_json5("transport/link/tls", "{}")
+    untrusting.write_text(str(conf))
+    with pytest.raises(TransportError, match="cannot open a Zenoh session"):
+        ZenohBeliefClient(config_file=untrusting, connect=[deployment.router])
