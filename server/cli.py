@@ -406,6 +406,14 @@ def evaluate(
         help="with --report-only: runs of the same scenes on other seeds (--seed), whose verdicts RESULTS.md sets "
         "beside OUTPUT's",
     ),
+    note: Path | None = typer.Option(
+        None,
+        "--note",
+        exists=True,
+        dir_okay=False,
+        help="with --report-only: a Markdown file whose text RESULTS.md gives as the run's Discussion (kept in "
+        "OUTPUT's run.json for later redraws)",
+    ),
 ) -> None:
     """Reproduce the paper's evaluation: record with the simulated robot, replay every method and network.
 
@@ -417,15 +425,17 @@ def evaluate(
     import sys
 
     out = Path(output)
-    if (merge or replication) and not report_only:
-        raise typer.BadParameter("--merge and --replication redraw a report: give --report-only too")
+    if (merge or replication or note) and not report_only:
+        raise typer.BadParameter("--merge, --replication and --note redraw a report: give --report-only too")
     if report_only:
-        from server.eval.report import write_report
+        from server.eval.report import set_note, write_report
         from server.eval.run import merge_runs
 
         try:
             if merge:
                 merge_runs([Path(m) for m in merge], out)
+            if note:
+                set_note(out, note.read_text())
             typer.echo(f"wrote {write_report(out, replications=[Path(r) for r in replication or ()])}")
         except (ValueError, FileNotFoundError) as exc:
             typer.echo(f"clasp eval: {exc}", err=True)

@@ -259,47 +259,85 @@ def _network_names(info: dict) -> set[str]:
     return names
 
 
-def _replication(own: list[Check], info: dict, runs: Sequence[Path]) -> list[str]:
-    """This run's verdicts beside the same checks computed on other runs (other seeds): five trials are one draw,
-    and a check between two near-equal methods can go either way on the next draw. A column whose run used other
-    networks names the ones not common to every run, so a network comparison on the same seeds reads as one; where
-    the runs' contact sensors differ, each column names its own."""
-    others = []
-    for d in runs:
-        other = json.loads((d / "run.json").read_text())
-        found = {(c.criterion, c.scene): c for c in checks(read_results(d / "results.csv"), other)}
-        others.append((other, found))
-    common = _network_names(info).intersection(*(_network_names(i) for i, _ in others))
-    sensors = {_sensor(run["config"]) for run in [info, *(i for i, _ in others)]}
+@dataclass
+class Replicate:
+    """Another run of the same checks (other seeds, another sensor or network), labelled by how it differs."""
+
+    info: dict
+    found: dict[tuple[str, str], Check]
+    label: str
+
+
+def _replicates(info: dict, runs: Sequence[Path]) -> tuple[str, list[Replicate]]:
+    """This run's label and the other runs with theirs. A label names the networks not common to every run, so a
+    network comparison on the same seeds reads as one, and each run's contact sensor where the sensors differ."""
+    infos = [json.loads((d / "run.json").read_text()) for d in runs]
+    common = _network_names(info).intersection(*(_network_names(i) for i in infos))
+    sensors = {_sensor(run["config"]) for run in [info, *infos]}
 
     def label(run: dict) -> str:
         extra = sorted(_network_names(run) - common)
         sensor = f", {_sensor(run['config'])} sensor" if len(sensors) > 1 else ""
         return _seeds(run["config"]) + sensor + ("; " + ", ".join(f"`{n}`" for n in extra) if extra else "")
 
+    others = []
+    for d, other in zip(runs, infos, strict=True):
+        found = {(c.criterion, c.scene): c for c in checks(read_results(d / "results.csv"), other)}
+        others.append(Replicate(other, found, label(other)))
+    return label(info), others
+
+
+def _tally(found: Sequence[Check]) -> str:
+    n = [sum(c.ok is v for c in found) for v in (True, False, None)]
+    return f"{n[0]} met / {n[1]} missed / {n[2]} n/a"
+
+
+def _summary(own: list[Check], others: list[Replicate]) -> list[str]:
+    """The verdicts first, so a reader sees what holds before the figures and the discussion of why."""
+    lines = ["## Summary", "", f"**{_tally(own)}** of the {len(own)} acceptance checks below."]
+    missed = [c for c in own if c.ok is False]
+    if missed:
+        lines += ["", "Missed:", ""] + [f"- {c.scene}: {c.criterion}" for c in missed]
+    for r in others:
+        lines += ["", f"On {r.label} (Replication below): {_tally(list(r.found.values()))}."]
+    return [*lines, ""]
+
+
+def _replication(own: list[Check], label: str, others: list[Replicate]) -> list[str]:
+    """This run's verdicts beside the same checks computed on other runs: five trials are one draw, and a check
+    between two near-equal methods can go either way on the next draw."""
     lines = [
         "",
         "## Replication",
         "",
-        "The checks above beside the same checks on other runs (drawn with `clasp eval --report-only --output "
+        "The acceptance checks beside the same checks on other runs (drawn with `clasp eval --report-only --output "
         "THIS --replication OTHER`, from each run's CSVs):",
         "",
         *(
-            f"- {label(i)}: `{i.get('command', 'clasp eval')}` at `{i['commit']}`, {i.get('seconds', 0) / 60:.1f} min"
-            for i, _ in others
+            f"- {r.label}: `{r.info.get('command', 'clasp eval')}` at `{r.info['commit']}`, "
+            f"{r.info.get('seconds', 0) / 60:.1f} min"
+            for r in others
         ),
         "",
-        f"| criterion | scene | this run ({label(info)}) | " + " | ".join(label(i) for i, _ in others) + " |",
+        f"| criterion | scene | this run ({label}) | " + " | ".join(r.label for r in others) + " |",
         "|---|---|---|" + "---|" * len(others),
     ]
     same = 0
     for c in own:
-        theirs = [found.get((c.criterion, c.scene)) for _, found in others]
+        theirs = [r.found.get((c.criterion, c.scene)) for r in others]
         same += all(t is not None and t.ok == c.ok for t in theirs)
         cells = [c.verdict] + [t.verdict if t else "–" for t in theirs]
         lines.append(f"| {c.criterion} | {c.scene} | " + " | ".join(cells) + " |")
     lines += ["", f"{same} of {len(own)} checks give the same verdict in every run."]
     return lines
+
+
+def set_note(output: Path, text: str) -> None:
+    """Keep a run's discussion in its run.json, so every later redraw of RESULTS.md gives it."""
+    path = output / "run.json"
+    info = json.loads(path.read_text())
+    info["note"] = text.strip()
+    path.write_text(json.dumps(info, indent=2) + "\n")
 
 
 def write_report(output: Path, prefix: str = "eval_", replications: Sequence[Path] = ()) -> Path:
@@ -346,7 +384,20 @@ def write_report(output: Path, prefix: str = "eval_", replications: Sequence[Pat
         f"{cfg['record_particles']}); up to {cfg['observations']} motions per trial; {_seeds(cfg)}; "
         f"recording strategy `{cfg.get('strategy', 'ig')}`, contact sensor `{_sensor(cfg)}`; jobs {cfg['jobs']}",
         "",
-        *([f"**Note:** {info['note']}", ""] if info.get("note") else []),
+    ]
+    own = checks(results, info)
+    label, others = _replicates(info, replications)
+    lines += _summary(own, others)
+    lines += ["## Acceptance checks", "", "| criterion | scene | figure | verdict |", "|---|---|---|---|"]
+    lines += [f"| {c.criterion} | {c.scene} | {c.figure} | {c.verdict} |" for c in own]
+    if info.get("note"):
+        lines += ["", "## Discussion", "", info["note"].strip()]
+    if others:
+        lines += _replication(own, label, others)
+    lines += [
+        "",
+        "## Setup",
+        "",
         "Networks (`server/eval/config.py` SCENE_MODELS, and in brackets OBJECT_MODELS' objects with their own):",
         "",
         "| scene | PSSNet | VAE_GAN |",
@@ -393,16 +444,7 @@ def write_report(output: Path, prefix: str = "eval_", replications: Sequence[Pat
         "(each takes the same record). A run's records are 3-4 MB per trial; to get some "
         "back, rerun its command for those scenes alone (`--scenes SCENE --methods clasp`): a trial's record and "
         "every method's rows depend only on the trial's seed, the commit and the CPU's floating-point kernels.",
-        "",
-        "## Acceptance checks",
-        "",
-        "| criterion | scene | figure | verdict |",
-        "|---|---|---|---|",
     ]
-    own = checks(results, info)
-    lines += [f"| {c.criterion} | {c.scene} | {c.figure} | {c.verdict} |" for c in own]
-    if replications:
-        lines += _replication(own, info, replications)
     for scene in results.scenes():
         box = boxplot(results, scene, output / f"{prefix}cd_{scene}.png", subtitle(scene))
         lik = likelihood_plot(results, scene, output / f"{prefix}likelihood_{scene}.png", subtitle(scene))

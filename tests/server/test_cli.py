@@ -22,10 +22,12 @@ def test_an_empty_model_means_the_scenes_own_networks() -> None:
     assert config.model is None and config.model_names() == ["aab", "mug_overlap_7mm"]
 
 
-@pytest.mark.parametrize("option", ["--merge", "--replication"])
+@pytest.mark.parametrize("option", ["--merge", "--replication", "--note"])
 def test_report_options_need_report_only(option: str, tmp_path) -> None:
-    """Without --report-only the command would start a full evaluation and never read the other run."""
-    result = CliRunner().invoke(app, ["eval", option, str(tmp_path), "--output", str(tmp_path / "out")])
+    """Without --report-only the command would start a full evaluation and never read the other run or note."""
+    given = tmp_path / "given.md"
+    given.write_text("a note")
+    result = CliRunner().invoke(app, ["eval", option, str(given), "--output", str(tmp_path / "out")])
     assert result.exit_code == 2 and "--report-only" in result.output
     assert not (tmp_path / "out").exists()
 

@@ -106,6 +106,25 @@ def test_a_replication_sets_each_verdict_beside_the_other_seeds(tmp_path: Path) 
     assert "recording strategy `ig+sweeps`, contact sensor `touch`" in md
 
 
+def test_the_summary_tallies_the_checks_and_the_note_is_kept_for_later_redraws(tmp_path: Path) -> None:
+    from server.eval.report import set_note, write_report
+
+    run = small_run(tmp_path / "run", "deep_box", [(0, 0.02), (1, 0.025)])
+    worse = small_run(tmp_path / "worse", "deep_box", [(0, 0.02), (1, 0.03)], seed=5)
+    set_note(run, "\nWhy CLASP rose here.\n\n")
+    md = write_report(run, replications=[worse]).read_text()
+    table = md.split("## Acceptance checks")[1].split("## ")[0].splitlines()[4:]  # below the header and its rule
+    verdicts = [x.rsplit("|", 2)[1].strip() for x in table if x.startswith("| ")]
+    tally = [verdicts.count(v) for v in ("met", "**missed**", "n/a")]
+    assert f"**{tally[0]} met / {tally[1]} missed / {tally[2]} n/a** of the {sum(tally)} acceptance checks" in md
+    assert tally[1] >= 1 and "- deep_box: CLASP lowers the mean CD from obs 0 to the last" in md
+    assert "On seeds 5…5 (Replication below): " in md
+    heads = [x for x in md.splitlines() if x.startswith("## ")]
+    assert heads[:5] == ["## Summary", "## Acceptance checks", "## Discussion", "## Replication", "## Setup"]
+    assert "## Discussion\n\nWhy CLASP rose here.\n" in md
+    assert "## Discussion\n\nWhy CLASP rose here.\n" in write_report(run).read_text()  # run.json keeps it
+
+
 def test_the_time_check_needs_every_scene_method_and_motion(tmp_path: Path) -> None:
     from server.eval.report import write_report
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import subprocess
 import sys
 from collections import defaultdict
@@ -67,15 +68,20 @@ def test_report_only_redraws_from_the_csvs(quick_run: tuple[Path, float]) -> Non
     out, _ = quick_run
     (out / "RESULTS.md").unlink()
     (out / "eval_cd_deep_box.png").unlink()
+    note = out.parent / "discussion.md"
+    note.write_text("Why the quick run's figures are what they are.\n")
     done = subprocess.run(
-        [sys.executable, "-m", "server.cli", "eval", "--report-only", "--output", str(out)],
+        [sys.executable, "-m", "server.cli", "eval", "--report-only", "--output", str(out), "--note", str(note)],
         capture_output=True,
         text=True,
         timeout=120,
         cwd=REPO,
     )
     assert done.returncode == 0, done.stderr
-    assert (out / "RESULTS.md").exists() and png_size(out / "eval_cd_deep_box.png")[0] > 0
+    assert png_size(out / "eval_cd_deep_box.png")[0] > 0
+    md = (out / "RESULTS.md").read_text()
+    assert "## Discussion\n\nWhy the quick run's figures are what they are.\n" in md
+    assert json.loads((out / "run.json").read_text())["note"] == "Why the quick run's figures are what they are."
 
 
 def test_eval_help_does_not_import_torch() -> None:
