@@ -114,13 +114,23 @@ def update(spec: MethodSpec, ctx: Context, st: BeliefState, new_contacts: list[i
 
 def _clasp(spec: MethodSpec, ctx: Context, st: BeliefState, new_contacts: list[int]) -> int:
     failed = np.zeros(st.num_particles, dtype=bool)
-    for k in new_contacts:
+    for k in range(st.assign.shape[0]):
         cands = candidates(ctx, k)
-        st.feasible[k] = list(cands)
-        if len(cands) == 1:
-            st.assign[k, st.alive, cands[0]] = True
-        elif len(cands) > 1:
+        if k in new_contacts:
             rows = np.flatnonzero(st.alive)
+            st.feasible[k] = list(cands)
+        else:
+            # free space seen since has cleared every voxel of this contact's CHS in the grids of the objects a
+            # particle assigned it to, while another object's grid still holds some: it is that object's to explain
+            # now (a CHS that no grid holds any more constrains nothing: contradictory observations)
+            rows = np.flatnonzero(st.alive & st.assign[k].any(1) & ~st.assign[k][:, cands].any(1))
+            if rows.size == 0 or not cands:
+                continue
+            st.assign[k, rows] = False
+            st.feasible[k] = [j for j in st.feasible[k] if j in cands] or list(cands)
+        if len(cands) == 1:
+            st.assign[k, rows, cands[0]] = True
+        elif len(cands) > 1:
             explained = disambiguate(
                 ctx, st, k, rows, cands, all_feasible=not spec.disambiguate, accept_failed=spec.accept_failed
             )
@@ -221,8 +231,9 @@ def _rejuvenate(ctx: Context, st: BeliefState) -> None:
 # --- rejection, soft rejection, direct edit ---------------------------------------------------------------------
 
 
-def particle_grids(ctx: Context, st: BeliefState, j: int, rows: np.ndarray, chunk: int = 32):
-    """Yield (row slice, (b, V) float32 W) for object j: the decoder's W, or 0/1 for direct-edited particles.
+def particle_grids(ctx: Context, st: BeliefState, j: int, rows: np.ndarray, chunk: int = 32, edits: bool = True):
+    """Yield (row slice, (b, V) float32 W) for object j: the decoder's W, or 0/1 for direct-edited particles
+    (unless `edits` is false).
 
     An edited particle's grid = (decode > 0.5) minus robot-known-free plus its added voxels.
     """
@@ -232,7 +243,7 @@ def particle_grids(ctx: Context, st: BeliefState, j: int, rows: np.ndarray, chun
         with torch.no_grad():
             w = torch.sigmoid(ctx.models[j].decode(ctx.latents(st, j, r)).reshape(r.size, -1)).cpu().numpy()
         for b, i in enumerate(r):
-            if st.edited[j, i]:
+            if edits and st.edited[j, i]:
                 g = (w[b] > 0.5) & ~free
                 g[st.added[j][i]] = True
                 w[b] = g
@@ -314,14 +325,15 @@ def direct_edit(ctx: Context, st: BeliefState, rows: np.ndarray) -> None:
         cands = candidates(ctx, k)
         if not cands:
             continue
-        best: dict[int, np.ndarray] = {}
+        best: dict[int, np.ndarray] = {}  # particle -> per object (whether its edited grid holds the CHS, top voxel)
         for j in cands:
-            chs = ctx.chs(j)[k]
-            for r, w in particle_grids(ctx, st, j, rows):
+            chs = ctx.chs(j)[k]  # none of it known free, so the edited grid holds a CHS voxel where W > 0.5 or added
+            for r, w in particle_grids(ctx, st, j, rows, edits=False):
                 for b, i in enumerate(r):
-                    best.setdefault(i, np.zeros((st.num_objects, 2)))[j] = (w[b, chs].max(), chs[w[b, chs].argmax()])
+                    held = w[b, chs].max() > 0.5 or np.isin(chs, st.added[j][i]).any()
+                    best.setdefault(i, np.zeros((st.num_objects, 2)))[j] = (held, chs[w[b, chs].argmax()])
         for i in rows:
-            occupied = [j for j in cands if best[i][j, 0] > 0.5]
+            occupied = [j for j in cands if best[i][j, 0]]
             if occupied:
                 j = occupied[int(ctx.rng.integers(len(occupied)))]
             else:

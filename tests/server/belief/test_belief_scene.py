@@ -140,6 +140,15 @@ def test_direct_edit_never_drops_and_ood_resamples() -> None:
     assert r.particles_after == 8 and not np.array_equal(before, o._state.latents)
 
 
+def test_direct_edit_without_true_contacts_adds_the_likeliest_chs_voxel() -> None:
+    """The least change that explains a contact: the CHS voxel nearest the box (x = 3, before its face at 4), not
+    the CHS's first voxel in index order (x = 1), which an edited grid's 0/1 values would give."""
+    d = scene("direct_edit")
+    d.update([], [world(block(range(1, 4), range(7, 9), range(7, 9)))])
+    added = [int(np.unravel_index(v, (R, R, R))[0]) for i in range(8) for v in d._state.added[0][i]]
+    assert added and set(added) == {3}, added
+
+
 def test_replenish_keeps_the_belief_size() -> None:
     # particles drawn with a wide prior: some fail within 30 steps, replenishment redraws them
     s = SceneBelief(
@@ -360,6 +369,21 @@ def test_a_chs_emptied_by_later_free_space_stops_constraining() -> None:
     s.update([FAR_FREE], [FAR_CONTACT])
     r = s.update([FAR_CONTACT], [])  # the robot later swept right through where it had felt the contact
     assert r.particles_after == 8 and not s.constraints("a").chs(0).any()
+
+
+def test_a_contact_whose_object_lost_its_chs_to_later_free_space_is_assigned_again() -> None:
+    """The CHS of a contact that reaches two grids can lose, to free space seen later, every voxel in the grid of
+    the object a particle assigned it to. The contact is still felt: the other object must explain it now."""
+    s = SceneBelief(box_model(sharp=1.5), "clasp", [obj("a", 0.0), obj("b", 0.12)], 12, seed=0, settings=SETTINGS)
+    # world x 9-17: a's voxels 9-15 (a stretches to reach 9), b's voxels 0-5 (its box holds 4-5 as it is)
+    r = s.update([], [world(block(range(9, 18), range(7, 9), range(7, 9)))])
+    assert set(r.assignments[0]) == {"a", "b"}, r.assignments
+    # then the robot sweeps world x 9-15: none of the contact is left in a's grid, b's box never reached there
+    r = s.update([world(block(range(9, 16), range(7, 9), range(7, 9)))], [])
+    assert not s.constraints("a").chs(0).any() and s.constraints("b").chs(0).any()
+    assert r.particles_after == 12 and s._state.assign[0, :, 1].all() and not s._state.assign[0, :, 0].any()
+    chs = s.constraints("b").chs(0)
+    assert all((g["b"] & chs).any() for _, g in s.samples())
 
 
 # --- a network per object -----------------------------------------------------------------------------------------
