@@ -60,7 +60,7 @@ DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
 PLACEHOLDER_PASSWORD = "CHANGE-ME"  # how deploy/zenoh's shipped passwords start
 _POLL = 0.02  # seconds between matching checks while waiting for declarations to arrive
 _KEEP_RESULTS = 1024  # belief publications (and, apart, rejections) remembered per scene for wait_for_belief
-_MAX_DECLARED = 256  # queriers, and separately publishers, kept declared for reuse
+_MAX_DECLARED = 256  # queriers, publishers and watched scenes (each apart) kept declared for reuse
 
 
 class NotSupported(ClaspError):
@@ -163,9 +163,12 @@ class _BeliefLog:
             self.cond.notify_all()
 
     def sent(self, seq: int) -> None:
-        """A new attempt at `seq`: an earlier rejection of it no longer answers for it."""
+        """A new attempt at `seq`: nothing seen of it before answers for it. A result of the same seq may be
+        another incarnation's (the scene deleted and created again, its seqs counted from 0), and a repeat of an
+        applied seq is published again by the server, so a true repeat still gets its answer."""
         with self.cond:
             self.rejected.pop(seq, None)
+            self.by_seq.pop(seq, None)
 
     def wait(self, seq: int, timeout: float, *, exists: bool = False) -> ObservationResult | ObservationError | None:
         """The result of `seq`, else its rejection, once either is here; with `exists` (the scene is known to be
@@ -240,7 +243,8 @@ class ZenohBeliefClient:
         self._queriers: OrderedDict[str, zenoh.Querier] = OrderedDict()
         self._publishers: OrderedDict[str, zenoh.Publisher] = OrderedDict()
         self._logs: dict[str, _BeliefLog] = {}
-        self._watchers: dict[str, list[zenoh.Subscriber[Any]]] = {}  # scene -> its belief and errors subscribers
+        # scene -> its belief and errors subscribers; least recently watched ones beyond _MAX_DECLARED are dropped
+        self._watchers: OrderedDict[str, list[zenoh.Subscriber[Any]]] = OrderedDict()
 
     @property
     def session(self) -> zenoh.Session:
@@ -442,18 +446,25 @@ class ZenohBeliefClient:
         """Start remembering the scene's beliefs and rejections (idempotent); wait_for_belief reads them."""
         with self._lock:
             if scene_id in self._watchers:
+                self._watchers.move_to_end(scene_id)
                 return
             belief_log = self._logs.setdefault(scene_id, _BeliefLog())
         subscriptions = [
             self.subscribe_belief(scene_id, belief_log.add),
             self.subscribe_errors(scene_id, belief_log.reject),
         ]
+        stale: list[zenoh.Subscriber[Any]] = []
         with self._lock:
             if scene_id in self._watchers:
-                for subscription in subscriptions:
-                    subscription.close()
-                return
-            self._watchers[scene_id] = [s._subscriber for s in subscriptions]
+                stale = [s._subscriber for s in subscriptions]
+            else:
+                self._watchers[scene_id] = [s._subscriber for s in subscriptions]
+            while len(self._watchers) > _MAX_DECLARED:  # a robot making a scene per task stays bounded
+                old, subscribers = self._watchers.popitem(last=False)
+                self._logs.pop(old, None)
+                stale += subscribers
+        for subscriber in stale:
+            BeliefSubscription(subscriber).close()
 
     def unwatch(self, scene_id: str) -> None:
         """Stop remembering the scene's beliefs and rejections (and forget those remembered)."""

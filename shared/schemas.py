@@ -248,18 +248,19 @@ class VoxelGrid(BaseModel):
     def _contents(self) -> VoxelGrid:
         if (self.indices is None) == (self.packed is None):
             raise _fail("invalid_grid", "a VoxelGrid has exactly one of 'indices' or 'packed'")
+        with np.errstate(over="ignore"):
+            far = np.asarray(self.origin) + np.asarray(self.shape) * self.voxel_size
+        if not np.isfinite(far).all():
+            raise _fail("non_finite", f"the grid's far corner origin + shape·voxel_size is not finite: {far.tolist()}")
         with _wire():
-            if self.indices is not None:
-                codec.indices_to_dense(np.asarray(self.indices, dtype=np.int64).reshape(-1, 3), self.shape)
-            else:
-                codec.unpack_bits(self.packed, self.shape)
+            self.to_dense()
         return self
 
     def to_dense(self) -> np.ndarray:
         """The grid as a (X, Y, Z) bool array."""
         if self.packed is not None:
             return codec.unpack_bits(self.packed, self.shape)
-        return codec.indices_to_dense(np.asarray(self.indices, dtype=np.int64).reshape(-1, 3), self.shape)
+        return codec.indices_to_dense(self.indices, self.shape)
 
     def frame(self) -> Frame:
         """Where the grid sits in the world."""
@@ -375,8 +376,8 @@ class CameraPose(BaseModel):
         return value
 
 
-def _image_side(value: Any) -> Any:
-    if isinstance(value, int) and value > MAX_IMAGE_SIDE:
+def _image_side(value: int) -> int:
+    if value > MAX_IMAGE_SIDE:
         raise _fail("too_large_request", f"{value} pixels, at most {MAX_IMAGE_SIDE}")
     return value
 
@@ -402,7 +403,7 @@ class DepthImage(BaseModel):
     cy: FiniteFloat
     camera_pose: CameraPose
 
-    _sides = field_validator("width", "height", mode="before")(_image_side)
+    _sides = field_validator("width", "height")(_image_side)  # after coercion: "5000" and 5000.0 count too
 
     @model_validator(mode="after")
     def _size(self) -> DepthImage:
@@ -681,7 +682,10 @@ class Observation(BaseModel):
     )
 
     @model_validator(mode="after")
-    def _true_contacts(self) -> Observation:
+    def _contacts(self) -> Observation:
+        empty = [i for i, c in enumerate(self.contacts) if len(c) == 0]
+        if empty:  # a contact is felt somewhere on the robot: with no robot there, nothing could explain it
+            raise _fail("invalid_points", f"contacts {empty} hold no points: a contact is the robot's occupancy")
         if self.true_contacts is not None and len(self.true_contacts) != len(self.contacts):
             raise _fail(
                 "invalid_request",

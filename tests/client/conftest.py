@@ -111,8 +111,8 @@ class FakeService:
                 return s["results"][obs.seq]
             if s["results"] and obs.seq <= max(s["results"]):
                 raise SeqConflict(f"stale seq {obs.seq}")
-            if any(len(p) == 0 for p in obs.contacts):
-                raise InvalidInput("empty contact", code="invalid_points")
+            if any(p.to_array()[:, 0].max() >= REFUSED_X for p in obs.contacts):  # a valid body the engine refuses
+                raise InvalidInput("contact beyond the workspace", code="invalid_request")
             s["version"] += 1
             n = s["req"].num_particles
             result = ObservationResult(
@@ -167,6 +167,9 @@ class FakeService:
             for c in req.candidates
         ]
         return InformationGainResult(scene_id=scene_id, belief_version=s["version"], candidates=gains)
+
+
+REFUSED_X = 100.0  # the fake refuses a contact with a point this far out, as the engine refuses what it cannot use
 
 
 def view_create(scene_id: str | None = "s1", particles: int = 3) -> dict:

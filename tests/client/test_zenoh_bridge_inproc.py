@@ -129,6 +129,18 @@ def test_observe_returns_the_result_and_repeats_are_republished(zc, fake_service
     assert fake_service.get_scene("s1").belief_version == 1
 
 
+def test_a_scene_made_again_answers_its_own_seqs_not_the_old_ones(zc, fake_service, make_create):
+    """A robot that deletes a scene (over HTTP), makes it again and counts its seqs from 0 again gets the new
+    scene's results, not the ones the client remembered of the old scene's same seqs."""
+    zc.create_scene(make_create("s1"))
+    assert zc.observe("s1", _obs(0)).particles_after == 3
+    fake_service.delete_scene("s1")
+    zc.create_scene(make_create("s1", particles=7))
+    again = zc.observe("s1", _obs(0, contacts=2))
+    assert again.particles_after == 7 and len(again.assignments) == 2
+    assert fake_service.calls.count("observe:0") == 2
+
+
 def test_bad_observations_are_counted_and_never_stop_the_subscriber(zc, bridge, fake_service, make_create):
     zc.create_scene(make_create("s1"))
     zc.observe("s1", _obs(3))
@@ -282,9 +294,12 @@ def test_declared_entities_stay_bounded(zc, make_create, monkeypatch):
         assert zc.get_scene(f"b{k}").scene_id == f"b{k}"
         zc.observe(f"b{k}", _obs(1))
     assert len(zc._queriers) <= 3 and len(zc._publishers) <= 3
+    assert list(zc._watchers) == list(zc._logs) == ["b3", "b4", "b5"]  # with their subscribers
     assert zc.get_scene("b0").belief_version == 1  # an evicted querier is simply declared again
+    assert zc.observe("b0", _obs(2)).belief_version == 2  # and an evicted watch is started again
+    assert list(zc._watchers) == ["b4", "b5", "b0"]
     zc.unwatch("b0")
-    assert "b0" not in zc._watchers
+    assert "b0" not in zc._watchers and "b0" not in zc._logs
 
 
 def _wait_for(items: list, n: int) -> list:
@@ -312,6 +327,7 @@ def test_rejections_are_published_with_the_error_body_and_the_seq(fake_service, 
         cases = [
             (json.dumps(_obs(2)).encode(), 2, "stale_seq"),
             (json.dumps({"seq": 4, "free": [], "contacts": [{"points": []}]}).encode(), 4, "invalid_points"),
+            (json.dumps({"seq": 6, "contacts": [{"points": [[100.0, 0.0, 0.0]]}]}).encode(), 6, "invalid_request"),
             (b"\xff not json", None, "invalid_json"),
             (json.dumps({"seq": -1}).encode(), -1, "invalid_request"),
             (json.dumps({**_obs(5), "free": [{"points": [[0.0, 0.0, 0.0]] * 200}]}).encode(), 5, "payload_too_large"),
@@ -362,9 +378,9 @@ def test_observe_raises_what_the_service_raised(zc, fake_service, make_create):
     with pytest.raises(SeqConflict) as stale:
         zc.observe("s1", _obs(2))
     assert stale.value.code == "stale_seq"
-    with pytest.raises(InvalidInput) as empty:
-        zc.observe("s1", {"seq": 4, "contacts": [{"points": []}]})
-    assert empty.value.code == "invalid_points"
+    with pytest.raises(InvalidInput) as refused:
+        zc.observe("s1", {"seq": 4, "contacts": [{"points": [[100.0, 0.0, 0.0]]}]})  # conftest's REFUSED_X
+    assert refused.value.code == "invalid_request"
     # a rejection answers for its attempt only: the same seq sent again, valid this time, is applied
     assert zc.observe("s1", _obs(4)).belief_version == 2
 

@@ -213,6 +213,9 @@ def test_public_names() -> None:
     [
         (grid_body(indices=[[4, 0, 0]]), "invalid_grid"),
         (grid_body(indices=[[0, -1, 0]]), "invalid_grid"),
+        (grid_body(indices=[[2**70, 0, 0]]), "invalid_grid"),  # beyond int64
+        (grid_body(indices=[[2**63, 0, 0]]), "invalid_grid"),  # uint64 only
+        (grid_body(origin=[1.7e308, 0, 0], voxel_size=1e307), "non_finite"),  # its far corner overflows
         (grid_body(shape=(0, 4, 4)), "invalid_shape"),
         (grid_body(shape=(4, 4, 257)), "invalid_shape"),
         (grid_body(shape=(4, 4)), "invalid_shape"),
@@ -293,6 +296,8 @@ def test_depth_route_rejections() -> None:
     image = dict(body["depth_image"])
     assert code(S.DepthImage, {**image, "width": 9}) == "invalid_shape"
     assert code(S.DepthImage, {**image, "width": limits.MAX_IMAGE_SIDE + 1}) == "too_large_request"
+    for side in (str(limits.MAX_IMAGE_SIDE + 1), float(limits.MAX_IMAGE_SIDE + 1)):  # coerced, then bounded
+        assert code(S.DepthImage, {**image, "height": side}) == "too_large_request"
     assert code(S.DepthImage, {**image, "fx": 0}) == "invalid_grid"
     assert code(S.DepthImage, {**image, "cx": float("nan")}) == "non_finite"
     assert code(S.DepthImage, {**image, "camera_pose": {"position": [0, 0, 0], "quaternion_xyzw": [0, 0, 0, 0]}}) == (
@@ -313,6 +318,9 @@ def test_observation_bounds() -> None:
     assert code(S.Observation, {"seq": 1, "contacts": [point], "true_contacts": []}) == "invalid_request"
     assert code(S.Observation, {"seq": 1, "free": [{"points": [[0, float("nan"), 0]]}]}) == "non_finite"
     assert code(S.Observation, {"seq": 1, "free": [{"b64": "AAAA"}]}) == "invalid_points"
+    assert code(S.Observation, {"seq": 1, "contacts": [point, {"points": []}]}) == "invalid_points"
+    assert code(S.Observation, {"seq": 1, "contacts": [{"b64": ""}]}) == "invalid_points"
+    assert S.Observation.model_validate({"seq": 1, "free": [{"points": []}]}).free[0].to_array().shape == (0, 3)
 
 
 def test_points_limit_is_checked_before_the_items() -> None:
