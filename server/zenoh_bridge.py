@@ -117,6 +117,8 @@ def _parse(model: type[M], payload: bytes) -> M:
         raise InvalidInput(f"malformed JSON at byte {err.pos}: {err.msg}", code="invalid_json") from None
     except ValueError as err:  # bytes that are not UTF-8
         raise InvalidInput(f"unreadable body: {err}", code="invalid_json") from None
+    except RecursionError:  # nested deeper than the interpreter recurses
+        raise InvalidInput("JSON nested too deeply", code="invalid_json") from None
     return _validate(model, data, "body")
 
 
@@ -337,7 +339,11 @@ class ZenohBridge:
                 payload = queue.popleft()
                 self._pending -= 1
                 self._pending_bytes -= len(payload)
-            self._apply(scene_id, payload)
+            try:
+                self._apply(scene_id, payload)
+            except Exception:  # a bug there must not leave the scene marked draining, its queue never read again
+                log.exception("observation for %s failed", scene_id)
+                self._reject(scene_id, _leading_seq(payload), ClaspError("internal server error"))
 
     def _reject_oversize(self, scene_id: str, size: int, head: bytes) -> None:
         self._count("decode_errors")
@@ -499,7 +505,7 @@ def _seq_of(payload: bytes) -> int | None:
     """The top-level integer `seq` of a payload that is JSON but not a valid Observation, else None."""
     try:
         data = json.loads(payload)
-    except ValueError:
+    except (ValueError, RecursionError):
         return None
     seq = data.get("seq") if isinstance(data, dict) else None
     return seq if isinstance(seq, int) and not isinstance(seq, bool) else None

@@ -88,7 +88,12 @@ def test_raw_bad_payloads_get_reply_err_bodies(bridge, zenoh_endpoint, fake_serv
     fake_service.create_scene(SceneCreate.model_validate(make_create("s1")))
     with zenoh.open(client_config(connect=[zenoh_endpoint])) as session:
         key = keys.query_key("s1", "likelihood")
-        for payload, code in ((b"{not json", "invalid_json"), (b'{"objects": []}', "invalid_request")):
+        deep = b"[" * 5000 + b"]" * 5000  # nested deeper than the interpreter recurses
+        for payload, code in (
+            (b"{not json", "invalid_json"),
+            (deep, "invalid_json"),
+            (b'{"objects": []}', "invalid_request"),
+        ):
             bodies = _err_bodies(session, key, payload)
             assert len(bodies) == 1 and bodies[0]["code"] == code and bodies[0]["message"]
         wild = _err_bodies(session, "clasp/scenes/*/info")
@@ -326,6 +331,7 @@ def test_rejections_are_published_with_the_error_body_and_the_seq(fake_service, 
         key = keys.observations_key("s1")
         cases = [
             (json.dumps(_obs(2)).encode(), 2, "stale_seq"),
+            (b'{"seq": 7, "free": ' + b"[" * 1000 + b"]" * 1000 + b"}", None, "invalid_json"),  # the later ones apply
             (json.dumps({"seq": 4, "free": [], "contacts": [{"points": []}]}).encode(), 4, "invalid_points"),
             (json.dumps({"seq": 6, "contacts": [{"points": [[100.0, 0.0, 0.0]]}]}).encode(), 6, "invalid_request"),
             (b"\xff not json", None, "invalid_json"),
