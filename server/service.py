@@ -42,7 +42,7 @@ from shared.errors import (
 )
 from shared.geometry import DEFAULT_VOXEL_SIZE, Frame, object_view
 from shared.keys import new_scene_id
-from shared.limits import MAX_SEED
+from shared.limits import MAX_CONTACTS, MAX_SEED
 from shared.schemas import (
     CandidateGain,
     InformationGainRequest,
@@ -315,6 +315,14 @@ class BeliefService:
                     f"seq {obs.seq} was never applied and is not above the last applied seq {last}",
                     detail={"seq": obs.seq, "last_seq": last},
                 )
+            held = scene.current().contacts
+            if held + len(obs.contacts) > MAX_CONTACTS:  # each is kept for good, and read by every later update
+                self._count_rejected("invalid")
+                raise InvalidInput(
+                    f"the scene holds {held} contacts; {len(obs.contacts)} more would pass {MAX_CONTACTS}",
+                    code="too_large_request",
+                    detail={"contacts": held, "limit": MAX_CONTACTS},
+                )
             free = [p.to_array() for p in obs.free]
             contacts = [p.to_array() for p in obs.contacts]
             true_contacts = [p.to_array() for p in obs.true_contacts] if obs.true_contacts is not None else None
@@ -511,6 +519,7 @@ class BeliefService:
                 particles_alive=int(belief.particles_alive),
                 observations=len(scene.results),
                 belief_version=int(belief.version),
+                contacts=belief.contacts,
                 objects=[
                     SceneObject.from_frame(oid, fr).model_copy(update={"model": name, "projection": own})
                     for (oid, fr), name, own in zip(scene.frames, scene.request.object_models(), settings, strict=True)

@@ -151,7 +151,12 @@ def frame_around(
 
 @dataclass(frozen=True)
 class Camera:
-    """A pinhole camera. Optical frame: z forward, x right, y down. Pose is camera-to-world."""
+    """A pinhole camera. Optical frame: z forward, x right, y down. Pose is camera-to-world.
+
+    Pixel u spans [u, u + 1) of the image plane, so its centre is at u + 0.5 and cx, cy are measured from the
+    image's corner (a centred principal point is cx = width / 2). ROS CameraInfo and OpenCV put pixel centres at
+    integer coordinates: from their intrinsics, pass cx + 0.5 and cy + 0.5.
+    """
 
     width: int
     height: int

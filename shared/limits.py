@@ -10,7 +10,9 @@ name                           value      bounds
 MIN_GRID_AXIS / MAX_GRID_AXIS  1 / 256    each axis of a VoxelGrid shape (the networks use 64)
 MAX_INDICES                    2**21      entries of a VoxelGrid's ``indices`` list (a full 128³ block)
 MAX_POINTS                     1,000,000  points in one PointSet (a 64³ grid's centres are 262,144)
-MAX_POINT_SETS                 1,024      ``free`` point sets, and separately ``contacts``, per Observation
+MAX_POINT_SETS                 1,024      ``free`` point sets per Observation
+MAX_CONTACTS                   256        contacts of a scene, over all its observations (each is kept for good:
+                                          a packed grid per object, and every later update reads them all)
 MAX_CANDIDATES                 256        candidates per information-gain request
 MAX_WAYPOINTS                  256        waypoints per candidate
 MAX_OBJECTS                    16         objects per scene (creation and likelihood requests)
@@ -32,6 +34,7 @@ MAX_GRID_AXIS = 256
 MAX_INDICES = 2**21
 MAX_POINTS = 1_000_000
 MAX_POINT_SETS = 1024
+MAX_CONTACTS = 256
 MAX_CANDIDATES = 256
 MAX_WAYPOINTS = 256
 MAX_OBJECTS = 16

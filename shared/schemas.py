@@ -38,6 +38,7 @@ from shared.geometry import DEFAULT_VOXEL_SIZE, Camera, Frame
 from shared.keys import validate_scene_id
 from shared.limits import (
     MAX_CANDIDATES,
+    MAX_CONTACTS,
     MAX_IMAGE_SIDE,
     MAX_INDICES,
     MAX_NAME_LENGTH,
@@ -388,6 +389,9 @@ ImageSide = Annotated[int, Field(ge=1)]
 class DepthImage(BaseModel):
     """A pinhole depth image: ``b64`` is float32 metres along the optical axis, row-major (height × width).
 
+    ``cx``, ``cy`` are measured from the image's corner, pixel centres at u + 0.5 (`shared.geometry.Camera`): from
+    ROS CameraInfo or OpenCV intrinsics, whose pixel centres are integers, send cx + 0.5 and cy + 0.5.
+
     Non-finite values are allowed, as in ROS REP 117: +inf means no return (the ray saw through everything up to
     its range, so it carves free space); NaN, -inf and values ≤ 0 mean an invalid pixel (nothing known).
     """
@@ -630,6 +634,7 @@ class SceneSummary(BaseModel):
     belief_version: int
     objects: list[SceneObject]
     projection: dict[str, Any] = Field(default_factory=dict)
+    contacts: int = Field(0, description="contacts felt so far, over every observation (at most MAX_CONTACTS)")
     created_at: datetime | None = None
     owner: str | None = Field(None, description="Zenoh id of the server holding the scene (None: Zenoh is off)")
 
@@ -677,9 +682,8 @@ class Observation(BaseModel):
     contacts: list[PointSet] = Field(default_factory=list)
     true_contacts: list[PointSet] | None = None
 
-    _limits = field_validator("free", "contacts", "true_contacts", mode="before")(
-        _max_items(MAX_POINT_SETS, "point sets")
-    )
+    _limit_free = field_validator("free", mode="before")(_max_items(MAX_POINT_SETS, "point sets"))
+    _limit_contacts = field_validator("contacts", "true_contacts", mode="before")(_max_items(MAX_CONTACTS, "contacts"))
 
     @model_validator(mode="after")
     def _contacts(self) -> Observation:

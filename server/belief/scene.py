@@ -344,6 +344,11 @@ class SceneBelief:
     def particles_alive(self) -> int:
         return int(self._state.valid.sum())
 
+    @property
+    def contacts(self) -> int:
+        """Contacts felt so far, over every observation."""
+        return int(self._state.assign.shape[0])
+
     def _decoded(self) -> tuple[np.ndarray, list[np.ndarray]]:
         """(P,) particle indices and per object (P, V/8) packed thresholded grids, cached per belief version."""
         if self._cache is not None and self._cache[0] == self.version:

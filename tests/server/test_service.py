@@ -78,6 +78,7 @@ class FakeBelief:
         self.rng = np.random.default_rng(seed)
         self.z = self.rng.normal(size=(num_particles, 3))
         self.version = 0
+        self.contacts = 0
         self.settings = [{"lr": 0.1} if settings is None else s.asdict() for s in (settings or objects)]
         self.occupied_counts = [int(o.known_occupied.sum()) for o in objects]
         self.free_counts = [int(o.known_free.sum()) for o in objects]
@@ -110,6 +111,7 @@ class FakeBelief:
         keep = self.z[:, 0] + noise >= (pts[:, 0].mean() if len(pts) else -np.inf)
         self.z = self.z[keep]
         self.version += 1
+        self.contacts += len(contacts)
         return {"particles_before": before, "particles_after": len(self.z), "projections_failed": int((~keep).sum())}
 
     def samples(self, n: int) -> list[tuple[int, dict[str, np.ndarray]]]:
@@ -137,6 +139,7 @@ class FakeBelief:
             "rng": self.rng.bit_generator.state,
             "z": self.z,
             "version": self.version,
+            "contacts": self.contacts,
             "settings": self.settings,
             "occ": self.occupied_counts,
         }
@@ -153,6 +156,7 @@ class FakeBelief:
         self.rng.bit_generator.state = state["rng"]
         self.z = np.array(state["z"])
         self.version = state["version"]
+        self.contacts = state["contacts"]
         self.settings = list(state["settings"])
         self.occupied_counts = list(state["occ"])
         return self
@@ -318,6 +322,23 @@ def test_failed_update_changes_nothing(make) -> None:
     assert after["rng"] == before[1]["rng"] and np.array_equal(after["z"], before[1]["z"])
     # the seq was not consumed: it can be applied now
     assert svc.observe("s1", _obs(2)).seq == 2
+
+
+def test_a_scene_holds_at_most_max_contacts(make, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every contact is kept and read by each later update: a scene's total is bounded as one request's is."""
+    monkeypatch.setattr(service_mod, "MAX_CONTACTS", 3)
+    svc = make()
+    svc.create_scene(_create())
+    touch = PointSet(points=[(0.0, 0.0, 0.0)])
+    svc.observe("s1", Observation(seq=1, contacts=[touch, touch]))
+    before = svc.get_scene("s1")
+    assert before.contacts == 2
+    with pytest.raises(InvalidInput) as err:
+        svc.observe("s1", Observation(seq=2, contacts=[touch, touch]))
+    assert err.value.code == "too_large_request" and err.value.detail == {"contacts": 2, "limit": 3}
+    assert svc.get_scene("s1") == before  # nothing applied, and the seq is still free
+    assert svc.observe("s1", Observation(seq=2, contacts=[touch])).seq == 2
+    assert svc.get_scene("s1").contacts == 3
 
 
 def test_store_failure_is_not_acknowledged(make, monkeypatch: pytest.MonkeyPatch) -> None:
