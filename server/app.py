@@ -113,6 +113,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         with ExitStack() as stack:
+            app.state.updates = anyio.CapacityLimiter(settings.max_concurrent_updates)  # see http.observe
             app.state.service = await anyio.to_thread.run_sync(_start, settings, metrics, stack)
             try:
                 yield

@@ -21,6 +21,7 @@ import logging
 import time
 from typing import Annotated, Any
 
+import anyio
 from fastapi import APIRouter, Depends, FastAPI, Path, Query, Request, Response, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
@@ -68,7 +69,7 @@ log = logging.getLogger(__name__)
 # dependencies ---------------------------------------------------------------------------------------------------
 
 
-def get_service(request: Request) -> Facade:
+async def get_service(request: Request) -> Facade:
     """The app's service, or 503 while it is starting or stopping."""
     service: Facade | None = getattr(request.app.state, "service", None)
     if service is None or not service.ready():
@@ -83,7 +84,7 @@ def get_metrics(request: Request) -> ServiceMetrics:
 _bearer = HTTPBearer(auto_error=False, description="required when the server runs with CLASP_API_TOKEN")
 
 
-def bearer(credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> None:
+async def bearer(credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> None:
     """Documents the bearer scheme in OpenAPI; the `_Gate` middleware enforces it before the body is read."""
 
 
@@ -183,9 +184,16 @@ def delete_scene(scene_id: SceneId, service: ServiceDep) -> Response:
     tags=["observations"],
     responses={409: {"model": ErrorBody, "description": "seq never applied and not above the last (stale_seq)"}},
 )
-def observe(scene_id: SceneId, obs: Observation, service: ServiceDep) -> ObservationResult:
-    """Apply one observation; a repeated seq returns its stored result. Acknowledged only once durable."""
-    return service.observe(scene_id, obs)
+async def observe(scene_id: SceneId, obs: Observation, service: ServiceDep, request: Request) -> ObservationResult:
+    """Apply one observation; a repeated seq returns its stored result. Acknowledged only once durable.
+
+    503 `overloaded` when `max_queued_updates` observations already wait for their turn: resend later."""
+    # updates run in threads of their own limiter, so those waiting on a scene's lock or for a projection slot hold
+    # none of the threads that reads run in, and the waiting ones are bounded as the Zenoh bridge's queue is
+    turns: anyio.CapacityLimiter = request.app.state.updates
+    if turns.statistics().tasks_waiting >= request.app.state.settings.max_queued_updates:
+        raise Unavailable("too many observations wait for their turn; resend later", code="overloaded")
+    return await anyio.to_thread.run_sync(service.observe, scene_id, obs, limiter=turns)
 
 
 @v1.get("/scenes/{scene_id}/samples", response_model=Samples, tags=["queries"])

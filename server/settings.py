@@ -51,6 +51,9 @@ class Settings(BaseSettings):
     max_concurrent_updates: int = Field(
         2, ge=1, description="updates projecting at once (each holds hundreds of MB of activations); others queue"
     )
+    max_queued_updates: int = Field(
+        64, ge=0, description="HTTP observations waiting for their turn; one more is refused (503 overloaded)"
+    )
 
     # Zenoh
     zenoh_enabled: bool = Field(True, description="start the Zenoh bridge beside HTTP")

@@ -494,6 +494,42 @@ def test_update_runs_off_the_event_loop(api: httpx.Client, bodies: Any) -> None:
     assert worst < max(0.25, 0.5 * seconds), f"a read took {worst:.2f}s during a {seconds:.2f}s update"
 
 
+def test_waiting_observations_are_bounded_and_hold_no_thread_reads_need(launch: Any, bodies: Any) -> None:
+    """One projection at a time and two waiting: of many observations sent at once, those beyond are refused at
+    once (503 overloaded) with nothing applied, and reads answer throughout. Before, every waiting observation held
+    one of the 40 threads reads run in, so a robot's backlog stalled every planner's query."""
+    server = launch(CLASP_MAX_CONCURRENT_UPDATES="1", CLASP_MAX_QUEUED_UPDATES="2")
+    n = 48  # more than the 40 threads
+    with server.client() as api:
+        for i in range(n):
+            assert api.post("/v1/scenes", json=bodies.box_scene(f"q{i}", particles=3, steps=60)).status_code == 201
+        answers: dict[int, httpx.Response] = {}
+
+        def send(i: int) -> None:
+            with server.client() as own:
+                answers[i] = own.post(f"/v1/scenes/q{i}/observations", json=bodies.sweep(1))
+
+        threads = [threading.Thread(target=send, args=(i,)) for i in range(n)]
+        for t in threads:
+            t.start()
+        worst = 0.0
+        while any(t.is_alive() for t in threads):
+            started = time.perf_counter()
+            assert api.get("/v1/scenes/q0").status_code == 200
+            worst = max(worst, time.perf_counter() - started)
+            time.sleep(0.05)
+        for t in threads:
+            t.join(300)
+        codes = sorted((r.status_code, r.json().get("code")) for r in answers.values())
+        refused = [i for i, r in answers.items() if r.status_code == 503]
+        assert {c for c in codes if c[0] != 200} == {(503, "overloaded")}, codes
+        assert 1 <= len(refused) <= n - 3, codes  # one ran at once and two waited, so at least three were applied
+        assert all(api.get(f"/v1/scenes/q{i}").json()["observations"] == 0 for i in refused)
+        seconds = min(r.json()["seconds"] for r in answers.values() if r.status_code == 200)
+        # a read that waited for a thread would wait out the backlog beyond 40, several updates long
+        assert worst < max(1.0, 2 * seconds), f"a read took {worst:.2f}s while {seconds:.2f}s updates waited"
+
+
 def test_schemathesis_finds_no_5xx_and_no_schema_violation(http_server: Any, bodies: Any, tmp_path: Path) -> None:
     """Property-based requests from /openapi.json: bounded in examples and time (about a minute at most).
 
