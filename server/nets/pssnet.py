@@ -60,6 +60,11 @@ class PSSNetConfig:
     logvar_max: float = 4.0
     extra: dict = field(default_factory=dict)  # free-form notes carried into checkpoints
 
+    def __post_init__(self) -> None:
+        # the box part is read as 8 corners × 3 (`box_extents`); any other size loads, then fails at the first decode
+        if self.box_size not in (0, 24) or self.box_size >= self.latent_size:
+            raise ValueError(f"box_size must be 0 or 24 and below latent_size {self.latent_size}, got {self.box_size}")
+
     @property
     def feature_size(self) -> int:
         return self.latent_size - self.box_size

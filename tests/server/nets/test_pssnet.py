@@ -13,6 +13,7 @@ from server.nets.pssnet import (
     CONFIGS,
     OverlapUp,
     PSSNet,
+    PSSNetConfig,
     box_corners,
     box_extents,
     box_step,
@@ -109,6 +110,11 @@ def test_named_configs() -> None:
     assert 20e6 < n < 25e6  # the authors' ≈22.5M
     with pytest.raises(ValueError, match="unknown PSSNet config"):
         get_config("huge")
+    # a box size the decoder cannot read (its box is 8 corners × 3) is refused when the config is read, not at the
+    # first decode of a loaded model
+    for box_size in (12, 200):
+        with pytest.raises(ValueError, match="box_size"):
+            PSSNetConfig.from_dict({**get_config("tiny").to_dict(), "box_size": box_size})
 
 
 def test_surface_weight_adds_the_seen_surface_voxels_loss_again(batch) -> None:
