@@ -103,6 +103,7 @@ class Peers:
             self._declared.append(
                 session.declare_queryable(keys.all_peer_queries_key(name, self._prefix), self._on_peer_query)
             )
+        self._yield_restored()
         self.sync()
         service.create_guard, service.create_release = self.claim, self.release
         service.owner = self.zid
@@ -174,6 +175,26 @@ class Peers:
                 if zid in self._servers and self._seen.get(scene_id) == zid and scene_id not in self._owners:
                     del self._seen[scene_id]
 
+    def _yield_restored(self) -> None:
+        """Before this server takes back the tokens of the scenes it restored: one whose id another server holds
+        now (created there while this one was down) is withdrawn, stored but not served, since two owners would
+        each apply updates to their own copy. Owner tokens that have not reached this session yet are missed."""
+        held = set(self._service.scene_ids())
+        if not held:
+            return
+        taken: dict[str, str] = {}
+        for reply in self._session.liveliness().get(keys.all_owners_key(self._prefix), timeout=self._timeout):
+            if reply.ok is None:
+                continue
+            try:
+                scene_id, zid = keys.parse_owner_key(str(reply.ok.key_expr), self._prefix)
+            except ClaspError:
+                continue
+            if scene_id in held and zid != self.zid:
+                taken[scene_id] = zid
+        for scene_id, zid in taken.items():
+            self._service.withdraw(scene_id, f"server {zid} took its id while this server was down")
+
     def owner_of(self, scene_id: str) -> str | None:
         """The zid holding the scene's token (this server's first), or None when nobody does."""
         with self._lock:
@@ -224,6 +245,8 @@ class Peers:
     def claim(self, scene_id: str) -> None:
         """The facade's create guard: refuse an id held (or last seen) elsewhere, else claim it with our token."""
         with self._lock:
+            if scene_id in self._claims:  # a creation of it is in progress here: one claim has one creation
+                raise SceneExists(f"scene {scene_id!r} is being created on this server")
             others = self._owners.get(scene_id, set()) - {self.zid}
             seen = self._seen.get(scene_id)
         if others or seen:

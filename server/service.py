@@ -277,6 +277,19 @@ class BeliefService:
             count = len(self._scenes)
         return ServerList(servers=[ServerInfo(http_url=self._settings.public_url, scenes=count, local=True)])
 
+    def withdraw(self, scene_id: str, reason: str) -> None:
+        """Stop serving a restored scene, keeping it stored: answered 503 scene_unavailable with `reason`, and
+        deleted only when asked (server/peers.py: another server took its id while this one was down)."""
+        with self._lock:
+            if self._scenes.pop(scene_id, None) is None:
+                return
+            self._unavailable[scene_id] = reason
+            count = len(self._scenes)
+        log.error("scene %s not served: %s", scene_id, reason)
+        if self._metrics:
+            self._metrics.on_delete(scene_id)
+            self._metrics.set_scene_count(count)
+
     def delete_scene(self, scene_id: str) -> None:
         """Forget a scene everywhere; waits for an update in flight on it so the store never sees it half-gone."""
         with self._lock:
@@ -343,10 +356,10 @@ class BeliefService:
             self._store.record_observation(
                 scene_id, obs.seq, obs.model_dump_json(), result_json, int(work.version), _state(work)
             )
-            with scene.lock:
+            with scene.lock:  # one step, so a summary never shows the new belief with the old count of updates
                 scene.belief = work
-            scene.results[obs.seq] = result_json
-            scene.last_seq = obs.seq
+                scene.results[obs.seq] = result_json
+                scene.last_seq = obs.seq
             if self._metrics:
                 self._metrics.on_update(scene_id, seconds, result.particles_after, result.projections_failed)
             self._notify(result)  # under the update lock, so publications of one scene keep their order

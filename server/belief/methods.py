@@ -1,6 +1,7 @@
 """The measurement update of every method: CLASP, its ablations, and the paper appendix's baselines.
 
-- `clasp`: assign new contacts (§4.3), project every particle onto all constraints so far, drop failures;
+- `clasp`: assign new contacts (§4.3), and again an older one whose object's part of the CHS later free space
+  cleared; project every particle onto all constraints so far, drop failures;
 - `clasp_ignore_prior`: the same with L_prior removed;
 - `clasp_accept_failed`: the same, failed projections kept;
 - `clasp_no_disambiguation`: an ambiguous contact goes to every object some particle can explain it with;

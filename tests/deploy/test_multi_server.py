@@ -190,3 +190,38 @@ def test_three_servers_share_scenes_and_survive_a_kill(cluster: list[ServerProce
         _wait(all_unavailable, 5.0, "a stopped server's scenes answer 503 scene_unavailable")
         time.sleep(1.0)  # past the grace in which a vanished owner token might still be read as a deletion
         assert all_unavailable()
+
+
+@pytest.mark.timeout(300)
+def test_a_restored_scene_whose_id_was_taken_meanwhile_is_not_served_twice(tmp_path: Path) -> None:
+    """A server that comes back on its state directory after another one took one of its ids (made there once
+    that server, restarted too, no longer remembered the first) keeps its copy stored but serves only the new
+    owner's: two owners would each apply observations to their own belief."""
+    za, zb = free_port(), free_port()
+    a = start_serve(tmp_path / "a", tmp_path / "a.log", zport=za)
+    b = start_serve(tmp_path / "b", tmp_path / "b.log", zport=zb, connect=[f"tcp/127.0.0.1:{za}"])
+    world = BoxWorld.random(seed=1)
+    try:
+        with httpx.Client(timeout=60.0) as http:
+            _wait(lambda: len(http.get(f"{a.http_url}/v1/servers").json()["servers"]) == 2, 20, "A and B meet")
+            assert http.post(f"{a.http_url}/v1/scenes", json=world.create_body("S", **FAST)).status_code == 201
+            a.kill9()
+            b.stop()
+            b = start_serve(b.state_dir, tmp_path / "b2.log", port=b.port, zport=zb)
+            taken = http.post(f"{b.http_url}/v1/scenes", json=world.create_body("S", **FAST))
+            assert taken.status_code == 201
+            owner = taken.json()["owner"]
+            a = start_serve(a.state_dir, tmp_path / "a2.log", port=a.port, zport=za, connect=[f"tcp/127.0.0.1:{zb}"])
+            _wait(lambda: len(http.get(f"{a.http_url}/v1/servers").json()["servers"]) == 2, 20, "A is back")
+            for url in (a.http_url, b.http_url):
+                listed = [(s["scene_id"], s["owner"]) for s in http.get(f"{url}/v1/scenes").json()["scenes"]]
+                assert listed == [("S", owner)], (url, listed)
+            stale = http.get(f"{a.http_url}/v1/scenes/S")
+            assert stale.status_code == 503 and stale.json()["code"] == "scene_unavailable"
+            assert owner in stale.json()["message"]
+            script = world.script(1, contact_every=0)
+            assert http.post(f"{a.http_url}/v1/scenes/S/observations", json=script[0]).status_code == 503
+            assert http.post(f"{b.http_url}/v1/scenes/S/observations", json=script[0]).status_code == 200
+    finally:
+        a.stop()
+        b.stop()

@@ -1,0 +1,59 @@
+"""server.peers in one process: a real service (the untrained tiny network) on a real Zenoh session on loopback.
+
+The multi-server behaviour (several `clasp serve` processes, kill -9, restarts) is tests/deploy/test_multi_server.py.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from contextlib import ExitStack
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+from client.fake_driver import BoxWorld
+from client.local_server import free_port
+from client.zenoh_client import client_config
+from server.app import _start
+from server.metrics import ServiceMetrics
+from server.settings import Settings
+from shared import keys
+from shared.errors import SceneExists
+from shared.schemas import SceneCreate
+
+
+@pytest.fixture
+def server(tmp_path: Path) -> Iterator[tuple[Any, zenoh.Session]]:
+    """The facade HTTP serves (with its Peers) and another session on the same network."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = Settings(state_dir=tmp_path, models=["tiny"], zenoh_listen=[endpoint], torch_threads=1)
+    with ExitStack() as stack:
+        facade = _start(settings, ServiceMetrics(), stack)
+        with zenoh.open(client_config(connect=[endpoint])) as session:
+            yield facade, session
+
+
+def _owners(session: zenoh.Session, scene_id: str) -> list[str]:
+    replies = session.liveliness().get(keys.all_owners_key("clasp", scene_id), timeout=2.0)
+    return [keys.parse_owner_key(str(r.ok.key_expr))[1] for r in replies if r.ok is not None]
+
+
+def test_a_second_creation_of_an_id_being_created_here_is_refused_and_keeps_the_first_claim(server) -> None:
+    """Two creations of one id on one server shared one claim: the second, failing (here a projection setting
+    over the bound), released the id while the first was still building, and another server could then take it."""
+    facade, session = server
+    peers = facade.peers
+    peers.claim("S")  # a creation of S is in progress here: its belief is being built
+    over = BoxWorld.random(seed=1).create_body("S", projection={"max_steps": 10**6})
+    with pytest.raises(SceneExists, match="being created on this server"):
+        facade.create_scene(SceneCreate.model_validate(over))
+    peers.sync()
+    assert _owners(session, "S") == [peers.zid]
+    peers.release("S")
+    deadline = time.monotonic() + 5
+    while _owners(session, "S") and time.monotonic() < deadline:  # the withdrawal reaches the other session
+        time.sleep(0.05)
+    assert _owners(session, "S") == []
