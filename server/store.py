@@ -206,7 +206,15 @@ class _Transaction:
         return self.db
 
     def __exit__(self, exc_type: type[BaseException] | None, *_: object) -> None:
-        self.db.execute("COMMIT" if exc_type is None else "ROLLBACK")
+        if exc_type is not None:
+            self.db.execute("ROLLBACK")
+            return
+        try:
+            self.db.execute("COMMIT")
+        except sqlite3.Error:  # a full disk, say: the write is not acknowledged, and the next BEGIN must still work
+            if self.db.in_transaction:
+                self.db.execute("ROLLBACK")
+            raise
 
 
 # --- engine state <-> bytes -----------------------------------------------------------------------------------

@@ -89,6 +89,35 @@ def test_failed_record_leaves_nothing(tmp_path: Path) -> None:
         assert store.load("missing") is None
 
 
+class _FullDisk:
+    """The store's connection, whose next COMMIT fails as on a full disk (sqlite3.Connection takes no patches)."""
+
+    def __init__(self, db: sqlite3.Connection) -> None:
+        self.db, self.armed = db, True
+
+    def execute(self, sql: str, *args: object) -> sqlite3.Cursor:
+        if sql == "COMMIT" and self.armed:
+            self.armed = False
+            raise sqlite3.OperationalError("database or disk is full")
+        return self.db.execute(sql, *args)
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self.db, name)
+
+
+def test_a_failed_commit_is_rolled_back_and_the_store_goes_on(tmp_path: Path) -> None:
+    """Left open, the failed transaction made every later BEGIN fail until a restart."""
+    with SceneStore(tmp_path / "c.sqlite3") as store:
+        store.add_scene("a", "{}", 0, encode_state({"v": 0}))
+        store._db = _FullDisk(store._db)
+        with pytest.raises(sqlite3.OperationalError, match="full"):
+            store.record_observation("a", 1, "{}", "{}", 1, encode_state({"v": 1}))
+        store.record_observation("a", 2, "{}", "{}", 1, encode_state({"v": 2}))
+        a = store.load("a")
+        assert a is not None and [o.seq for o in a.observations] == [2] and decode_state(a.state) == {"v": 2}
+        store._db = store._db.db
+
+
 def test_one_server_per_state_dir(tmp_path: Path) -> None:
     path = tmp_path / "clasp.sqlite3"
     first = SceneStore(path)
