@@ -262,20 +262,20 @@ class Peers:
             raise SceneExists(f"scene {scene_id!r} already exists on another server")
         with self._lock:
             self._claims[scene_id] = time.monotonic()
-        self._declare_token(scene_id)
-        time.sleep(_CLAIM_SETTLE)
-        rivals = [
-            r.ok.key_expr
-            for r in self._session.liveliness().get(keys.all_owners_key(self._prefix, scene_id), timeout=self._timeout)
-            if r.ok is not None
-        ]
-        if any(keys.parse_owner_key(str(k), self._prefix)[1] != self.zid for k in rivals):
+        try:
+            self._declare_token(scene_id)
+            time.sleep(_CLAIM_SETTLE)
+            owners = self._session.liveliness().get(keys.all_owners_key(self._prefix, scene_id), timeout=self._timeout)
+            rivals = [r.ok.key_expr for r in owners if r.ok is not None]
+            if any(keys.parse_owner_key(str(k), self._prefix)[1] != self.zid for k in rivals):
+                raise SceneExists(f"scene {scene_id!r} is being created on another server at the same time")
+        except BaseException:  # refused, or the session failed: the claim goes at once, not after _CLAIM_TTL
             with self._lock:
                 self._claims.pop(scene_id, None)
                 token = self._tokens.pop(scene_id, None)
             if token is not None:
                 token.undeclare()
-            raise SceneExists(f"scene {scene_id!r} is being created on another server at the same time")
+            raise
 
     # answering other servers -------------------------------------------------------------------------------------
 

@@ -57,3 +57,38 @@ def test_a_second_creation_of_an_id_being_created_here_is_refused_and_keeps_the_
     while _owners(session, "S") and time.monotonic() < deadline:  # the withdrawal reaches the other session
         time.sleep(0.05)
     assert _owners(session, "S") == []
+
+
+class _LostSession:
+    """The server's session, whose liveliness queries fail as on a session that broke after the token went out."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+
+    def liveliness(self) -> Any:
+        real = self.session.liveliness()
+
+        class Liveliness:
+            declare_token = real.declare_token
+
+            def get(self, *_: object, **__: object) -> Any:
+                raise zenoh.ZError("session closed")
+
+        return Liveliness()
+
+
+def test_a_claim_whose_rival_check_fails_is_withdrawn_at_once(server) -> None:
+    """Otherwise the id stayed claimed, refused on every server, for the claim's 120 s lifetime."""
+    facade, session = server
+    peers = facade.peers
+    real, peers._session = peers._session, _LostSession(peers._session)
+    try:
+        with pytest.raises(zenoh.ZError):
+            peers.claim("S")
+    finally:
+        peers._session = real
+    deadline = time.monotonic() + 5
+    while _owners(session, "S") and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert _owners(session, "S") == []
+    peers.claim("S")  # and the id is free here too
