@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import threading
 import time
 from collections import OrderedDict
@@ -87,6 +88,16 @@ def config_from_file(path: Path | str) -> zenoh.Config:
     return conf
 
 
+def config_set(conf: zenoh.Config, key: str, value: Any) -> None:
+    """conf[key] = value; a value Zenoh refuses (an endpoint without its protocol, an unknown mode) is a
+    ValueError of one line, not Zenoh's Json5Err with its source locations."""
+    try:
+        conf.insert_json5(key, json.dumps(value))
+    except zenoh.ZError as exc:
+        reason = re.search(r'msg: "(.*?)(?: at /[^"]*)?"', str(exc))
+        raise ValueError(f"zenoh {key} {value!r}: {reason.group(1) if reason else exc}") from None
+
+
 def client_config(
     *,
     connect: Sequence[str] | None = None,
@@ -110,7 +121,7 @@ def client_config(
         ("scouting/multicast/enabled", scouting, False),
     ):
         if value is not None or defaults:
-            conf.insert_json5(key, json.dumps(default if value is None else value))
+            config_set(conf, key, default if value is None else value)
     return conf
 
 

@@ -7,7 +7,10 @@ lifespan's startup, so a server that answers at all has its scenes back.
 
 from __future__ import annotations
 
+import json
 import logging
+import re
+import socket
 from collections.abc import AsyncIterator
 from contextlib import ExitStack, asynccontextmanager
 from typing import Any
@@ -19,7 +22,7 @@ from server.http import install
 from server.metrics import ServiceMetrics
 from server.service import BeliefService, Facade
 from server.settings import Settings, get_settings
-from server.store import SceneStore
+from server.store import SceneStore, check_unclaimed
 from shared.errors import InvalidInput
 
 __all__ = ["create_app", "load_models"]
@@ -56,6 +59,41 @@ def load_models(settings: Settings) -> dict[str, Any]:
         loaded[name] = model
         log.info("loaded model %s", name)
     return loaded
+
+
+def preflight(settings: Settings) -> None:
+    """What would stop the server once its networks have loaded, checked first, as a ValueError of one line:
+    inside uvicorn's lifespan the same failure is a traceback in the log, after the wait for the networks."""
+    from server import models as registry
+
+    shipped = registry.shipped_models()
+    unknown = [n for n in settings.models if n not in shipped and n not in _UNTRAINED]
+    if unknown:
+        raise ValueError(f"no model {', '.join(unknown)}; shipped: {', '.join(shipped)}; untrained: tiny")
+    try:
+        check_unclaimed(settings.store_path)
+    except RuntimeError as exc:
+        raise ValueError(str(exc)) from None
+    listening = [("HTTP", f"tcp/{settings.host}:{settings.port}")]
+    if settings.zenoh_enabled:
+        from server.zenoh_bridge import zenoh_config
+
+        endpoints = json.loads(zenoh_config(settings).get_json("listen/endpoints"))  # ValueError: a refused value
+        listening += [("Zenoh", e) for e in endpoints] if isinstance(endpoints, list) else []
+    for what, endpoint in listening:
+        _check_free_port(what, endpoint)
+
+
+def _check_free_port(what: str, endpoint: str) -> None:
+    """A tcp endpoint that something else already listens on (another server, say) is refused now."""
+    m = re.fullmatch(r"tcp/\[?([^\]]*?)\]?:(\d+)", re.split(r"[?#]", endpoint)[0])
+    if m is None or int(m.group(2)) == 0:
+        return
+    host, port = m.group(1), int(m.group(2))
+    try:
+        socket.create_server((host, port), family=socket.AF_INET6 if ":" in host else socket.AF_INET).close()
+    except OSError as exc:
+        raise ValueError(f"{what} {endpoint}: {exc.strerror or exc}") from None
 
 
 def _bridge_class() -> type | None:

@@ -52,7 +52,7 @@ def serve(
     import uvicorn
     from pydantic import ValidationError
 
-    from server.app import create_app
+    from server.app import create_app, preflight
     from server.settings import Settings
 
     given = {
@@ -76,15 +76,13 @@ def serve(
         problems = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'settings'}: {e['msg']}" for e in exc.errors())
         typer.echo(f"clasp serve: {problems}", err=True)
         raise typer.Exit(2) from None
-    if settings.zenoh_enabled and settings.zenoh_config:  # a bad file says so now, not after the models load
-        from server.zenoh_bridge import zenoh_config as read_zenoh_config
-
-        try:
-            read_zenoh_config(settings)
-        except ValueError as exc:
-            typer.echo(f"clasp serve: --zenoh-config: {exc}", err=True)
-            raise typer.Exit(2) from None
-    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:  # a model, port, state directory or Zenoh setting it cannot use says so now, not after the models load
+        preflight(settings)
+    except ValueError as exc:
+        typer.echo(f"clasp serve: {exc}", err=True)
+        raise typer.Exit(2) from None
+    level = 5 if settings.log_level == "trace" else settings.log_level.upper()  # uvicorn's TRACE is below DEBUG
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     uvicorn.run(
         create_app(settings),
         host=settings.host,
@@ -134,6 +132,7 @@ def train(
     ),
     eval_shapes: int = typer.Option(1000, help="held-out shapes evaluated at the end (noise on, fixed seed)"),
     eval_only: bool = typer.Option(False, help="only recompute the held-out figures of <output>/<name> into its JSON"),
+    force: bool = typer.Option(False, "--force", help="replace an existing <output>/<name> (a shipped model, say)"),
 ) -> None:
     """Train a shape-completion network and write safetensors + JSON."""
     import json
@@ -148,6 +147,17 @@ def train(
         return
     if (minutes is None) == (steps is None):
         raise typer.BadParameter("give exactly one of --minutes or --steps")
+    from server.data import DATASETS
+    from server.nets import pssnet, vae_gan
+
+    if dataset not in DATASETS:
+        raise typer.BadParameter(f"one of {', '.join(DATASETS)}", param_hint="--dataset")
+    if network not in ("pssnet", "vae_gan"):
+        raise typer.BadParameter("pssnet or vae_gan", param_hint="--network")
+    try:
+        (vae_gan if network == "vae_gan" else pssnet).get_config(config)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--config") from None
     if init is not None and not (init.endswith(".safetensors") and Path(init).is_file()):
         raise typer.BadParameter(f"--init {init}: no such <dir>/<name>.safetensors")
     args = TrainArgs(
@@ -170,6 +180,9 @@ def train(
     )
     if output is not None:
         args.output = output
+    target = Path(args.output) / f"{args.name}.safetensors"
+    if target.exists() and not force:  # refused before training, not found out after an hour of it
+        raise typer.BadParameter(f"{target} exists; give another --name or --output, or --force to replace it")
     doc = run_training(args)
     typer.echo(f"wrote {args.output}/{args.name}.safetensors ({doc['steps']} steps, {doc['train_minutes']} min)")
 
@@ -185,6 +198,8 @@ def models(
     from server.models import load_model, shipped_models
 
     d = Path(weights_dir) if weights_dir else None
+    if d is not None and not d.is_dir():
+        raise typer.BadParameter(f"{d} is not a directory", param_hint="--weights-dir")
     rows = [load_model(n, d).summary() for n in shipped_models(d)]
     if json_output:
         typer.echo(json.dumps(rows, indent=2))
@@ -204,7 +219,7 @@ def models(
         "IoU best-of-10",
         "visible recall",
     ):
-        table.add_column(col)
+        table.add_column(col, no_wrap=col == "name")  # a name is what a user types: never cut
 
     def fmt(metrics: dict, key: str) -> str:
         v = metrics.get(key)
@@ -248,6 +263,10 @@ def _sim_config(object_model: list[str] | None = None, **kw: object) -> object:
         raise typer.BadParameter(f"one of {', '.join(STRATEGIES)}", param_hint="--strategy")
     if kw.get("sensor", "touch") not in SENSORS:
         raise typer.BadParameter(f"one of {', '.join(SENSORS)}", param_hint="--sensor")
+    from shared.schemas import METHODS
+
+    if kw.get("method", "clasp") not in METHODS:
+        raise typer.BadParameter(f"one of {', '.join(METHODS)}", param_hint="--method")
     if kw.get("create_from", "grids") not in ("grids", "depth"):
         raise typer.BadParameter("grids or depth", param_hint="--create-from")
     pairs = [item.split("=", 1) for item in object_model or []]
@@ -279,15 +298,19 @@ def sim(
     token: str | None = typer.Option(
         None, "--token", envvar="CLASP_API_TOKEN", help="with --server: the server's API token (Bearer)"
     ),
-    max_observations: int = typer.Option(5, help="motions (observations) after the vision-only step"),
+    max_observations: int = typer.Option(5, min=0, help="motions (observations) after the vision-only step"),
     record: str | None = typer.Option(None, help="write the run as JSONL here (for exact replay)"),
     output: str | None = typer.Option(None, help="directory for summary.json and the PNGs"),
-    strategy: str = typer.Option("ig", help="ig (roadmap + information gain) | scripted (sweeps)"),
+    strategy: str = typer.Option(
+        "ig",
+        help="ig (roadmap + information gain; ends once the hand is in every sampled goal region, the paper's task)"
+        " | scripted (sweeps behind the seen face: sure to touch)",
+    ),
     sensor: str = typer.Option("touch", help=SENSOR_HELP),
     model: str | None = typer.Option(None, help=MODEL_HELP),
     object_model: list[str] | None = typer.Option(None, "--object-model", help=OBJECT_MODEL_HELP),
-    method: str = typer.Option("clasp", help="belief update method of the scene"),
-    particles: int = typer.Option(100, help="particles of the scene"),
+    method: str = typer.Option("clasp", help="belief update method of the scene: clasp, or an ablation or baseline"),
+    particles: int = typer.Option(100, min=1, help="particles of the scene"),
     noise: bool = typer.Option(True, "--noise/--no-noise", help="the paper's depth noise on the camera image"),
     gui: bool = typer.Option(False, "--gui", help="open PyBullet's GUI instead of DIRECT"),
     create_from: str = typer.Option(
@@ -327,7 +350,7 @@ def sim(
         ) as client:
             if not client.servers(wait=True):
                 where = ", ".join(zenoh_connect) if zenoh_connect else zenoh_config or "tcp/127.0.0.1:7447"
-                typer.echo(f"no CLASP server visible over Zenoh at {where}", err=True)
+                typer.echo(f"no CLASP server visible over Zenoh at {where} (key prefix {zenoh_prefix!r})", err=True)
                 raise typer.Exit(1)
             run_sim(config, client, out, rec, typer.echo)
     except (ClaspError, ValueError) as exc:
@@ -340,11 +363,11 @@ def demo(
     scene: str = typer.Option("shallow_box", help="shallow_box | deep_box | mug | pybullet_mug | multi"),
     output: str = typer.Option("out/demo", help="directory for summary.json, the PNGs, the record and logs"),
     seed: int = typer.Option(0, help="scene placement, camera noise and planner seed"),
-    max_observations: int = typer.Option(4, help="motions after the vision-only step"),
+    max_observations: int = typer.Option(4, min=0, help="motions after the vision-only step"),
     strategy: str = typer.Option("scripted", help="scripted (sweeps, default: quick and sure to touch) | ig"),
     model: str | None = typer.Option(None, help=MODEL_HELP),
     object_model: list[str] | None = typer.Option(None, "--object-model", help=OBJECT_MODEL_HELP),
-    particles: int = typer.Option(30, help="particles of the scene (few, so it runs in minutes on a CPU)"),
+    particles: int = typer.Option(30, min=1, help="particles of the scene (few, so it runs in minutes on a CPU)"),
 ) -> None:
     """Start a server and the simulated robot, and show the belief improving (table, summary.json, PNGs)."""
 
@@ -366,7 +389,7 @@ def demo(
 
     try:
         run_demo(config, Path(output), typer.echo)
-    except (RuntimeError, ClaspError, ValueError) as exc:
+    except (RuntimeError, ClaspError, ValueError, OSError) as exc:
         typer.echo(f"demo failed: {exc}", err=True)
         raise typer.Exit(1) from None
 
@@ -500,7 +523,7 @@ def decode(
     json_out: bool = typer.Option(False, "--json", help="Print the figures as one JSON object."),
     model: str = typer.Option("mug_overlap", help="Shipped model to decode."),
     particles: int = typer.Option(100, help="Particles decoded at once (the standard belief's prior draws)."),
-    repeats: int = typer.Option(3, help="Timed repeats of each path; the median is reported."),
+    repeats: int = typer.Option(3, min=1, help="Timed repeats of each path; the median is reported."),
     seed: int = typer.Option(0, help="Seed of the particles."),
     device: str = DEVICE_OPTION,
     threads: int = typer.Option(1, help="torch intra-op threads (0: torch's default)."),
@@ -523,7 +546,7 @@ def update(
     model: str = typer.Option("aab", help="Shipped model to project with."),
     particles: int = typer.Option(100, help="Particles of the belief."),
     objects: int = typer.Option(1, help="Copies of the box in one frame (2: the memory target's scene)."),
-    repeats: int = typer.Option(5, help="Updates on fresh beliefs; timings are medians."),
+    repeats: int = typer.Option(5, min=1, help="Updates on fresh beliefs; timings are medians."),
     seed: int = typer.Option(0, help="Seed of the initial belief."),
     device: str = DEVICE_OPTION,
     threads: int = THREADS_OPTION,

@@ -111,7 +111,10 @@ def resolve_device(device: str | torch.device) -> torch.device:
     """
     if str(device) == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(device)
+    try:
+        dev = torch.device(device)
+    except RuntimeError as exc:  # torch's message lists every device type it knows
+        raise ValueError(f"device {str(device)!r}: {str(exc).splitlines()[0]}") from None
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {str(dev)!r} was asked for, but torch sees no CUDA GPU (use 'auto' or 'cpu')")
     return dev

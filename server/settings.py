@@ -22,6 +22,9 @@ __all__ = ["Settings", "get_settings"]
 StrList = Annotated[list[str], NoDecode]
 
 
+LOG_LEVELS = ("critical", "error", "warning", "info", "debug", "trace")
+
+
 class Settings(BaseSettings):
     """Everything the service needs to start; every field has a default that runs a local, loopback-only server."""
 
@@ -97,6 +100,14 @@ class Settings(BaseSettings):
     def _empty_is_none(cls, value: Any) -> Any:
         """An empty file setting (compose's `${ZENOH_CONFIG:-}` when unset) means no file, not the current directory."""
         return None if isinstance(value, str) and not value.strip() else value
+
+    @field_validator("log_level")
+    @classmethod
+    def _log_level(cls, value: str) -> str:
+        """uvicorn's names; the service's loggers take the same in upper case."""
+        if value.lower() not in LOG_LEVELS:
+            raise ValueError(f"one of {', '.join(LOG_LEVELS)}, got {value!r}")
+        return value.lower()
 
     @field_validator("device")
     @classmethod

@@ -177,6 +177,13 @@ class SceneStore:
                 yield scene
 
 
+def check_unclaimed(path: Path) -> None:
+    """Raise what opening a store at `path` would when another server holds its state directory (a check made
+    before a server starts, so it can refuse in one line)."""
+    if path.with_name(path.name + ".lock").exists():
+        _claim(path).close()
+
+
 def _claim(path: Path) -> IO[bytes]:
     """Hold an exclusive lock beside the database for as long as this store is open.
 

@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import zenoh
 from pydantic import BaseModel, ValidationError
 
-from client.zenoh_client import config_from_file
+from client.zenoh_client import config_from_file, config_set
 from shared import keys
 from shared.errors import (
     ClaspError,
@@ -87,14 +87,14 @@ def zenoh_config(settings: Settings) -> zenoh.Config:
         return settings.zenoh_config is None or field in given
 
     if wanted("zenoh_mode"):
-        conf.insert_json5("mode", json.dumps(settings.zenoh_mode))
+        config_set(conf, "mode", settings.zenoh_mode)
     client = json.loads(conf.get_json("mode")) == "client"
     if wanted("zenoh_listen") and ("zenoh_listen" in given or not client):
-        conf.insert_json5("listen/endpoints", json.dumps(list(settings.zenoh_listen)))
+        config_set(conf, "listen/endpoints", list(settings.zenoh_listen))
     if wanted("zenoh_connect"):
-        conf.insert_json5("connect/endpoints", json.dumps(list(settings.zenoh_connect)))
+        config_set(conf, "connect/endpoints", list(settings.zenoh_connect))
     if wanted("zenoh_scouting"):
-        conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(settings.zenoh_scouting)))
+        config_set(conf, "scouting/multicast/enabled", bool(settings.zenoh_scouting))
     return conf
 
 

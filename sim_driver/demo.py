@@ -68,6 +68,7 @@ def run_sim(
             while (step := sim.step()) is not None:
                 echo(report.row(step))
             steps = sim.steps
+            echo(f"stopped: {sim.stopped}")
             echo(outcome(steps))
             if output:
                 after = _sample_points(client, sim.scene_id, PLOT_SAMPLES)
@@ -79,7 +80,10 @@ def run_sim(
                 report.plot_samples(
                     output / "samples.png", truth, seen, before, after, origin=sim.views[0].frame.origin
                 )
-                echo(f"wrote {output}/summary.json, cd_by_observation.png, samples.png")
+                echo(
+                    f"wrote {output}/summary.json, cd_by_observation.png, samples.png"
+                    + (f"; the run's record: {record}" if record else "")
+                )
     finally:
         if recorder is not None:
             recorder.close()

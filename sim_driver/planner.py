@@ -315,6 +315,7 @@ class ScriptedStrategy:
         self.index = 0
         self.points_per_sweep = points_per_sweep
         self.margin_y = margin_y
+        self.stopped: str | None = None  # why next_motion returned None
 
     def next_motion(self, ctx: Context) -> Motion | None:
         """The next sweep that IK can reach, from the current configuration; None when all were tried."""
@@ -336,6 +337,7 @@ class ScriptedStrategy:
             fixed = Obstacles(ctx.world, ctx.robot, clearance=0.0)  # the table and floor; objects are for touching
             if path is not None and fixed.path_free(path[::4]):
                 return Motion(path, "sweep")
+        self.stopped = f"every scripted sweep ({len(SWEEP_DEPTHS)} depths) was made or out of reach"
         return None
 
     def finished(self, motion: Motion, reached: int, contact: bool) -> np.ndarray:
@@ -377,6 +379,13 @@ class IGStrategy:
         self.node: int = 0
         self.done = False
         self.fallback = ScriptedStrategy()
+
+    @property
+    def stopped(self) -> str | None:
+        """Why next_motion returned None."""
+        if self.done:
+            return "the task is done: the hand is inside every sampled world's goal region (the paper's stop)"
+        return self.fallback.stopped
 
     def _ensure_roadmap(self, ctx: Context) -> Roadmap:
         if self.roadmap is None:

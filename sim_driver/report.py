@@ -135,10 +135,11 @@ def plot_samples(
             ax.tick_params(labelsize=6)
             if c == 0:
                 ax.set_ylabel(ylabel, fontsize=7)
+            ax.set_xlabel("y (m)" if r == 0 else "x (m)", fontsize=7)
             if r == 0:
                 ax.set_title(title, fontsize=8)
     fig.suptitle(
-        "truth (orange: the seen surface) | samples before (vision only) | samples after the last observation",
+        "truth (green, its seen surface orange) | samples before (vision only) | samples after the last observation",
         fontsize=8,
     )
     fig.tight_layout()

@@ -372,6 +372,13 @@ class Simulation:
                 return motion.waypoints[: i + 1], contact
         return motion.waypoints, None
 
+    @property
+    def stopped(self) -> str:
+        """Why step() returned None."""
+        if len(self.steps) > self.config.max_observations:
+            return f"{self.config.max_observations} motions made (max_observations)"
+        return self.strategy.stopped or "the strategy has no motion left"
+
     def step(self) -> Step | None:
         """Plan, move, publish, wait for the belief and evaluate; None when the strategy has nothing left."""
         if len(self.steps) > self.config.max_observations:

@@ -59,6 +59,9 @@ def make_batch(occupied: np.ndarray, rng: np.random.Generator, noise: bool) -> S
     )
 
 
+DATASETS = ("aab", "mug")
+
+
 def get_dataset(name: str, seed: int = 0, noise: bool = True, resolution: int = 64, voxel_size: float = 0.01):
     """Dataset by name ('aab' | 'mug'). Mugs are drawn in centimetres and rasterised at `voxel_size`; boxes are
     drawn in voxels (2-40 per side), the same at any voxel, so AAB takes only the default."""
@@ -72,4 +75,4 @@ def get_dataset(name: str, seed: int = 0, noise: bool = True, resolution: int = 
         from server.data.mug import MugDataset
 
         return MugDataset(seed=seed, noise=noise, resolution=resolution, voxel_size=voxel_size)
-    raise ValueError(f"unknown dataset {name!r}; known: aab, mug")
+    raise ValueError(f"unknown dataset {name!r}; known: {', '.join(DATASETS)}")

@@ -69,3 +69,63 @@ def test_serve_refuses_tls_files_it_cannot_use(flags: list[str], says: str, tmp_
     result = CliRunner().invoke(app, ["serve", "--port", "0", "--state-dir", str(tmp_path / "state"), *flags])
     assert result.exit_code == 2 and says in result.output
     assert not (tmp_path / "state").exists()
+
+
+@pytest.mark.timeout(60)  # were a setting not refused, serve would load the networks and run until killed
+@pytest.mark.parametrize(
+    ("flags", "says"),
+    [
+        (["--models", "nosuch"], "no model nosuch; shipped: aab"),
+        (["--zenoh-listen", "localhost:7448"], "Endpoints must be of the form <protocol>/<address>"),
+        (["--device", "bogus"], "device 'bogus'"),
+        (["--log-level", "loud"], "one of critical, error, warning, info, debug, trace"),
+    ],
+)
+def test_serve_refuses_settings_it_cannot_use_in_one_line(flags: list[str], says: str, tmp_path) -> None:
+    result = CliRunner().invoke(app, ["serve", "--port", "0", "--state-dir", str(tmp_path / "state"), *flags])
+    assert result.exit_code == 2 and says in result.output and "Traceback" not in result.output, result.output
+    assert len(result.output.strip().splitlines()) == 1
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("taken", ["http", "zenoh", "state"])
+def test_serve_refuses_a_port_or_state_directory_another_server_holds(taken: str, tmp_path) -> None:
+    import socket
+    from contextlib import ExitStack
+
+    from client.local_server import free_port
+    from server.store import SceneStore
+
+    ports = {"http": free_port(), "zenoh": free_port()}
+    state = tmp_path / "state"
+    with ExitStack() as held:
+        if taken == "state":
+            held.enter_context(SceneStore(state / "clasp.sqlite3"))
+        else:
+            ports[taken] = held.enter_context(socket.create_server(("127.0.0.1", 0))).getsockname()[1]
+        flags = ["--port", str(ports["http"]), "--zenoh-listen", f"tcp/127.0.0.1:{ports['zenoh']}"]
+        result = CliRunner().invoke(app, ["serve", *flags, "--state-dir", str(state)])
+    says = {
+        "http": f"HTTP tcp/127.0.0.1:{ports['http']}: Address already in use",
+        "zenoh": f"Zenoh tcp/127.0.0.1:{ports['zenoh']}: Address already in use",
+        "state": "is in use by another server",
+    }
+    assert result.exit_code == 2 and says[taken] in result.output, result.output
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["train", "--steps", "1", "--config", "nosuch"], "unknown PSSNet config 'nosuch'"),
+        (["train", "--steps", "1", "--network", "vae_gan", "--config", "cpu_moments"], "unknown VAE_GAN config"),
+        (["train", "--steps", "1", "--dataset", "chairs"], "one of aab, mug"),
+        (["train", "--steps", "1", "--network", "gan"], "pssnet or vae_gan"),
+        (["sim", "--method", "nosuch", "--server", "http://0:1"], "one of clasp, clasp_ignore_prior"),
+        (["sim", "--particles", "0", "--server", "http://0:1"], "--particles"),
+        (["models", "--weights-dir", "no/such/dir"], "is not a directory"),
+        (["bench", "update", "--repeats", "0"], "--repeats"),
+    ],
+)
+def test_a_name_or_count_no_command_can_use_is_a_usage_error(argv: list[str], says: str) -> None:
+    result = CliRunner().invoke(app, argv)
+    assert result.exit_code == 2 and says in " ".join(result.output.split()), result.output

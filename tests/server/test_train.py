@@ -94,6 +94,11 @@ def test_cli_train(tmp_path) -> None:
     assert bad.exit_code != 0  # neither --minutes nor --steps
     missing = CliRunner().invoke(app, [*argv, "--init", str(out / "nothing.safetensors")])
     assert missing.exit_code == 2 and "wrote" not in missing.output  # refused before any training
+    shipped = (out / "c.safetensors").read_bytes()
+    again = CliRunner().invoke(app, [*argv, "--seed", "1"])  # would replace c, as the defaults would a shipped model
+    assert again.exit_code == 2 and "--force" in again.output and (out / "c.safetensors").read_bytes() == shipped
+    replaced = CliRunner().invoke(app, [*argv, "--seed", "1", "--force"])
+    assert replaced.exit_code == 0 and (out / "c.safetensors").read_bytes() != shipped
 
 
 def test_schedule_warms_up_then_decays() -> None:

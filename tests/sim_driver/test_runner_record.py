@@ -14,6 +14,7 @@ from sim_driver.planner import (
     HOME,
     STANDOFF,
     STEP,
+    SWEEP_DEPTHS,
     Context,
     IGStrategy,
     Obstacles,
@@ -37,8 +38,19 @@ def _run(tmp_path: Path, name: str, observations: int = 2) -> tuple[FakeBelief, 
     )
     with Recorder(path) as rec, Simulation(config, fake, rec) as sim:
         steps = sim.run()
+        assert sim.stopped == f"{observations} motions made (max_observations)"
     assert [s.index for s in steps] == list(range(observations + 1))
     return fake, path
+
+
+@pytest.mark.timeout(300)
+def test_a_run_says_why_it_stopped_before_its_motions_ran_out() -> None:
+    """A scripted run with more motions allowed than it has sweeps ends when the last is made, and says so."""
+    config = SimConfig(scene="shallow_box", seed=5, strategy="scripted", max_observations=50)
+    with Simulation(config, FakeBelief()) as sim:
+        steps = sim.run()
+        assert sim.stopped.startswith("every scripted sweep"), sim.stopped
+    assert 1 < len(steps) <= 1 + len(SWEEP_DEPTHS)
 
 
 @pytest.fixture(scope="module")
