@@ -56,32 +56,31 @@ def _vs(pair: Pair, a: str, b: str) -> str:
 def checks(results: Results, info: dict) -> list[Check]:
     """The issue's acceptance criteria, each evaluated per scene where it applies.
 
-    A criterion comparing two methods uses `paired` trial means (the figure also gives the pooled means the tables
-    show); one about a single method's own course uses its pooled means.
+    A criterion comparing two methods, or a method's first and last observations, uses `paired` trial means (every
+    trial, and within a trial every observation both have shapes at, weighs alike); the figure also gives the pooled
+    means the tables show.
     """
     out: list[Check] = []
-    lowest = "with ≥ 2 contacts CLASP's mean CD is the lowest of the paper's methods"
+    lowest = "with ≥ 2 contacts CLASP's mean CD is the lowest of all methods"
     for s in results.scenes():
         present = results.variants(s)
         if "clasp" in present:
-            a, b = _mean(results, s, "clasp", 0), _mean(results, s, "clasp", FINAL)
-            ok = None if a is None or b is None else b < a
-            if b is None:
-                ok = False
-            fig = f"{_cm(a)} → {_cm(b)} cm"
-            course = paired(results.cell(s, "clasp", FINAL), results.cell(s, "clasp", 0))
-            if course is not None:  # the pooled means weigh trials by survivors; how many trials rise tells more
+            final = results.cell(s, "clasp", FINAL)
+            lost = [t for t in final.slots if not final.cds.get(t)] if final else []  # trials ending with no shape
+            course = paired(final, results.cell(s, "clasp", 0))
+            ok = course is not None and not lost and course.a < course.b
+            fig = f"{_cm(_mean(results, s, 'clasp', 0))} → {_cm(_mean(results, s, 'clasp', FINAL))} cm pooled"
+            if course is not None:
                 fig += f"; trial means {_vs(course, 'final', 'obs 0')}"
+            if lost:
+                fig += f"; {len(lost)} trial(s) end with no valid shape"
             out.append(Check("CLASP lowers the mean CD from obs 0 to the last", s, fig, ok))
             mine = results.pooled(s, "clasp", 2)
             if not mine.slots:
                 out.append(Check(lowest, s, "no trial reached 2", None))
             else:
-                # clasp_replenish is CLASP plus refilling, required below to be no worse than CLASP: the two
-                # criteria can only both hold if it is no rival here, so CLASP is ranked among the paper's methods
-                pairs = {
-                    v: paired(mine, results.pooled(s, v, 2)) for v in present if v not in ("clasp", "clasp_replenish")
-                }
+                # every other method, clasp_replenish (CLASP plus refilling) included, as the issue lists them
+                pairs = {v: paired(mine, results.pooled(s, v, 2)) for v in present if v != "clasp"}
                 pairs = {v: pr for v, pr in pairs.items() if pr is not None}  # a method with nothing valid: no box
                 closest = min(pairs, key=lambda v: pairs[v].b - pairs[v].a) if pairs else None
                 ok = mine.mean() is not None and all(pr.a <= pr.b for pr in pairs.values())
@@ -96,10 +95,8 @@ def checks(results: Results, info: dict) -> list[Check]:
             out.append(Check("OOD is worse than vision alone (final vs obs 0)", s, f"{_cm(a)} → {_cm(b)} cm", ok))
         if "clasp_accept_failed" in present and "clasp" in present:
             obs = results.observations(s)
-            gaps = [
-                (_mean(results, s, "clasp_accept_failed", k) or np.nan) - (_mean(results, s, "clasp", k) or np.nan)
-                for k in obs
-            ]
+            means = [(_mean(results, s, "clasp_accept_failed", k), _mean(results, s, "clasp", k)) for k in obs]
+            gaps = [np.nan if None in m else m[0] - m[1] for m in means]
             trend = ", ".join("–" if np.isnan(g) else f"{g * CM:+.2f}" for g in gaps)
             what = "accepting failed projections degrades (final CD above CLASP's)"
             final = results.cell(s, "clasp", FINAL)
@@ -114,11 +111,14 @@ def checks(results: Results, info: dict) -> list[Check]:
                 out.append(Check(what, s, fig, ok))
         if "clasp_replenish" in present and "clasp" in present:
             c = results.cell(s, "clasp_replenish", FINAL)
-            kept = c.survivors() if c else 0.0
+            # through the last observation: its fewest survivors at any observation
+            cells = [results.cell(s, "clasp_replenish", k) for k in results.observations(s)]
+            kept = min((k.survivors() if k else 0.0 for k in cells), default=0.0)
             pair = paired(c, results.cell(s, "clasp", FINAL))
             a, b = _mean(results, s, "clasp_replenish", FINAL), _mean(results, s, "clasp", FINAL)
             ok = kept >= 0.9 and a is not None and (pair is None or pair.a <= pair.b)
-            fig = f"kept {kept:.0%}; final " + (_vs(pair, "replenish", "CLASP") + "; " if pair else "")
+            fig = f"fewest kept at any observation {kept:.0%}; final "
+            fig += _vs(pair, "replenish", "CLASP") + "; " if pair else ""
             fig += f"pooled {_cm(a)} vs {_cm(b)} cm"
             out.append(Check("clasp_replenish keeps ≥ 90% and is no worse than CLASP", s, fig, ok))
     if "deep_box" in results.scenes() and "rejection" in results.variants("deep_box"):
@@ -160,7 +160,14 @@ def checks(results: Results, info: dict) -> list[Check]:
     )
     if "busy_seconds" in info:
         what += f"; the time any part was running (the parts' wall times sum to {info['seconds'] / 60:.1f} min)"
-    out.append(Check("the full run takes ≤ 60 minutes", "all", f"{minutes:.1f} min, {what}", full and minutes <= 60))
+    failed = len(info.get("failed", []))
+    complete = "finished" in info and info.get("units_done") == info.get("units") and not failed
+    if not complete:  # a run cut short or with failed trials did not do the work the time is claimed for
+        what += f"; not complete: {info.get('units_done', 0)} of {info.get('units', 0)} units"
+        what += f", {failed} failed" if failed else ""
+        what += "" if "finished" in info else ", not finished"
+    ok = full and complete and minutes <= 60
+    out.append(Check("the full run takes ≤ 60 minutes", "all", f"{minutes:.1f} min, {what}", ok))
     return out
 
 

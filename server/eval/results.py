@@ -2,7 +2,8 @@
 
 Statistics pool the valid particles of every trial at one observation index (the boxplots show exactly those
 samples); "final" is each trial's own last observation, since the IG strategy may stop a trial early. Comparisons
-between two methods (`paired`) average per-trial means over the trials where both have valid shapes. A valid
+between two methods (`paired`) take each observation's mean where both have valid shapes, average those per trial,
+then over the trials. A valid
 particle that decoded to nothing has an infinite Chamfer distance: it counts as valid but is left out of means and
 boxes (the tables count such particles separately), and adds 0 to the likelihood.
 """
@@ -59,12 +60,9 @@ class Cell:
         """Mean over trials of the fraction of particle slots that are valid."""
         return float(np.mean([self.valid[t] / self.slots[t] for t in self.slots])) if self.slots else 0.0
 
-    def trial_means(self) -> dict[int, float]:
-        """trial -> the mean CD of its valid shapes (a pooled cell's observations of one trial count together)."""
-        per: dict[int, list[float]] = defaultdict(list)
-        for key, cds in self.cds.items():
-            per[key[0] if isinstance(key, tuple) else key].extend(cds)
-        return {t: float(np.mean(v)) for t, v in per.items() if v}
+    def key_means(self) -> dict[object, float]:
+        """key (a trial, or a pooled cell's (trial, observation)) -> the mean CD of its valid shapes."""
+        return {key: float(np.mean(cds)) for key, cds in self.cds.items() if cds}
 
     def empties(self) -> int:
         return int(sum(self.empty.values()))
@@ -153,18 +151,22 @@ class Pair:
 
 
 def paired(a: Cell | None, b: Cell | None) -> Pair | None:
-    """`a` and `b` compared trial by trial: only the trials where both have valid shapes, each weighing alike.
+    """`a` and `b` compared trial by trial: per observation where both have valid shapes, its mean CD; per trial,
+    the mean of those; then the trials, each weighing alike.
 
-    Methods are compared on the same recorded data. A pooled mean weighs a trial by its survivors, so a method that
-    loses its particles in a hard trial (rejection; CLASP where replenishment refills) would look better for having
-    less of the hard trial in its mean.
+    Methods are compared on the same recorded data. A pooled mean weighs a trial, and within a pooled cell an
+    observation, by its survivors, so a method that loses its particles where it is hard (rejection; CLASP where
+    replenishment refills) would look better for having less of the hard part in its mean.
     """
-    ma, mb = (a.trial_means() if a else {}), (b.trial_means() if b else {})
-    common = sorted(ma.keys() & mb.keys())
-    if not common:
+    ma, mb = (a.key_means() if a else {}), (b.key_means() if b else {})
+    per: dict[int, list[tuple[float, float]]] = defaultdict(list)
+    for key in ma.keys() & mb.keys():
+        per[key[0] if isinstance(key, tuple) else key].append((ma[key], mb[key]))
+    if not per:
         return None
-    diffs = tuple(ma[t] - mb[t] for t in common)
-    return Pair(float(np.mean([ma[t] for t in common])), float(np.mean([mb[t] for t in common])), diffs)
+    means = {t: np.mean(np.asarray(v), axis=0) for t, v in sorted(per.items())}
+    diffs = tuple(float(m[0] - m[1]) for m in means.values())
+    return Pair(float(np.mean([m[0] for m in means.values()])), float(np.mean([m[1] for m in means.values()])), diffs)
 
 
 def _truthy(value: str) -> bool:

@@ -411,6 +411,11 @@ def merge_runs(sources: list[Path], into: Path) -> dict:
     busy = _busy_seconds(infos)
     if busy is not None:
         merged["busy_seconds"] = busy
+    failed = [f for i in infos for f in i.get("failed", [])]
+    if failed:
+        merged["failed"] = failed
+    else:
+        merged.pop("failed", None)
     merged["units"] = sum(i.get("units", 0) for i in infos)
     merged["units_done"] = sum(i.get("units_done", 0) for i in infos)
     merged["parts"] = [{"command": i.get("command"), "seconds": i.get("seconds"), "jobs": i["config"]["jobs"],

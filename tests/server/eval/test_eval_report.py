@@ -45,8 +45,8 @@ def test_runs_over_different_scenes_merge_into_one_report(tmp_path: Path) -> Non
     md = write_report(tmp_path / "all").read_text()
     assert "## mug" in md and "## deep_box" in md and "`clasp eval --scenes mug` (started" in md
     assert (
-        "| CLASP lowers the mean CD from obs 0 to the last | deep_box | 2.00 → 1.50 cm; trial means final 1.50 vs"
-        " obs 0 2.00 cm over 1 trial(s) (per trial final − obs 0: -0.500 … -0.500 cm; lower in 1, same in 0,"
+        "| CLASP lowers the mean CD from obs 0 to the last | deep_box | 2.00 → 1.50 cm pooled; trial means final 1.50"
+        " vs obs 0 2.00 cm over 1 trial(s) (per trial final − obs 0: -0.500 … -0.500 cm; lower in 1, same in 0,"
         " higher in 0) | met |"
     ) in md
     with pytest.raises(ValueError, match="overlap"):
@@ -150,3 +150,64 @@ def test_disambiguation_is_missed_when_clasp_itself_kept_nothing(tmp_path: Path)
     md = write_report(run).read_text()
     line = next(x for x in md.splitlines() if x.startswith("| disambiguation beats"))
     assert "CLASP kept nothing" in line and line.endswith("| **missed** |"), line
+
+
+def _course(spec: dict, slots: int = 10) -> list[tuple]:
+    """results.csv rows from {(method, trial): [(contacts, cd in cm, valid particles) per observation]}."""
+    rows = []
+    for (method, trial), course in spec.items():
+        for obs, (contacts, cd, kept) in enumerate(course):
+            rows += [
+                ("mug", trial, method, "m", obs, contacts, i, cd / 100, cd / 300, 1) if i < kept
+                else ("mug", trial, method, "m", obs, contacts, i, "", "", 0)
+                for i in range(slots)
+            ]  # fmt: skip
+    return rows
+
+
+def _verdicts(tmp_path: Path, spec: dict, info: dict | None = None) -> dict[str, object]:
+    from server.eval.report import checks
+
+    write_csv(tmp_path / "results.csv", _course(spec))
+    found = checks(read_results(tmp_path / "results.csv"), info or {"config": {}, "seconds": 60})
+    return {c.criterion.split(" ")[0] + ("_lowest" if "lowest" in c.criterion else ""): c.ok for c in found}
+
+
+def test_a_rival_lower_at_every_observation_is_lower_however_many_particles_it_keeps(tmp_path: Path) -> None:
+    """Pooling a trial's observations by particle count let a rival that loses particles late (rejection) count
+    mostly its early, far observations, so CLASP looked lowest though the rival was lower at each one."""
+    spec = {
+        ("clasp", 0): [(0, 5, 10), (1, 3, 10), (2, 1.0, 10), (3, 0.2, 10)],
+        ("rejection", 0): [(0, 5, 10), (1, 3, 10), (2, 0.9, 10), (3, 0.1, 1)],
+    }
+    assert _verdicts(tmp_path, spec)["with_lowest"] is False
+    spec[("rejection", 0)][3] = (3, 0.3, 1)
+    assert _verdicts(tmp_path, spec)["with_lowest"] is True
+
+
+def test_clasp_lowers_is_judged_per_trial_and_a_trial_left_with_nothing_misses(tmp_path: Path) -> None:
+    falls, rises = [(0, 0.5, 10), (1, 0.4, 10), (2, 0.3, 10)], [(0, 1.0, 10), (1, 1.1, 1), (2, 1.2, 1)]
+    # pooled, the easy trial's 10 survivors outweigh the 4 that rose with 1 each: 0.90 -> 0.45 cm
+    assert _verdicts(tmp_path, {("clasp", 0): falls, **{("clasp", t): rises for t in (1, 2, 3, 4)}})["CLASP"] is False
+    assert _verdicts(tmp_path, {("clasp", 0): falls, ("clasp", 1): falls})["CLASP"] is True
+    emptied = [(0, 5.0, 10), (1, 1.0, 0), (2, 1.0, 0)]
+    assert _verdicts(tmp_path, {("clasp", 0): falls, ("clasp", 1): emptied})["CLASP"] is False
+
+
+def test_replenish_must_keep_its_particles_at_every_observation(tmp_path: Path) -> None:
+    clasp = [(0, 1.0, 10), (1, 1.0, 4), (2, 1.0, 4)]
+    refilled_late = [(0, 1.0, 10), (1, 1.0, 4), (2, 1.0, 10)]
+    assert _verdicts(tmp_path, {("clasp", 0): clasp, ("clasp_replenish", 0): refilled_late})["clasp_replenish"] is False
+    kept = [(0, 1.0, 10), (1, 1.0, 10), (2, 1.0, 9)]
+    assert _verdicts(tmp_path, {("clasp", 0): clasp, ("clasp_replenish", 0): kept})["clasp_replenish"] is True
+
+
+def test_the_time_check_needs_a_run_that_finished_every_trial(tmp_path: Path) -> None:
+    cfg = {"scenes": list(SCENE_MODELS), "variants": list(VARIANTS), "trials": 5, "particles": 100, "observations": 5}
+    done = {"config": cfg, "seconds": 1500, "units": 25, "units_done": 25, "finished": "2026-01-01 00:25:00 UTC"}
+    spec = {("clasp", 0): [(0, 1.0, 10), (1, 0.5, 10)]}
+    assert _verdicts(tmp_path, spec, done)["the"] is True
+    failed = {**done, "units_done": 5, "failed": [{"scene": "mug", "trial": t, "error": "x"} for t in range(20)]}
+    assert _verdicts(tmp_path, spec, failed)["the"] is False
+    interrupted = {k: v for k, v in done.items() if k != "finished"} | {"units_done": 3}
+    assert _verdicts(tmp_path, spec, interrupted)["the"] is False
