@@ -398,16 +398,21 @@ class BeliefService:
         scene = self._scene(scene_id)
         frames = dict(scene.frames)
         belief = scene.current()
-        version, alive, drawn = belief.version, belief.particles_alive, belief.samples(n)
-        # a reply is bounded as a request is: packed grids 1 bit a voxel, points 12 bytes each, base64 4/3 of that
-        bits = [g.size if format == "grid" else 96 * int(g.sum()) for _row, grids in drawn for g in grids.values()]
-        size = sum((b + 7) // 8 for b in bits) * 4 // 3
+        version, alive = belief.version, belief.particles_alive
+        # a reply is bounded as a request is, before any shape is unpacked: packed grids 1 bit a voxel, points 12
+        # bytes each, base64 4/3 of that
+        count = min(n, alive)
+        if format == "grid":
+            size = count * sum((int(np.prod(fr.shape)) + 7) // 8 for fr in frames.values()) * 4 // 3
+        else:
+            size = sum(12 * c for per in belief.voxel_counts(n) for c in per) * 4 // 3
         if size > self._settings.max_body_bytes:
             raise InvalidInput(
-                f"{len(drawn)} samples of {len(frames)} objects would be about {size} bytes, above this server's"
+                f"{count} samples of {len(frames)} objects would be about {size} bytes, above this server's"
                 f" {self._settings.max_body_bytes}; ask for fewer (or format=points for sparse shapes)",
                 code="too_large_request",
             )
+        drawn = belief.samples(n)
         out = [
             Sample(
                 particle=position,

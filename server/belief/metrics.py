@@ -186,8 +186,12 @@ def chamfer_grids(a: np.ndarray, b: np.ndarray, frame: Frame) -> float:
     return chamfer_scene([(a, frame)], [(b, frame)])
 
 
-def points_on_lattice(points: np.ndarray, frame: Frame, tol: float = 1e-6) -> np.ndarray | None:
-    """World points that are exactly voxel centres inside `frame` -> their bool grid; None when any is not."""
+def points_on_lattice(points: np.ndarray, frame: Frame, tol: float = 1e-4) -> np.ndarray | None:
+    """World points that are voxel centres inside `frame` -> their bool grid; None when any is not.
+
+    "Are" to `tol` voxels: a PointSet sent as b64 is float32, whose rounding moves a centre 0.4 m out by 3e-8 m
+    (3e-6 of a 1 cm voxel; 5e-5 at 4 m). Within 1e-4 voxels the centre it was is taken, so the wire's truth takes
+    the engine's exact lattice path instead of the brute-force one, at a cost of at most 1e-4 voxels in the CD."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     idx = frame.to_index(p)
     if not frame.inside(idx).all() or np.abs(frame.to_world(idx) - p).max(initial=0.0) > tol * frame.voxel_size:

@@ -104,6 +104,9 @@ def _check_points(name: str, sets: list[np.ndarray] | None) -> list[np.ndarray]:
     return out
 
 
+_POPCOUNT = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).sum(axis=1)  # set bits of each byte
+
+
 class SceneBelief:
     """A particle filter over the shapes of a scene's objects (see module docstring)."""
 
@@ -376,6 +379,13 @@ class SceneBelief:
         v = int(np.prod(self.frames[j].shape))
         return np.unpackbits(packed[j][p], axis=1, count=v).astype(bool)
 
+    def voxel_counts(self, n: int | None = None) -> list[list[int]]:
+        """Per particle `samples(n)` would give, per object, its occupied voxels: counted on the packed cache, so a
+        caller can bound what a reply of those shapes would take before any is unpacked."""
+        rows, packed = self._decoded()
+        count = rows.size if n is None else max(0, min(int(n), rows.size))
+        return np.stack([_POPCOUNT[bits[:count]].sum(axis=1, dtype=np.int64) for bits in packed], axis=1).tolist()
+
     def samples(self, n: int | None = None) -> list[tuple[int, dict[str, np.ndarray]]]:
         """Up to n surviving particles (all when None), each {object_id: (X, Y, Z) bool grid}; [] when none."""
         rows, _ = self._decoded()
@@ -427,9 +437,9 @@ class SceneBelief:
 
     def information_gain(self, candidates: list[list[np.ndarray]]) -> list[tuple[float, float, list[int]]]:
         """Per candidate motion (a list of (N, 3) waypoint occupancies): (IG nats, P(contact), outcome histogram)."""
-        occupancy = [self._grids(j) for j in range(len(self.frames))]
+        _, packed = self._decoded()
         return [
-            information_gain(occupancy, self.frames, _check_points("waypoints", waypoints)) for waypoints in candidates
+            information_gain(packed, self.frames, _check_points("waypoints", waypoints)) for waypoints in candidates
         ]
 
     def summary(self) -> dict[str, Any]:

@@ -120,6 +120,9 @@ class FakeBelief:
             g[0, 0, 0] = True
         return [(2 * i + 1, grids) for i in range(min(n, len(self.z)))]  # raw rows, as after deaths
 
+    def voxel_counts(self, n: int) -> list[list[int]]:
+        return [[1] * len(self.objects) for _ in range(min(n, len(self.z)))]  # samples' one voxel per object
+
     def occupancy(self) -> dict[str, np.ndarray]:
         return {o: np.full(f.shape, 0.5, dtype=np.float32) for o, f in zip(self.objects, self.frames, strict=True)}
 
@@ -408,10 +411,13 @@ def test_scene_of_unloaded_model_is_unavailable_not_lost(make, tmp_path: Path) -
     store.close()
 
 
-def test_a_samples_reply_is_bounded_as_a_request_is(make) -> None:
+def test_a_samples_reply_is_bounded_as_a_request_is(make, monkeypatch: pytest.MonkeyPatch) -> None:
     svc = make(max_samples=3, max_body_bytes=R**3 // 6 * 2)  # a packed R³ grid in base64 is R³/6 bytes
     svc.create_scene(_create())
     assert len(svc.samples("s1", 2, "grid").samples) == 2
+    assert len(svc.samples("s1", 3, "points").samples) == 3  # one voxel each: 12 bytes
+    # refused before any shape is unpacked (at the limits, 1000 particles × 16 objects would be GBs)
+    monkeypatch.setattr(FakeBelief, "samples", lambda *_: pytest.fail("decoded before the size was checked"))
     with pytest.raises(InvalidInput) as big:
         svc.samples("s1", 3, "grid")
     assert big.value.code == "too_large_request" and "fewer" in big.value.message

@@ -138,10 +138,11 @@ def test_iou() -> None:
 
 
 def grids_with_voxel(n: int, voxel: tuple[int, int, int] | None) -> np.ndarray:
+    """(n, ⌈V/8⌉) packed rows, as the belief's decode cache holds them."""
     g = np.zeros((n, *F.shape), bool)
     if voxel is not None:
         g[:, voxel[0], voxel[1], voxel[2]] = True
-    return g.reshape(n, -1)
+    return np.packbits(g.reshape(n, -1), axis=1)
 
 
 def test_information_gain_zero_when_all_agree_and_log2_for_an_even_split() -> None:
@@ -164,3 +165,15 @@ def test_first_contact_index_over_waypoints_and_objects() -> None:
     out = first_contact([in_first, np.zeros_like(in_second)], [F, other], waypoints)
     np.testing.assert_array_equal(out, [2, 2])
     assert entropy(np.array([1, 1, 1, 1])) == pytest.approx(math.log(4))
+
+
+def test_float32_voxel_centres_are_on_the_lattice() -> None:
+    """A truth sent as a b64 PointSet is float32: its centres must still take the exact lattice path (off it, the
+    particle → truth distances go brute force, tens of times slower)."""
+    from server.belief.metrics import points_on_lattice
+
+    frame = Frame((0.41, -0.33, 0.12), 0.007, (64, 64, 64))
+    centres = frame.to_world(np.array([[1, 2, 3], [63, 0, 10], [30, 31, 32]]))
+    grid = points_on_lattice(centres.astype(np.float32), frame)
+    assert grid is not None and grid.sum() == 3 and grid[63, 0, 10]
+    assert points_on_lattice(centres + 0.25 * frame.voxel_size, frame) is None

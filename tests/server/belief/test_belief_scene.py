@@ -335,6 +335,7 @@ def test_samples_are_cached_per_version_and_capped() -> None:
     s = scene()
     first = s.samples(3)
     assert len(first) == 3 and len(s.samples(100)) == 8 and s.samples(0) == []
+    assert s.voxel_counts(3) == [[int(g["a"].sum())] for _, g in first] and len(s.voxel_counts(100)) == 8
     cache = s._cache
     s.occupancy()
     assert s._cache is cache  # queries between updates do not decode again
