@@ -38,11 +38,12 @@ RUN useradd --create-home --uid 10001 clasp \
 USER clasp
 WORKDIR /home/clasp
 
-# every setting is a CLASP_* variable (server/settings.py); these make the container reachable from outside it
+# every setting is a CLASP_* variable (server/settings.py); these make the HTTP port reachable from outside the
+# container. Zenoh's listen endpoint is left to the run (compose's x-server-env, or -e CLASP_ZENOH_LISTEN=…): set
+# here, a server that a config file makes a router's client would listen too, around the router's access control
 ENV CLASP_HOST=0.0.0.0 \
     CLASP_PORT=8000 \
-    CLASP_STATE_DIR=/var/lib/clasp \
-    CLASP_ZENOH_LISTEN=tcp/0.0.0.0:7447
+    CLASP_STATE_DIR=/var/lib/clasp
 VOLUME ["/var/lib/clasp"]
 EXPOSE 8000 7447
 

@@ -50,7 +50,7 @@ services:
     <<: *server
     environment:
       <<: *server-env
-      CLASP_PUBLIC_URL: http://server:8000
+      CLASP_PUBLIC_URL: ${CLASP_PUBLIC_SCHEME:-http}://server:8000
     ports:
       - "8000:8000"
     volumes:
@@ -63,7 +63,7 @@ services:
     profiles: ["scale"]
     environment:
       <<: *server-env
-      CLASP_PUBLIC_URL: http://server-2:8000
+      CLASP_PUBLIC_URL: ${CLASP_PUBLIC_SCHEME:-http}://server-2:8000
     ports:
       - "8001:8000"
     volumes:
@@ -83,6 +83,8 @@ services:
     environment:
       CLASP_ZENOH_PREFIX: ${CLASP_ZENOH_PREFIX:-clasp}
       ZENOH_CONFIG: ${ZENOH_CONFIG:-}
+    healthcheck:
+      disable: true  # the image's healthcheck asks a server's /readyz; the robot serves none
     depends_on:
       zenoh:
         condition: service_started

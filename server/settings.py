@@ -67,8 +67,9 @@ class Settings(BaseSettings):
     zenoh_scouting: bool = Field(False, description="multicast scouting; off so tests and robots stay on loopback")
     zenoh_config: Path | None = Field(
         None,
-        # "zenoh_config" is both the constructor name and, unprefixed, the env ZENOH_CONFIG of Zenoh's own tools
-        validation_alias=AliasChoices("zenoh_config", "CLASP_ZENOH_CONFIG"),
+        # "zenoh_config" is both the constructor name and, unprefixed, the env ZENOH_CONFIG of Zenoh's own tools;
+        # CLASP_ZENOH_CONFIG, the more specific, is read first (compose always passes ZENOH_CONFIG, mostly empty)
+        validation_alias=AliasChoices("CLASP_ZENOH_CONFIG", "zenoh_config"),
         description="a zenoh JSON5 config file applied before the flags (env CLASP_ZENOH_CONFIG or ZENOH_CONFIG)",
     )
 

@@ -25,8 +25,10 @@ from client.local_server import free_port
 
 from .procs import COMPOSE_FILE, QUICK_ENV, ROOT, load_compose, run_sim_service, service_env, start_service
 
+OVERLAYS = [ROOT / "deploy" / "zenoh" / "compose.acl.yml", ROOT / "deploy" / "gpu" / "compose.gpu.yml"]
 
-@pytest.mark.parametrize("path", [COMPOSE_FILE, ROOT / "deploy" / "zenoh" / "compose.acl.yml"], ids=lambda p: p.name)
+
+@pytest.mark.parametrize("path", [COMPOSE_FILE, *OVERLAYS], ids=lambda p: p.name)
 def test_compose_file_matches_the_compose_specification(path: Path) -> None:
     exe = shutil.which("check-jsonschema", path=str(Path(sys.executable).parent)) or "check-jsonschema"
     done = subprocess.run(
@@ -48,6 +50,26 @@ def test_compose_services_are_the_documented_ones() -> None:
     assert "--zenoh-connect=tcp/zenoh:7447" in services["sim"]["command"]
     dockerfile = (ROOT / "Dockerfile").read_text()
     assert dockerfile.count("HEALTHCHECK") == 1 and 'CMD ["python", "-m", "server.probe"]' in dockerfile
+    assert services["sim"]["healthcheck"] == {"disable": True}  # the image's healthcheck is a server's
+    # a router's client must listen nowhere: the listen endpoint is compose's (or the run's), never the image's
+    instructions = "\n".join(line for line in dockerfile.splitlines() if not line.lstrip().startswith("#"))
+    assert "CLASP_ZENOH_LISTEN" not in instructions
+    assert service_env(server)["CLASP_ZENOH_LISTEN"] == "tcp/0.0.0.0:7447"
+    assert service_env(server)["CLASP_PUBLIC_URL"] == "http://server:8000"
+    https = load_compose({"CLASP_PUBLIC_SCHEME": "https"})["services"]["server"]
+    assert service_env(https)["CLASP_PUBLIC_URL"] == "https://server:8000"  # what /v1/servers lists under HTTPS
+
+
+def test_the_gpu_overlay_gives_each_server_a_gpu_and_the_cuda_image() -> None:
+    services = load_compose({}, OVERLAYS[1])["services"]
+    for name in ("server", "server-2"):
+        server = services[name]
+        assert server["image"] == services["sim"]["image"] == "clasp-belief:cuda"
+        assert server["build"]["args"]["TORCH_INDEX_URL"].endswith("/cu128")
+        assert service_env(server)["CLASP_DEVICE"] == "cuda"
+        assert service_env(server)["CLASP_ZENOH_CONNECT"] == "tcp/zenoh:7447"  # the rest of x-server-env kept
+        devices = server["deploy"]["resources"]["reservations"]["devices"]
+        assert devices == [{"driver": "nvidia", "count": 1, "capabilities": ["gpu"]}]
 
 
 def _installed_zenoh_version() -> str:

@@ -64,3 +64,11 @@ def test_zenoh_config_from_either_variable(monkeypatch: pytest.MonkeyPatch, vari
     assert str(settings.zenoh_config) == "/etc/zenoh.json5"
     assert "zenoh_config" in settings.model_fields_set  # so the file is applied and flags override it
     assert str(Settings(zenoh_config="/x.json5").zenoh_config) == "/x.json5"
+
+
+def test_clasp_zenoh_config_wins_over_an_empty_or_other_zenoh_config(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Compose passes ZENOH_CONFIG to every server, empty unless set: a CLASP_ZENOH_CONFIG added beside it counts."""
+    monkeypatch.setenv("CLASP_ZENOH_CONFIG", "/etc/clasp-zenoh/server.json5")
+    for other in ("", "/etc/zenoh.json5"):
+        monkeypatch.setenv("ZENOH_CONFIG", other)
+        assert str(Settings().zenoh_config) == "/etc/clasp-zenoh/server.json5"
