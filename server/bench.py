@@ -112,6 +112,8 @@ def projection_bench(
         torch.set_num_threads(threads)
     device = str(resolve_device(device))
     model, label = load_bench_model(model_name, device)
+    # untimed, so the reference's first Adam step does not time torch's lazy imports (~800 modules, 1-3 s)
+    run_backend(model, "reference", 1, seed, device)
     ref = run_backend(model, "reference", particles, seed, device)
     batched = sorted((run_backend(model, "batched", particles, seed, device) for _ in range(repeats)),
                      key=lambda run: run.seconds)  # fmt: skip

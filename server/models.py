@@ -161,8 +161,15 @@ def save_model(
         "projection": meta.pop("projection", {}),
         **meta,
     }
-    sidecar.write_text(json.dumps(doc, indent=2) + "\n")
+    write_json(sidecar, doc)
     return weights, sidecar
+
+
+def write_json(path: Path, doc: dict) -> None:
+    """Replace `path` with `doc` in one step: a kill mid-write leaves the old file, never a half-written one."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2) + "\n")
+    tmp.replace(path)
 
 
 def shipped_models(weights_dir: Path | None = None) -> list[str]:

@@ -25,7 +25,7 @@ from safetensors.torch import load_file, save_file
 from torch import Tensor
 
 from server.data import ShapeBatch, get_dataset
-from server.models import WEIGHTS_DIR, ShapeModel, build_net, inference_net, load_model, save_model
+from server.models import WEIGHTS_DIR, ShapeModel, build_net, inference_net, load_model, save_model, write_json
 
 EVAL_SEED = 1_000_003  # held-out stream: disjoint from every training seed used here
 
@@ -108,6 +108,8 @@ def save_checkpoint(run: Path, net: torch.nn.Module, opts: dict[str, torch.optim
     tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
     for name, opt in opts.items():
         tensors.update(_optimizer_tensors(f"opt_{name}", opt))
+    tensors["rng.torch"] = torch.get_rng_state()  # the training noise goes on where it was, not from step 0
+    info = {**info, "critic_steps": getattr(net, "critic_steps", None)}  # VAE_GAN: which steps carry the penalty
     tmp = run / "checkpoint.safetensors.tmp"
     save_file(tensors, str(tmp))
     tmp.replace(run / "checkpoint.safetensors")
@@ -121,7 +123,12 @@ def load_checkpoint(run: Path, net: torch.nn.Module, opts: dict[str, torch.optim
     net.load_state_dict({k.removeprefix("model."): v for k, v in tensors.items() if k.startswith("model.")})
     for name, opt in opts.items():
         _load_optimizer(f"opt_{name}", opt, tensors)
-    return json.loads((run / "checkpoint.json").read_text())
+    info = json.loads((run / "checkpoint.json").read_text())
+    if "rng.torch" in tensors:  # checkpoints from before it was kept resume with a fresh stream
+        torch.set_rng_state(tensors["rng.torch"])
+    if info.get("critic_steps") is not None:
+        net.critic_steps = info["critic_steps"]
+    return info
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -328,7 +335,7 @@ def train(args: TrainArgs) -> dict:
     doc_path = Path(args.output) / f"{args.name}.json"
     doc = json.loads(doc_path.read_text())
     doc["metrics"] = metrics
-    doc_path.write_text(json.dumps(doc, indent=2) + "\n")
+    write_json(doc_path, doc)
     print(json.dumps(metrics, indent=2), file=sys.stderr)
     return doc
 
@@ -422,5 +429,5 @@ def evaluate_saved(name: str, dataset: str, output: str | Path = WEIGHTS_DIR, n:
     path = Path(output) / f"{name}.json"
     doc = json.loads(path.read_text())
     doc["metrics"] = {**doc.get("metrics", {}), **metrics}
-    path.write_text(json.dumps(doc, indent=2) + "\n")
+    write_json(path, doc)
     return doc

@@ -53,6 +53,37 @@ def test_resume_continues_the_same_run(tmp_path) -> None:
     assert doc["steps"] == 3
 
 
+@pytest.mark.parametrize("network", ["pssnet", "vae_gan"])
+def test_a_run_interrupted_and_resumed_ends_as_the_run_that_was_not(
+    tmp_path, network: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The torch random stream (the reparameterisation noise, the critic's penalty points) and the VAE_GAN's count
+    of critic steps go on where they were, so a resumed run takes the very steps an uninterrupted one would."""
+    from safetensors.torch import load_file
+
+    import server.train as training
+
+    kw = dict(steps=6, network=network, checkpoint_seconds=-1, warmup_steps=2, lr=1e-3 if network == "pssnet" else 1e-4)
+    train(tiny_args(tmp_path, name="whole", **kw))
+    step_fn = "_pssnet_step" if network == "pssnet" else "train_step"
+    module = training if network == "pssnet" else __import__("server.nets.vae_gan", fromlist=["train_step"])
+    real, calls = getattr(module, step_fn), []
+
+    def crash_before_the_fourth(*args: object) -> dict:
+        calls.append(1)
+        if len(calls) == 4:
+            raise KeyboardInterrupt("killed")
+        return real(*args)
+
+    monkeypatch.setattr(module, step_fn, crash_before_the_fourth)
+    with pytest.raises(KeyboardInterrupt):
+        train(tiny_args(tmp_path, name="cut", **kw))
+    monkeypatch.setattr(module, step_fn, real)
+    train(tiny_args(tmp_path, name="cut", resume=True, **kw))
+    whole, cut = (load_file(str(tmp_path / "runs" / n / "checkpoint.safetensors")) for n in ("whole", "cut"))
+    assert all(torch.equal(whole[k], cut[k]) for k in whole if k.startswith("model.")), "the resumed run differs"
+
+
 def test_init_starts_from_a_trained_model(tmp_path) -> None:
     train(tiny_args(tmp_path, steps=2))
     start = tmp_path / "w" / "t.safetensors"
