@@ -183,7 +183,11 @@ def train(
     target = Path(args.output) / f"{args.name}.safetensors"
     if target.exists() and not force:  # refused before training, not found out after an hour of it
         raise typer.BadParameter(f"{target} exists; give another --name or --output, or --force to replace it")
-    doc = run_training(args)
+    try:
+        doc = run_training(args)
+    except ValueError as exc:  # what the arguments ask cannot be done (--init, --resume, a voxel for aab)
+        typer.echo(f"clasp train: {exc}", err=True)
+        raise typer.Exit(2) from None
     typer.echo(f"wrote {args.output}/{args.name}.safetensors ({doc['steps']} steps, {doc['train_minutes']} min)")
 
 

@@ -243,6 +243,18 @@ def warm_start(net: torch.nn.Module, network: str, weights: Path, voxel_size: fl
     return {"projection": start.projection, "init": {"weights": str(weights), **origin}}
 
 
+# what a run's steps depend on: a resume that changed one would go on as another run than the one it continues
+_SCHEDULE = ("dataset", "network", "config", "voxel_size", "minutes", "steps", "batch_size", "lr", "min_lr_ratio",
+             "warmup_steps", "seed", "init")  # fmt: skip
+
+
+def _check_resumable(args: TrainArgs, saved: dict) -> None:
+    changed = [k for k in _SCHEDULE if k in saved and saved[k] != getattr(args, k)]
+    if changed:
+        what = "; ".join(f"{k} {saved[k]!r} -> {getattr(args, k)!r}" for k in changed)
+        raise ValueError(f"--resume: the checkpoint's run was another: {what} (give its arguments)")
+
+
 def train(args: TrainArgs) -> dict:
     """Run (or resume) one training job to its budget, then evaluate and write the model. Returns the JSON doc."""
     if (args.minutes is None) == (args.steps is None):
@@ -269,6 +281,7 @@ def train(args: TrainArgs) -> dict:
     run = Path(args.runs) / args.name
     step, elapsed = 0, 0.0
     if args.resume and (run / "checkpoint.json").exists():
+        _check_resumable(args, json.loads((run / "checkpoint.json").read_text()).get("args", {}))
         info = load_checkpoint(run, net, opts)
         step, elapsed = info["step"], info["elapsed"]
         print(f"resumed {run} at step {step}, {elapsed / 60:.1f} min", file=sys.stderr)

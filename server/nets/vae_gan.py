@@ -136,7 +136,8 @@ def make_optimizers(net: VAE_GAN, args) -> dict[str, torch.optim.Optimizer]:
 
 
 def train_step(net: VAE_GAN, opts: dict, batch, args, lr: float) -> dict[str, float]:
-    """One critic step, then one generator step; `lr` is the generator's scheduled rate."""
+    """One generator step, then one critic step on the generator's new output; `lr` is the generator's scheduled
+    rate."""
     x = batch.inputs()
     ratio = net.gan.lr_d / net.gan.lr_g
     for g in opts["g"].param_groups:

@@ -49,8 +49,10 @@ def test_resume_continues_the_same_run(tmp_path) -> None:
     train(tiny_args(tmp_path, steps=2))
     ckpt = json.loads((tmp_path / "runs" / "t" / "checkpoint.json").read_text())
     assert ckpt["step"] == 2
-    doc = train(tiny_args(tmp_path, steps=3, resume=True))
-    assert doc["steps"] == 3
+    with pytest.raises(ValueError, match=r"steps 2 -> 3"):  # its schedule ran over 2 steps, not 3
+        train(tiny_args(tmp_path, steps=3, resume=True))
+    doc = train(tiny_args(tmp_path, steps=2, resume=True))  # done already: nothing more to train
+    assert doc["steps"] == 2
 
 
 @pytest.mark.parametrize("network", ["pssnet", "vae_gan"])
