@@ -31,6 +31,7 @@ from pydantic import BaseModel, ValidationError
 
 from shared.errors import ClaspError, Unavailable, error_from_body
 from shared.schemas import (
+    RESPONSE,
     InformationGainRequest,
     InformationGainResult,
     LikelihoodRequest,
@@ -104,7 +105,7 @@ def parse_error(content: bytes | str | None, status: int | None = None) -> Clasp
 def _parser(cls: type[M]) -> Callable[[bytes], M]:
     def parse(content: bytes) -> M:
         try:
-            return cls.model_validate_json(content)
+            return cls.model_validate_json(content, context=RESPONSE)
         except ValidationError as exc:
             raise ResponseError(f"the answer is not a {cls.__name__}: {exc.error_count()} problems") from exc
 
@@ -120,7 +121,7 @@ def _models(content: bytes) -> list[ModelInfo]:
     if isinstance(raw, list):
         raw = {"models": raw}
     try:
-        return ModelList.model_validate(raw).models
+        return ModelList.model_validate(raw, context=RESPONSE).models
     except ValidationError as exc:
         raise ResponseError("the answer is not a model list") from exc
 

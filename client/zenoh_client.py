@@ -36,6 +36,7 @@ from client.base import Call, Calls, SampleFormat, TransportError, as_model, par
 from shared import keys
 from shared.errors import ClaspError, SceneNotFound, error_from_body
 from shared.schemas import (
+    RESPONSE,
     InformationGainRequest,
     InformationGainResult,
     LikelihoodRequest,
@@ -442,7 +443,7 @@ class ZenohBeliefClient:
     def _subscribe(self, key: str, model: type[M], callback: Callable[[M], Any]) -> BeliefSubscription:
         def on_sample(sample: zenoh.Sample) -> None:
             try:
-                item = model.model_validate_json(sample.payload.to_bytes())
+                item = model.model_validate_json(sample.payload.to_bytes(), context=RESPONSE)
             except ValueError:
                 log.warning("undecodable publication on %s", key)
                 return

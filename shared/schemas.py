@@ -27,6 +27,7 @@ from pydantic import (
     Discriminator,
     Field,
     Tag,
+    ValidationInfo,
     field_validator,
     model_validator,
 )
@@ -54,6 +55,7 @@ from shared.limits import (
 
 __all__ = [
     "METHODS",
+    "RESPONSE",
     "CameraPose",
     "Candidate",
     "CandidateGain",
@@ -174,6 +176,17 @@ def _absent() -> Any:
     return Field(default=None, exclude_if=_is_none)
 
 
+RESPONSE = {"response": True}
+"""The validation context clients parse answers with: a request model that an answer carries (a sample's grid)
+then ignores the fields a newer server added, as every response model does, where a request refuses them."""
+
+
+def _known_fields_of_an_answer(cls: type[BaseModel], value: Any, info: ValidationInfo) -> Any:
+    if isinstance(value, dict) and info.context is not None and info.context.get("response"):
+        return {k: v for k, v in value.items() if k in cls.model_fields}
+    return value
+
+
 # ---------------------------------------------------------------------------------------------- payload encodings
 
 
@@ -185,6 +198,7 @@ class PointSet(BaseModel):
     points: list[tuple[float, float, float]] | None = _absent()
     b64: str | None = _absent()
 
+    _answer = model_validator(mode="before")(classmethod(_known_fields_of_an_answer))
     _limit_points = field_validator("points", mode="before")(_max_items(MAX_POINTS, "points"))
 
     @model_validator(mode="after")
@@ -236,6 +250,8 @@ class VoxelGrid(BaseModel):
     voxel_size: PositiveFloat
     indices: list[tuple[int, int, int]] | None = _absent()
     packed: str | None = _absent()
+
+    _answer = model_validator(mode="before")(classmethod(_known_fields_of_an_answer))
 
     @field_validator("shape", mode="before")
     @classmethod

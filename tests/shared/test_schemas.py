@@ -445,3 +445,17 @@ def test_junk_json_text_is_rejected_cleanly(text: str) -> None:
 def test_scene_ids_use_the_key_rules() -> None:
     sid = keys.new_scene_id()
     assert S.SceneCreate.model_validate({"scene_id": sid, "model": "aab", "objects": [view_body()]}).scene_id == sid
+
+
+def test_an_answer_ignores_fields_a_newer_server_added_where_a_request_refuses_them() -> None:
+    """A sample's grid is a request model (VoxelGrid, PointSet): parsed as an answer (`RESPONSE`, as the clients
+    do), an unknown field in it is dropped, as every response model drops one, so an older client keeps working."""
+    grid = {**S.VoxelGrid.from_dense(np.ones((4, 4, 4), bool), (0, 0, 0), 0.01).model_dump(), "encoding": "v2"}
+    points = {"points": [[0.0, 0.0, 0.0]], "frame": "world"}
+    body = {"scene_id": "s", "belief_version": 1, "empty": False, "samples": [
+        {"particle": 0, "objects": [{"object_id": "a", "occupied": grid}, {"object_id": "b", "occupied": points}]},
+    ], "added_later": 1}  # fmt: skip
+    answer = S.Samples.model_validate_json(json.dumps(body), context=S.RESPONSE)
+    assert answer.samples[0].objects[0].occupied.to_dense().all()
+    assert len(answer.samples[0].objects[1].occupied.to_array()) == 1
+    assert code(S.VoxelGrid, grid) == "invalid_request" and code(S.PointSet, points) == "invalid_request"
