@@ -275,6 +275,9 @@ async def _on_unexpected(request: Request, exc: Exception) -> JSONResponse:
 # the gate: auth, body limit, request metrics --------------------------------------------------------------------
 
 
+_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "DELETE", "PATCH", "OPTIONS"})
+
+
 class _Gate:
     """Pure ASGI middleware: bearer auth on /v1, a byte limit enforced while reading, and request metrics."""
 
@@ -299,18 +302,21 @@ class _Gate:
             await send(message)
 
         try:
-            refusal = self._refuse_auth(scope)
-            if refusal is None:
-                receive, refusal = await self._buffer(scope, receive)
+            refusal = None
+            if scope["path"] == "/v1" or scope["path"].startswith("/v1/"):  # no other route takes a body: unread
+                refusal = self._refuse_auth(scope)
+                if refusal is None:
+                    receive, refusal = await self._buffer(scope, receive)
             if refusal is not None:
                 await _error_response(refusal)(scope, receive, send_counted)
             else:
                 await self.app(scope, receive, send_counted)
         finally:
-            self.metrics.observe_request(self._template(scope), scope["method"], code, time.perf_counter() - started)
+            method = scope["method"] if scope["method"] in _METHODS else "other"  # any token is a method to h11
+            self.metrics.observe_request(self._template(scope), method, code, time.perf_counter() - started)
 
     def _refuse_auth(self, scope: Scope) -> ClaspError | None:
-        if self.token is None or not (scope["path"] == "/v1" or scope["path"].startswith("/v1/")):
+        if self.token is None:
             return None
         header = dict(scope["headers"]).get(b"authorization", b"").decode("latin-1")
         scheme, _, given = header.partition(" ")

@@ -23,8 +23,10 @@ def ready(timeout: float = 4.0) -> bool:
         context = ssl.create_default_context()
         context.check_hostname = False
         context.verify_mode = ssl.CERT_NONE
+    # no proxy: the environment's http_proxy (Docker passes the host's on) would take loopback elsewhere
+    opener = urllib.request.build_opener(urllib.request.ProxyHandler({}), urllib.request.HTTPSHandler(context=context))
     try:
-        with urllib.request.urlopen(url, timeout=timeout, context=context) as response:
+        with opener.open(url, timeout=timeout) as response:
             return response.status == 200
     except OSError:  # refused, timed out, TLS failed, or an HTTP error status (HTTPError is an OSError)
         return False

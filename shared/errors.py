@@ -7,7 +7,8 @@ turns it back into the same exception with `error_from_body` whichever way it ar
     ├── InvalidInput (422, "invalid_input")
     │       codes: invalid_grid, invalid_points, invalid_shape, non_finite, too_large_request,
     │              unknown_model, incompatible_models, voxel_mismatch, unknown_method, invalid_request,
-    │              invalid_json
+    │              invalid_json; and, with HTTP's own status (405, 406, 415): method_not_allowed,
+    │              not_acceptable, unsupported_media_type
     ├── NotFound (404, "not_found")
     │   ├── SceneNotFound (404, "scene_not_found")
     │   └── ObjectNotFound (404, "object_not_found")
@@ -109,6 +110,9 @@ class InvalidInput(ClaspError):
         "unknown_method",
         "invalid_request",
         "invalid_json",
+        "method_not_allowed",
+        "not_acceptable",
+        "unsupported_media_type",
     )
 
 
@@ -189,6 +193,9 @@ CODE_TO_CLASS: dict[str, type[ClaspError]] = {code: cls for cls in _CLASSES for 
 _STATUS_TO_CLASS: dict[int, type[ClaspError]] = {
     422: InvalidInput,
     400: InvalidInput,
+    405: InvalidInput,
+    406: InvalidInput,
+    415: InvalidInput,
     404: NotFound,
     413: PayloadTooLarge,
     401: Unauthorized,

@@ -94,3 +94,7 @@ def test_the_container_healthcheck_follows_the_scheme(tls_server: TlsServer) -> 
     for certfile, healthy in ((str(tls_server.cert_file), 0), ("", 1)):
         env = clean_env({"CLASP_PORT": port, "CLASP_SSL_CERTFILE": certfile})
         assert subprocess.run(probe, env=env, cwd=ROOT, timeout=30).returncode == healthy, certfile
+    # a proxy in the container's environment (Docker passes the host's on) is not asked about loopback
+    proxied = {"CLASP_PORT": port, "CLASP_SSL_CERTFILE": str(tls_server.cert_file)}
+    proxied |= {"https_proxy": "http://127.0.0.1:9", "http_proxy": "http://127.0.0.1:9", "NO_PROXY": "localhost"}
+    assert subprocess.run(probe, env=clean_env(proxied), cwd=ROOT, timeout=30).returncode == 0

@@ -353,6 +353,26 @@ def test_repeated_seq_returns_the_stored_result(api: httpx.Client, rows_scene: s
     assert snapshot(api, rows_scene) == before
 
 
+def test_an_unknown_method_is_one_metrics_label(api: httpx.Client) -> None:
+    """h11 takes any token as a method: each one was a new series, made by anyone, and never removed."""
+    for i in range(3):
+        assert api.request(f"XMETHOD{i}", "/healthz").status_code == 405
+    text = api.get("/metrics").text
+    assert 'method="other"' in text and "XMETHOD" not in text
+
+
+def test_a_body_sent_outside_v1_is_never_read(http_server: Any) -> None:
+    """No route outside /v1 takes a body: the gate answers at once instead of holding up to max_body_bytes of a
+    body, unauthenticated, for a client that never sends its last byte."""
+    import socket
+    from urllib.parse import urlsplit
+
+    url = urlsplit(http_server.http_url)
+    with socket.create_connection((url.hostname, url.port), timeout=10) as sock:
+        sock.sendall(b"POST /no-such-route HTTP/1.1\r\nHost: x\r\nContent-Length: 1000000\r\n\r\n")
+        assert sock.recv(64).startswith(b"HTTP/1.1 404")
+
+
 def test_probes_docs_and_openapi(http_server: Any) -> None:
     with http_server.client(token=None) as anon:
         assert anon.get("/healthz").json() == {"status": "ok"}

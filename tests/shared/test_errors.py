@@ -92,7 +92,15 @@ def test_subclasses_are_caught_by_their_family() -> None:
 
 
 @pytest.mark.parametrize(
-    ("status", "cls"), [(422, InvalidInput), (404, NotFound), (503, Unavailable), (500, ClaspError), (None, ClaspError)]
+    ("status", "cls"),
+    [
+        (422, InvalidInput),
+        (405, InvalidInput),
+        (404, NotFound),
+        (503, Unavailable),
+        (500, ClaspError),
+        (None, ClaspError),
+    ],
 )
 def test_unknown_code_maps_by_status(status, cls) -> None:
     back = error_from_body({"code": "from_the_future", "message": "m"}, status)
