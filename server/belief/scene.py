@@ -406,8 +406,9 @@ class SceneBelief:
         for j, (oid, f) in enumerate(self._id_frames()):
             if rows.size == 0:
                 out[oid] = np.zeros(f.shape, dtype=np.float32)
-            else:
-                out[oid] = self._grids(j).mean(0, dtype=np.float64).astype(np.float32).reshape(f.shape)
+            else:  # summed 64 particles at a time: unpacked at once, they would take P·V bytes
+                count = sum(self._grids(j, slice(s, s + 64)).sum(0, dtype=np.int64) for s in range(0, rows.size, 64))
+                out[oid] = (count / rows.size).astype(np.float32).reshape(f.shape)
         return out
 
     def likelihood(self, truth: dict[str, np.ndarray]) -> tuple[float, list[float], float]:
