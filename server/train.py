@@ -336,20 +336,11 @@ def train(args: TrainArgs) -> dict:
         "final_losses_ema": ema,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
-    save_model(Path(args.output), args.name, args.network, net, cfg, dict(meta))
+    # until the held-out figures are in, the JSON says so instead of showing an empty table
+    save_model(Path(args.output), args.name, args.network, net, cfg, dict(meta) | {"metrics": {"pending": True}})
     # metrics on what ships: the float16 weights as loaded by everyone else
-    model = load_model(args.name, Path(args.output))
-    t0 = time.monotonic()
-    metrics = evaluate(model, args.dataset, n=args.eval_boxes, samples=args.eval_samples)
-    metrics["eval_seconds"] = round(time.monotonic() - t0, 1)
-    if args.dataset == "mug" and args.eval_boxes >= 100:
-        metrics.update(evaluate_pybullet_mug(model))
-        metrics.update(evaluate_mug_handles(model, samples=args.eval_samples))
-    doc_path = Path(args.output) / f"{args.name}.json"
-    doc = json.loads(doc_path.read_text())
-    doc["metrics"] = metrics
-    write_json(doc_path, doc)
-    print(json.dumps(metrics, indent=2), file=sys.stderr)
+    doc = evaluate_saved(args.name, args.dataset, args.output, n=args.eval_boxes, samples=args.eval_samples)
+    print(json.dumps(doc["metrics"], indent=2), file=sys.stderr)
     return doc
 
 
@@ -435,12 +426,13 @@ def evaluate_saved(name: str, dataset: str, output: str | Path = WEIGHTS_DIR, n:
     model = load_model(name, Path(output))
     t0 = time.monotonic()
     metrics = evaluate(model, dataset, n=n, samples=samples)
-    if dataset == "mug":
+    if dataset == "mug" and n >= 100:  # the mesh mug and handle figures mean little beside a smoke test's few shapes
         metrics.update(evaluate_pybullet_mug(model, samples))
         metrics.update(evaluate_mug_handles(model, samples=samples))
     metrics["eval_seconds"] = round(time.monotonic() - t0, 1)
     path = Path(output) / f"{name}.json"
     doc = json.loads(path.read_text())
-    doc["metrics"] = {**doc.get("metrics", {}), **metrics}
+    old = {k: v for k, v in doc.get("metrics", {}).items() if k != "pending"}
+    doc["metrics"] = old | metrics
     write_json(path, doc)
     return doc

@@ -42,7 +42,23 @@ def test_train_writes_a_loadable_model_with_its_record(tmp_path) -> None:
     for key in ("iou_mean_decode", "iou_best_of_n", "visible_recall", "x_extent_span", "x_extent_span_ge4"):
         assert 0 <= doc["metrics"][key] <= 64
     model = load_model("t", tmp_path / "w")
-    assert model.metrics == doc["metrics"] and model.config.width == 2
+    assert model.metrics == doc["metrics"] and model.config.width == 2 and "pending" not in doc["metrics"]
+
+
+def test_the_json_says_the_figures_are_pending_while_they_are_measured(tmp_path, monkeypatch) -> None:
+    import server.train as train_module
+
+    seen = []
+    measure = train_module.evaluate
+
+    def spy(model, dataset, **kw):
+        seen.append(json.loads((tmp_path / "w" / "t.json").read_text())["metrics"])
+        return measure(model, dataset, **kw)
+
+    monkeypatch.setattr(train_module, "evaluate", spy)
+    doc = train(tiny_args(tmp_path))
+    assert seen == [{"pending": True}]  # `clasp models` meanwhile shows "-", and the file says why
+    assert "pending" not in doc["metrics"] and "iou_best_of_n" in doc["metrics"]
 
 
 def test_resume_continues_the_same_run(tmp_path) -> None:
