@@ -27,7 +27,9 @@ from pydantic import (
     Discriminator,
     Field,
     Tag,
+    ValidationError,
     ValidationInfo,
+    ValidatorFunctionWrapHandler,
     field_validator,
     model_validator,
 )
@@ -151,6 +153,26 @@ def _max_items(limit: int, what: str) -> Any:
     return check
 
 
+def _coded(code: str, limit: tuple[int, str] | None = None) -> Any:
+    """A wrap-validator giving a field's generic pydantic errors (a row of two numbers, a number for a string) its
+    model's code, so a client can tell a bad grid from a bad request; a specific code inside is kept. With `limit`,
+    an oversized list is refused before pydantic spends time on its items."""
+
+    def wrap(value: Any, handler: ValidatorFunctionWrapHandler) -> Any:
+        if limit is not None:
+            _max_items(*limit)(value)
+        try:
+            return handler(value)
+        except ValidationError as exc:
+            first = exc.errors(include_url=False, include_context=False, include_input=False)[0]
+            if first["type"] in InvalidInput.codes:
+                raise
+            where = ".".join(str(part) for part in first["loc"])
+            raise _fail(code, f"at {where}: {first['msg']}" if where else first["msg"]) from None
+
+    return wrap
+
+
 FiniteFloat = Annotated[float, AfterValidator(_finite)]
 PositiveFloat = Annotated[float, AfterValidator(_positive)]
 Vec3 = Annotated[tuple[float, float, float], AfterValidator(_finite_vec)]
@@ -199,7 +221,8 @@ class PointSet(BaseModel):
     b64: str | None = _absent()
 
     _answer = model_validator(mode="before")(classmethod(_known_fields_of_an_answer))
-    _limit_points = field_validator("points", mode="before")(_max_items(MAX_POINTS, "points"))
+    _points = field_validator("points", mode="wrap")(_coded("invalid_points", (MAX_POINTS, "points")))
+    _b64 = field_validator("b64", mode="wrap")(_coded("invalid_points"))
 
     @model_validator(mode="after")
     def _exactly_one(self) -> PointSet:
@@ -259,7 +282,8 @@ class VoxelGrid(BaseModel):
         with _wire():
             return codec.check_shape(value)
 
-    _limit_indices = field_validator("indices", mode="before")(_max_items(MAX_INDICES, "indices"))
+    _indices = field_validator("indices", mode="wrap")(_coded("invalid_grid", (MAX_INDICES, "indices")))
+    _grid = field_validator("origin", "packed", mode="wrap")(_coded("invalid_grid"))
 
     @model_validator(mode="after")
     def _contents(self) -> VoxelGrid:

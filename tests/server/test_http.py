@@ -121,7 +121,7 @@ ROWS: list[tuple[str, str, str, Any, int, str]] = [
         OBS,
         {"json": {"seq": 9, "free": [{"points": [[0, 0]]}]}},
         422,
-        "invalid_request",
+        "invalid_points",
     ),
     (
         "both_points_and_b64",

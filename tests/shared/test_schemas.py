@@ -229,7 +229,13 @@ def test_public_names() -> None:
         (grid_body(indices=None), "invalid_grid"),
         (grid_body(packed=codec.pack_bits(np.zeros((4, 4, 4), bool))), "invalid_grid"),
         (grid_body(extra=1), "invalid_request"),
-        (grid_body(indices=[[0, 0]]), "invalid_request"),
+        # a malformed row or field of a grid says "invalid_grid", as the codec's own checks do
+        (grid_body(indices=[[0, 0]]), "invalid_grid"),
+        (grid_body(indices=[[0, 0, "x"]]), "invalid_grid"),
+        (grid_body(indices="0,0,0"), "invalid_grid"),
+        (grid_body(origin=[0, 0]), "invalid_grid"),
+        (grid_body(indices=None, packed=3), "invalid_grid"),
+        (grid_body(indices=[[0, 0, 0]] * (S.MAX_INDICES + 1)), "too_large_request"),
     ],
 )
 def test_bad_grids(body: dict[str, Any], expected: str) -> None:
@@ -246,7 +252,11 @@ def test_bad_grids(body: dict[str, Any], expected: str) -> None:
         ({"b64": "%%%%"}, "invalid_points"),
         ({}, "invalid_points"),
         ({"points": [], "b64": ""}, "invalid_points"),
-        ({"points": [[1, 2]]}, "invalid_request"),
+        ({"points": [[1, 2]]}, "invalid_points"),
+        ({"points": [[1, 2, "x"]]}, "invalid_points"),
+        ({"points": [[1, 2, 3, 4]]}, "invalid_points"),
+        ({"b64": 5}, "invalid_points"),
+        ({"points": [[0, 0, 0]] * (S.MAX_POINTS + 1)}, "too_large_request"),
     ],
 )
 def test_bad_point_sets(body: dict[str, Any], expected: str) -> None:
