@@ -123,7 +123,7 @@ def train(
     ),
     batch_size: int = typer.Option(16),
     lr: float = typer.Option(None, help="peak learning rate (default 2e-3 PSSNet, 1e-4 VAE_GAN generator)"),
-    seed: int = typer.Option(0),
+    seed: int = typer.Option(0, min=0),
     threads: int = typer.Option(1, help="torch CPU threads"),
     bf16: bool = typer.Option(
         None,
@@ -283,7 +283,7 @@ def _sim_config(object_model: list[str] | None = None, **kw: object) -> object:
 @app.command()
 def sim(
     scene: str = typer.Option("shallow_box", help="shallow_box | deep_box | mug | pybullet_mug | multi"),
-    seed: int = typer.Option(0, help="scene placement, camera noise and planner seed"),
+    seed: int = typer.Option(0, min=0, help="scene placement, camera noise and planner seed"),
     zenoh_connect: list[str] | None = typer.Option(
         None,
         "--zenoh-connect",
@@ -357,7 +357,7 @@ def sim(
                 typer.echo(f"no CLASP server visible over Zenoh at {where} (key prefix {zenoh_prefix!r})", err=True)
                 raise typer.Exit(1)
             run_sim(config, client, out, rec, typer.echo)
-    except (ClaspError, ValueError) as exc:
+    except (ClaspError, ValueError, OSError) as exc:
         typer.echo(f"clasp sim: {exc}", err=True)
         raise typer.Exit(1) from None
 
@@ -366,7 +366,7 @@ def sim(
 def demo(
     scene: str = typer.Option("shallow_box", help="shallow_box | deep_box | mug | pybullet_mug | multi"),
     output: str = typer.Option("out/demo", help="directory for summary.json, the PNGs, the record and logs"),
-    seed: int = typer.Option(0, help="scene placement, camera noise and planner seed"),
+    seed: int = typer.Option(0, min=0, help="scene placement, camera noise and planner seed"),
     max_observations: int = typer.Option(4, min=0, help="motions after the vision-only step"),
     strategy: str = typer.Option("scripted", help="scripted (sweeps, default: quick and sure to touch) | ig"),
     model: str | None = typer.Option(None, help=MODEL_HELP),
@@ -410,7 +410,7 @@ def evaluate(
     particles: int | None = typer.Option(None, help="particles of each replayed belief (default 100; --quick 8)"),
     record_particles: int | None = typer.Option(None, help="particles while recording (default 10; --quick 5)"),
     observations: int | None = typer.Option(None, help="robot motions per trial (default 5; --quick 3)"),
-    seed: int = typer.Option(0, help="seed of trial 0"),
+    seed: int = typer.Option(0, min=0, help="seed of trial 0"),
     strategy: str = typer.Option(
         "ig+sweeps",
         help="recording: ig+sweeps (IG, then scripted sweeps once IG is done or has made 2 motions in a row without a"
@@ -506,7 +506,7 @@ def projection(
     json_out: bool = typer.Option(False, "--json", help="Print the figures as one JSON object."),
     model: str = typer.Option("aab", help="Shipped model to project with."),
     particles: int = typer.Option(100, help="Particles in the standard update."),
-    seed: int = typer.Option(0, help="Seed of the initial belief (the same for both backends)."),
+    seed: int = typer.Option(0, min=0, help="Seed of the initial belief (the same for both backends)."),
     device: str = DEVICE_OPTION,
     threads: int = typer.Option(
         1, help="torch intra-op threads for both backends (0: torch's default; 1 resists a shared, busy CPU)."
@@ -528,7 +528,7 @@ def decode(
     model: str = typer.Option("mug_overlap", help="Shipped model to decode."),
     particles: int = typer.Option(100, help="Particles decoded at once (the standard belief's prior draws)."),
     repeats: int = typer.Option(3, min=1, help="Timed repeats of each path; the median is reported."),
-    seed: int = typer.Option(0, help="Seed of the particles."),
+    seed: int = typer.Option(0, min=0, help="Seed of the particles."),
     device: str = DEVICE_OPTION,
     threads: int = typer.Option(1, help="torch intra-op threads (0: torch's default)."),
 ) -> None:
@@ -551,7 +551,7 @@ def update(
     particles: int = typer.Option(100, help="Particles of the belief."),
     objects: int = typer.Option(1, help="Copies of the box in one frame (2: the memory target's scene)."),
     repeats: int = typer.Option(5, min=1, help="Updates on fresh beliefs; timings are medians."),
-    seed: int = typer.Option(0, help="Seed of the initial belief."),
+    seed: int = typer.Option(0, min=0, help="Seed of the initial belief."),
     device: str = DEVICE_OPTION,
     threads: int = THREADS_OPTION,
 ) -> None:
@@ -574,7 +574,7 @@ def scaling(
     particles: list[int] = typer.Option([10, 100, 1000], help="Particle counts, repeatable (1000 takes ~a minute)."),
     resolution: list[int] = typer.Option([32, 64], help="Grid sides, repeatable (untrained builds of the cpu config)."),
     objects: list[int] = typer.Option([1, 2, 4], help="Object counts, repeatable."),
-    seed: int = typer.Option(0, help="Seed of every initial belief."),
+    seed: int = typer.Option(0, min=0, help="Seed of every initial belief."),
     device: str = DEVICE_OPTION,
     threads: int = THREADS_OPTION,
 ) -> None:

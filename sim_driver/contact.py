@@ -4,7 +4,10 @@ Two checks are made and both recorded: PyBullet's own distance query between the
 (distance ≤ 0: the surfaces meet), and the voxel overlap of the robot with the object's ground-truth voxels in the
 object's frame (the paper's simulated sensor). With the "touch" sensor a waypoint is in contact if either says so;
 with "voxel", only the second (`sim_driver.robot.SENSORS`). Both keep the observations consistent with the truth
-grid: a waypoint reported free never has a true voxel inside the robot.
+grid: a waypoint reported free never has a true voxel inside the robot, and a contact's CHS always holds a true
+voxel. A touch of the mesh can leave every true voxel's centre farther than the CHS reaches (grazing a box's edge,
+whose nearest voxel centre inside can be a voxel away); the truth grid has nothing there to explain, so that
+waypoint stays free (no true voxel is inside the robot) and the arm feels the contact a little deeper.
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ class Contact:
 
     @property
     def in_contact(self) -> bool:
-        return self.voxel_overlap or (self.sensor == "touch" and self.touching)
+        return bool(self.objects)
 
 
 def touching(world: World, body: int, margin: float = 0.0) -> bool:
@@ -70,9 +73,10 @@ def sense(world: World, robot: Robot, q: np.ndarray, truths: list[ObjectTruth], 
         pb = touching(world, t.obj.body)
         centre = (robot.occupied_in_frame(q, t.frame) & t.occupied).any()
         if centre or (pb and sensor == "touch"):
-            touched.append(t.obj.object_id)
             near = robot.occupied_in_frame(q, t.frame, robot.chs_inflation(t.frame, sensor)) & t.occupied
-            true_points.append(t.frame.to_world(np.argwhere(near)))
+            if near.any():  # a graze of an edge can leave every true voxel out of the CHS: not felt yet
+                touched.append(t.obj.object_id)
+                true_points.append(t.frame.to_world(np.argwhere(near)))
         is_touching |= pb
         overlap |= bool(centre)
     pts = np.concatenate(true_points) if true_points else np.zeros((0, 3))

@@ -55,6 +55,8 @@ def run_sim(
     echo: Callable[[str], None] = print,
 ) -> list[Step]:
     """One run with the table printed as it goes and the outputs written to `output` (if given)."""
+    if output:
+        output.mkdir(parents=True, exist_ok=True)  # a path that cannot be a directory fails now, not after the run
     recorder = Recorder(record) if record else None
     try:
         with Simulation(config, client, recorder) as sim:
@@ -74,7 +76,6 @@ def run_sim(
                 after = _sample_points(client, sim.scene_id, PLOT_SAMPLES)
                 truth = np.concatenate([t.frame.to_world(np.argwhere(t.occupied)) for t in sim.truths])
                 seen = np.concatenate([v.frame.to_world(np.argwhere(v.known_occupied)) for v in sim.views])
-                output.mkdir(parents=True, exist_ok=True)
                 report.write_summary(output / "summary.json", config.scene, steps)
                 report.plot_cd(output / "cd_by_observation.png", config.scene, steps)
                 report.plot_samples(

@@ -236,7 +236,8 @@ def build_roadmap(
     """Home plus up to `n_nodes` IK configurations for random flange positions in `box`, joined by free edges."""
     world, robot = obstacles.world, obstacles.robot
     roadmap = Roadmap(obstacles)
-    roadmap.add(HOME)
+    if roadmap.add(HOME) is None:  # the arm starts where the planner's map says it cannot be: no roadmap from there
+        return roadmap
     rest_choices = [
         HOME,
         np.array([0.0, 0.6, 0.0, -1.2, 0.0, 0.8, 0.0]),
@@ -414,6 +415,8 @@ class IGStrategy:
         if not tsrs:
             return self.fallback.next_motion(ctx)
         roadmap = self._ensure_roadmap(ctx)
+        if not roadmap.nodes:
+            return self.fallback.next_motion(ctx)
         flange = ctx.robot.end_effector(roadmap.nodes[self.node])
         inside = [t.contains(flange) for t in tsrs]
         if all(inside):

@@ -17,6 +17,7 @@ Occupancy conventions:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -195,19 +196,14 @@ class Robot:
         return HALF_DIAGONAL * frame.voxel_size if sensor == "touch" else 0.0
 
 
-_CROSS: dict[tuple[Frame, Frame], tuple[np.ndarray, np.ndarray]] = {}
-
-
+@functools.lru_cache(maxsize=8)  # a multi trial uses two pairs, 2.3 MB each; a process runs many trials
 def _cross(a: Frame, b: Frame) -> tuple[np.ndarray, np.ndarray]:
     """For every voxel of `a` (C order): whether its centre lies in `b`, and the flat index of b's voxel there."""
-    key = (a, b)
-    if key not in _CROSS:
-        idx = b.to_index(a.centres())
-        inside = b.inside(idx)
-        flat = np.zeros(len(idx), dtype=np.int64)
-        flat[inside] = np.ravel_multi_index(tuple(idx[inside].T), b.shape)
-        _CROSS[key] = (inside, flat)
-    return _CROSS[key]
+    idx = b.to_index(a.centres())
+    inside = b.inside(idx)
+    flat = np.zeros(len(idx), dtype=np.int64)
+    flat[inside] = np.ravel_multi_index(tuple(idx[inside].T), b.shape)
+    return inside, flat
 
 
 def frame_grids(robot: Robot, q: np.ndarray, frames: list[Frame], sensor: str | None = None) -> list[np.ndarray]:

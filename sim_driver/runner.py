@@ -14,6 +14,7 @@ After a contact the arm backs off along the waypoints it came by (known free, so
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -21,6 +22,7 @@ from typing import Protocol
 
 import numpy as np
 
+from shared.errors import Unavailable
 from shared.geometry import DEFAULT_VOXEL_SIZE, object_view
 from shared.schemas import (
     Candidate,
@@ -48,6 +50,9 @@ from sim_driver.planner import HOME, Context, IGStrategy, Motion, ScriptedStrate
 from sim_driver.record import Recorder
 from sim_driver.robot import SENSORS, Robot, frame_grids, frame_points, grid_points
 from sim_driver.world import TABLE_TOP, World
+
+log = logging.getLogger(__name__)
+RESEND_DELAYS = (0.5, 1.0, 2.0, 4.0, 8.0)  # seconds before each resend of an observation the server could not take
 
 # the evaluation's networks (server/eval/config.py SCENE_MODELS), so a recorded trial is the robot's own run
 DEFAULT_MODELS = {
@@ -372,6 +377,18 @@ class Simulation:
                 return motion.waypoints[: i + 1], contact
         return motion.waypoints, None
 
+    def _observe(self, obs: Observation) -> ObservationResult:
+        """Send `obs`, resending the same seq while the server is busy or out of reach (an observation is applied
+        once per seq, so a resend after a lost answer returns the first one's result); after the last try the
+        error stands and the run's seq is unchanged."""
+        for delay in RESEND_DELAYS:
+            try:
+                return self.client.observe(self.scene_id, obs)
+            except Unavailable as exc:  # overloaded, not ready, restoring; TransportError: unreachable, timeout
+                log.warning("observation %d: %s (%s); resending in %.1f s", obs.seq, exc.code, exc.message, delay)
+                time.sleep(delay)
+        return self.client.observe(self.scene_id, obs)
+
     @property
     def stopped(self) -> str:
         """Why step() returned None."""
@@ -388,9 +405,9 @@ class Simulation:
         if motion is None:
             return None
         executed, contact = self.execute(motion)
+        obs, _ = observation_of(self.robot, [v.frame for v in self.views], executed, contact, self.seq + 1)
+        result = self._observe(obs)
         self.seq += 1
-        obs, _ = observation_of(self.robot, [v.frame for v in self.views], executed, contact, self.seq)
-        result = self.client.observe(self.scene_id, obs)
         self.q = self.strategy.finished(motion, len(executed) - 1, contact is not None)
         touched = list(contact.objects) if contact is not None else []
         if self.recorder is not None:

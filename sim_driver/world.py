@@ -136,10 +136,22 @@ class World:
     def __init__(self, scene: str = "shallow_box", seed: int = 0, gui: bool = False) -> None:
         if scene not in SCENES:
             raise ValueError(f"unknown scene {scene!r}; choose one of {', '.join(SCENES)}")
+        if int(seed) < 0:  # before connecting: numpy refuses it only once the client would be up
+            raise ValueError(f"seed must be ≥ 0, got {seed}")
         self.scene = scene
         self.seed = int(seed)
         self.cid = p.connect(p.GUI if gui else p.DIRECT)
         self._closed = False
+        self._mesh_cid: int | None = None
+        self._mesh_probe = -1
+        self._mesh_bodies: dict[int, tuple[int, np.ndarray]] = {}
+        try:
+            self._build(np.random.default_rng(self.seed))
+        except BaseException:  # a world that could not be built leaves no PyBullet client behind
+            self.close()
+            raise
+
+    def _build(self, rng: np.random.Generator) -> None:
         p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self.cid)
         p.setGravity(0, 0, 0, physicsClientId=self.cid)
         self.floor = p.loadURDF("plane.urdf", physicsClientId=self.cid)
@@ -155,11 +167,7 @@ class World:
             basePosition=(0.0, 0.0, -5.0),
             physicsClientId=self.cid,
         )
-        self._mesh_cid: int | None = None
-        self._mesh_probe = -1
-        self._mesh_bodies: dict[int, tuple[int, np.ndarray]] = {}
-        rng = np.random.default_rng(self.seed)
-        self.objects: list[SceneObject] = _BUILDERS[scene](self, rng)
+        self.objects: list[SceneObject] = _BUILDERS[self.scene](self, rng)
 
     # -- lifecycle -------------------------------------------------------------------------------------------
     def close(self) -> None:

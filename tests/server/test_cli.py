@@ -122,6 +122,8 @@ def test_serve_refuses_a_port_or_state_directory_another_server_holds(taken: str
         (["train", "--steps", "1", "--network", "gan"], "pssnet or vae_gan"),
         (["sim", "--method", "nosuch", "--server", "http://0:1"], "one of clasp, clasp_ignore_prior"),
         (["sim", "--particles", "0", "--server", "http://0:1"], "--particles"),
+        (["sim", "--seed", "-1", "--server", "http://0:1"], "--seed"),
+        (["demo", "--seed", "-1"], "--seed"),
         (["models", "--weights-dir", "no/such/dir"], "is not a directory"),
         (["bench", "update", "--repeats", "0"], "--repeats"),
     ],
@@ -129,3 +131,12 @@ def test_serve_refuses_a_port_or_state_directory_another_server_holds(taken: str
 def test_a_name_or_count_no_command_can_use_is_a_usage_error(argv: list[str], says: str) -> None:
     result = CliRunner().invoke(app, argv)
     assert result.exit_code == 2 and says in " ".join(result.output.split()), result.output
+
+
+def test_sim_refuses_an_output_that_cannot_be_a_directory_before_it_runs(tmp_path) -> None:
+    """Found only after the run, it used to cost the whole run and end in a traceback."""
+    taken = tmp_path / "out"
+    taken.write_text("a file")
+    result = CliRunner().invoke(app, ["sim", "--output", str(taken), "--server", "http://127.0.0.1:9"])
+    assert result.exit_code == 1 and "clasp sim:" in result.output and "File exists" in result.output, result.output
+    assert result.exception is None or isinstance(result.exception, SystemExit)

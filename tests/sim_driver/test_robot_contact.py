@@ -118,3 +118,22 @@ def test_both_sensors_free_no_true_voxel_before_contact_and_hold_one_in_its_chs(
     assert 0 < firsts["touch"] < firsts["voxel"] and sizes["voxel"] < sizes["touch"], (firsts, sizes)
     with pytest.raises(ValueError, match="unknown sensor"):
         sense(world, robot, path[0], [truth], "sonar")
+
+
+def test_a_graze_whose_chs_holds_no_true_voxel_is_not_felt(world: World, robot: Robot) -> None:
+    """At this configuration a link grazes the box's top front edge: PyBullet says the surfaces meet, yet the
+    nearest true voxel centre is 1.04 cm from the robot, beyond the 0.87 cm the touch CHS reaches. Reporting it
+    would send a contact the truth cannot explain (and the baselines an empty true contact), so it is not felt,
+    and the waypoint's free space still holds no true voxel."""
+    from sim_driver.camera import see
+
+    _, (view,) = see(world, np.random.default_rng(0))
+    truth = ObjectTruth(world.objects[0], view.frame, world.truth_grid(world.objects[0], view.frame))
+    q = np.array([0.85775, -0.91473, 1.94443, -1.36083, 0.86582, 1.3485, -0.25341])
+    graze = sense(world, robot, q, [truth], "touch")
+    assert graze.touching and not graze.voxel_overlap  # the evidence is recorded as it was
+    assert not graze.in_contact and graze.objects == () and len(graze.true_points) == 0
+    chs = view.frame.to_index(frame_points(robot, q, [view.frame], "touch"))
+    assert not truth.occupied[tuple(chs.T)].any()
+    free = view.frame.to_index(frame_points(robot, q, [view.frame]))
+    assert not truth.occupied[tuple(free.T)].any()

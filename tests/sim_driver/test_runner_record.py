@@ -8,6 +8,9 @@ import numpy as np
 import pybullet as p
 import pytest
 
+import sim_driver.runner as runner
+from client.base import TransportError
+from shared.errors import Unavailable
 from sim_driver.camera import see
 from sim_driver.planner import (
     APPROACH_ABOVE,
@@ -256,3 +259,51 @@ def test_multi_first_sweep_contact_lies_in_both_objects_unseen_space() -> None:
         contact[tuple(idx[view.frame.inside(idx)].T)] = True
         chs_sizes.append(int((contact & ~view.known_free & ~robot_free).sum()))
     assert all(n > 10 for n in chs_sizes), chs_sizes
+
+
+class _Busy(FakeBelief):
+    """Answers the first `busy` observations with what a loaded or unreachable server says."""
+
+    def __init__(self, busy: int) -> None:
+        super().__init__()
+        self.busy, self.tries = busy, []
+
+    def observe(self, scene_id: str, obs):
+        self.tries.append(obs.seq)
+        if len(self.tries) <= self.busy and len(self.tries) % 2:
+            raise Unavailable("the observation queue is full; resend later", code="overloaded")
+        if len(self.tries) <= self.busy:
+            raise TransportError("observe: no answer in time", code="timeout")
+        return super().observe(scene_id, obs)
+
+
+def test_an_observation_the_server_cannot_take_yet_is_resent_with_its_seq(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A 503 `overloaded` or a lost answer must not lose a motion's free space and contact: the same observation
+    is resent (a seq is applied once), and only a run that never gets through ends, its seq unchanged."""
+    monkeypatch.setattr(runner, "RESEND_DELAYS", (0.0, 0.0, 0.0))
+    config = SimConfig(scene="shallow_box", seed=5, strategy="scripted", max_observations=2)
+    with Simulation(config, _Busy(busy=3)) as sim:
+        sim.start()
+        assert sim.step() is not None and sim.seq == 1
+        assert sim.client.tries == [1, 1, 1, 1] and [o.seq for o in sim.client.observed] == [1]
+    with Simulation(config, _Busy(busy=4)) as sim:
+        sim.start()
+        with pytest.raises(Unavailable):
+            sim.step()
+        assert sim.seq == 0 and sim.client.tries == [1, 1, 1, 1] and sim.client.observed == []
+
+
+def test_ig_falls_back_to_the_sweeps_when_the_arm_starts_where_its_map_is_not_free(world: World) -> None:
+    """Seen points beside the home pose (a shelf by the arm) leave no free roadmap node to start from."""
+    from sim_driver.planner import Context
+
+    robot = Robot(world)
+    _, (view,) = see(world, None)
+    seen = view.frame.to_world(np.argwhere(view.known_occupied))
+    blocked = np.concatenate([seen, robot.occupancy(HOME)[::50]])
+    behind = seen + np.array([0.05, 0.0, 0.0])
+    ctx = Context(world, robot, [view.frame], blocked, HOME.copy(), samples=lambda n: [[behind]] * n)
+    strategy = IGStrategy(np.random.default_rng(0), n_nodes=3)
+    motion = strategy.next_motion(ctx)  # used to raise IndexError on the empty roadmap
+    assert strategy.roadmap is not None and strategy.roadmap.nodes == []
+    assert motion is None or motion.kind == "sweep"

@@ -192,3 +192,23 @@ def test_multi_objects_stand_a_few_cm_apart_and_are_both_seen(seed: int) -> None
             seen = view.known_occupied
             assert seen.sum() > 100 and (seen & w.truth_grid(obj, view.frame)).any()
             assert not (seen & w.truth_grid(other, view.frame)).any()  # the gap keeps the labels apart
+
+
+def test_a_world_that_cannot_be_built_leaves_no_pybullet_client(monkeypatch: pytest.MonkeyPatch) -> None:
+    import pybullet as pb
+
+    import sim_driver.world as world_module
+
+    def broken(world, rng):
+        raise RuntimeError("no such mesh")
+
+    probe = pb.connect(pb.DIRECT)  # PyBullet hands out the lowest free client id
+    pb.disconnect(probe)
+    monkeypatch.setitem(world_module._BUILDERS, "shallow_box", broken)
+    with pytest.raises(RuntimeError, match="no such mesh"):
+        World("shallow_box", 0)
+    with pytest.raises(ValueError, match="seed must be ≥ 0"):
+        World("deep_box", -1)
+    again = pb.connect(pb.DIRECT)
+    pb.disconnect(again)
+    assert again == probe
