@@ -22,7 +22,7 @@ from server.http import install
 from server.metrics import ServiceMetrics
 from server.service import BeliefService, Facade
 from server.settings import Settings, get_settings
-from server.store import SceneStore, check_unclaimed
+from server.store import SceneStore, check_usable
 from shared.errors import InvalidInput
 
 __all__ = ["create_app", "load_models"]
@@ -70,10 +70,6 @@ def preflight(settings: Settings) -> None:
     unknown = [n for n in settings.models if n not in shipped and n not in _UNTRAINED]
     if unknown:
         raise ValueError(f"no model {', '.join(unknown)}; shipped: {', '.join(shipped)}; untrained: tiny")
-    try:
-        check_unclaimed(settings.store_path)
-    except RuntimeError as exc:
-        raise ValueError(str(exc)) from None
     listening = [("HTTP", f"tcp/{settings.host}:{settings.port}")]
     if settings.zenoh_enabled:
         from server.zenoh_bridge import zenoh_config
@@ -82,6 +78,12 @@ def preflight(settings: Settings) -> None:
         listening += [("Zenoh", e) for e in endpoints] if isinstance(endpoints, list) else []
     for what, endpoint in listening:
         _check_free_port(what, endpoint)
+    try:  # last: it makes the directory and its lock file, which a refusal above leaves unmade
+        check_usable(settings.store_path)
+    except RuntimeError as exc:
+        raise ValueError(str(exc)) from None
+    except OSError as exc:
+        raise ValueError(f"state directory {settings.state_dir}: {exc.strerror or exc}") from None
 
 
 def _check_free_port(what: str, endpoint: str) -> None:

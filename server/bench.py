@@ -36,14 +36,17 @@ class BackendRun:
 
 
 def load_bench_model(model_name: str, device: str):
-    """The named shipped model; without its weights, an untrained tiny PSSNet (the bench still runs, labelled)."""
-    from server.models import ModelFileError, build_untrained, load_model
+    """The named shipped model, or with "tiny" an untrained tiny PSSNet; (model, the label its figures carry).
 
-    try:
-        return load_model(model_name, device=device), model_name
-    except ModelFileError:
-        label = f"untrained tiny pssnet ({model_name!r} weights not found)"
-        return build_untrained("pssnet", "tiny", device=device), label
+    A name that is neither is refused (ValueError): a typo must not time some other network."""
+    from server.models import build_untrained, load_model, shipped_models
+
+    if model_name == "tiny":
+        return build_untrained("pssnet", "tiny", device=device), "untrained tiny pssnet"
+    shipped = shipped_models()
+    if model_name not in shipped:
+        raise ValueError(f"no model {model_name!r}; shipped: {', '.join(shipped)}; untrained: tiny")
+    return load_model(model_name, device=device), model_name
 
 
 def standard_belief(

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import typer
@@ -20,11 +22,29 @@ DEVICE_OPTION = typer.Option("cpu", help="torch device: cpu, cuda[:N], or auto (
 THREADS_OPTION = typer.Option(1, help="torch intra-op threads (0: torch's default; 1 resists a shared, busy CPU).")
 
 
+@contextmanager
+def one_line_errors(command: str) -> Iterator[None]:
+    """A value the command cannot use (ValueError: exit 2) or a path it cannot write (OSError: exit 1) as one line
+    on stderr, not a traceback."""
+    try:
+        yield
+    except ValueError as exc:
+        typer.echo(f"{command}: {exc}", err=True)
+        raise typer.Exit(2) from None
+    except OSError as exc:
+        typer.echo(f"{command}: {exc}", err=True)
+        raise typer.Exit(1) from None
+
+
 @app.command()
 def serve(
     host: str | None = typer.Option(None, help="HTTP bind address (env CLASP_HOST, default 127.0.0.1)"),
     port: int | None = typer.Option(None, help="HTTP port (env CLASP_PORT, default 8000)"),
-    state_dir: str | None = typer.Option(None, help="where scenes are stored (env CLASP_STATE_DIR)"),
+    state_dir: str | None = typer.Option(
+        None,
+        help="where scenes are stored (env CLASP_STATE_DIR; default ./clasp-state, so name one for scenes to survive"
+        " a restart from another directory)",
+    ),
     models: list[str] | None = typer.Option(
         None, "--models", help="networks to load, repeatable or comma-separated (default: every shipped one)"
     ),
@@ -267,10 +287,13 @@ def _sim_config(object_model: list[str] | None = None, **kw: object) -> object:
         raise typer.BadParameter(f"one of {', '.join(STRATEGIES)}", param_hint="--strategy")
     if kw.get("sensor", "touch") not in SENSORS:
         raise typer.BadParameter(f"one of {', '.join(SENSORS)}", param_hint="--sensor")
+    from shared.limits import MAX_PARTICLES
     from shared.schemas import METHODS
 
     if kw.get("method", "clasp") not in METHODS:
         raise typer.BadParameter(f"one of {', '.join(METHODS)}", param_hint="--method")
+    if int(kw.get("num_particles", 1)) > MAX_PARTICLES:  # the server's bound, said before a demo starts one
+        raise typer.BadParameter(f"at most {MAX_PARTICLES}", param_hint="--particles")
     if kw.get("create_from", "grids") not in ("grids", "depth"):
         raise typer.BadParameter("grids or depth", param_hint="--create-from")
     pairs = [item.split("=", 1) for item in object_model or []]
@@ -485,7 +508,7 @@ def evaluate(
         "pssnet_model": model,
         "vae_gan_model": vae_gan_model,
     }
-    try:
+    with one_line_errors("clasp eval"):
         config = quick_config(**given) if quick else EvalConfig(**{k: v for k, v in given.items() if v is not None})
         config = replace(
             config,
@@ -496,16 +519,13 @@ def evaluate(
             allow_untrained=config.allow_untrained or allow_untrained,
         )
         evaluate(config, out, typer.echo, command=shlex.join(["clasp", *sys.argv[1:]]))
-    except ValueError as exc:
-        typer.echo(f"clasp eval: {exc}", err=True)
-        raise typer.Exit(2) from None
 
 
 @bench_app.command()
 def projection(
     json_out: bool = typer.Option(False, "--json", help="Print the figures as one JSON object."),
     model: str = typer.Option("aab", help="Shipped model to project with."),
-    particles: int = typer.Option(100, help="Particles in the standard update."),
+    particles: int = typer.Option(100, min=1, help="Particles in the standard update."),
     seed: int = typer.Option(0, min=0, help="Seed of the initial belief (the same for both backends)."),
     device: str = DEVICE_OPTION,
     threads: int = typer.Option(
@@ -518,7 +538,10 @@ def projection(
 
     from server.bench import format_projection, projection_bench
 
-    result = projection_bench(model, particles=particles, seed=seed, device=device, threads=threads, repeats=repeats)
+    with one_line_errors("clasp bench projection"):
+        result = projection_bench(
+            model, particles=particles, seed=seed, device=device, threads=threads, repeats=repeats
+        )
     typer.echo(json.dumps(result) if json_out else format_projection(result))
 
 
@@ -526,7 +549,7 @@ def projection(
 def decode(
     json_out: bool = typer.Option(False, "--json", help="Print the figures as one JSON object."),
     model: str = typer.Option("mug_overlap", help="Shipped model to decode."),
-    particles: int = typer.Option(100, help="Particles decoded at once (the standard belief's prior draws)."),
+    particles: int = typer.Option(100, min=1, help="Particles decoded at once (the standard belief's prior draws)."),
     repeats: int = typer.Option(3, min=1, help="Timed repeats of each path; the median is reported."),
     seed: int = typer.Option(0, min=0, help="Seed of the particles."),
     device: str = DEVICE_OPTION,
@@ -540,7 +563,8 @@ def decode(
 
     from server.bench import decode_bench, format_decode
 
-    result = decode_bench(model, particles=particles, repeats=repeats, seed=seed, device=device, threads=threads)
+    with one_line_errors("clasp bench decode"):
+        result = decode_bench(model, particles=particles, repeats=repeats, seed=seed, device=device, threads=threads)
     typer.echo(json.dumps(result) if json_out else format_decode(result))
 
 
@@ -548,8 +572,8 @@ def decode(
 def update(
     json_out: bool = typer.Option(False, "--json", help="Print the figures as one JSON object."),
     model: str = typer.Option("aab", help="Shipped model to project with."),
-    particles: int = typer.Option(100, help="Particles of the belief."),
-    objects: int = typer.Option(1, help="Copies of the box in one frame (2: the memory target's scene)."),
+    particles: int = typer.Option(100, min=1, help="Particles of the belief."),
+    objects: int = typer.Option(1, min=1, help="Copies of the box in one frame (2: the memory target's scene)."),
     repeats: int = typer.Option(5, min=1, help="Updates on fresh beliefs; timings are medians."),
     seed: int = typer.Option(0, min=0, help="Seed of the initial belief."),
     device: str = DEVICE_OPTION,
@@ -560,7 +584,8 @@ def update(
 
     from server.bench_update import format_update, update_bench
 
-    result = update_bench(model, particles, objects, repeats, seed=seed, device=device, threads=threads)
+    with one_line_errors("clasp bench update"):
+        result = update_bench(model, particles, objects, repeats, seed=seed, device=device, threads=threads)
     typer.echo(json.dumps(result) if json_out else format_update(result))
 
 
@@ -585,10 +610,11 @@ def scaling(
 
     from server.bench_update import format_markdown, scaling_bench
 
-    result = scaling_bench(
-        model, particles, resolution, objects, seed=seed, device=device, threads=threads,
-        progress=lambda msg: typer.echo(msg, err=True),
-    )  # fmt: skip
+    with one_line_errors("clasp bench scaling"):
+        result = scaling_bench(
+            model, particles, resolution, objects, seed=seed, device=device, threads=threads,
+            progress=lambda msg: typer.echo(msg, err=True),
+        )  # fmt: skip
     if json_out and not markdown:
         typer.echo(json.dumps(result))
     else:
@@ -599,8 +625,8 @@ def scaling(
 def service(
     json_out: bool = typer.Option(False, "--json", help="Print the figures as one JSON object."),
     model: str = typer.Option("tiny", help="Model the bench scene uses (tiny needs no trained weights)."),
-    particles: int = typer.Option(20, help="Particles of the bench scene."),
-    requests: int = typer.Option(20, help="Timed requests per client in each cell."),
+    particles: int = typer.Option(20, min=1, help="Particles of the bench scene."),
+    requests: int = typer.Option(20, min=1, help="Timed requests per client in each cell."),
     concurrency: list[int] = typer.Option([1, 16], help="Concurrent clients, repeatable."),
     torch_threads: int | None = typer.Option(None, help="torch threads of the server under test."),
     device: str = DEVICE_OPTION,
@@ -610,15 +636,16 @@ def service(
 
     from server.bench_service import format_service, service_bench
 
-    result = service_bench(
-        model=model,
-        particles=particles,
-        requests=requests,
-        concurrency=concurrency,
-        torch_threads=torch_threads,
-        device=device,
-        progress=None if json_out else lambda msg: typer.echo(msg, err=True),
-    )
+    with one_line_errors("clasp bench service"):
+        result = service_bench(
+            model=model,
+            particles=particles,
+            requests=requests,
+            concurrency=concurrency,
+            torch_threads=torch_threads,
+            device=device,
+            progress=None if json_out else lambda msg: typer.echo(msg, err=True),
+        )
     typer.echo(json.dumps(result) if json_out else format_service(result))
 
 

@@ -177,11 +177,12 @@ class SceneStore:
                 yield scene
 
 
-def check_unclaimed(path: Path) -> None:
-    """Raise what opening a store at `path` would when another server holds its state directory (a check made
-    before a server starts, so it can refuse in one line)."""
-    if path.with_name(path.name + ".lock").exists():
-        _claim(path).close()
+def check_usable(path: Path) -> None:
+    """Raise what opening a store at `path` would: RuntimeError when another server holds its state directory,
+    OSError when the directory cannot be made or written (a check made before a server loads its networks, so it
+    can refuse in one line)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _claim(path).close()
 
 
 def _claim(path: Path) -> IO[bytes]:

@@ -23,7 +23,7 @@ def _one_thread():
 
 
 def test_projection_bench_reports_flops_and_fraction_of_peak() -> None:
-    r = projection_bench("no-such-model", particles=3, seed=0, threads=1, repeats=3)
+    r = projection_bench("tiny", particles=3, seed=0, threads=1, repeats=3)
     for key in ("reference_s", "batched_s", "ratio", "agreement"):  # the keys scripts already read
         assert key in r
     runs = r["batched_all_s"]
@@ -54,7 +54,7 @@ def test_peak_sgemm_is_a_rate() -> None:
 
 
 def test_update_bench_medians_and_memory() -> None:
-    r = update_bench("no-such-model", particles=4, objects=2, repeats=3, threads=1)
+    r = update_bench("tiny", particles=4, objects=2, repeats=3, threads=1)
     assert len(r["update_all_s"]) == 3 and r["update_s"] > 0
     assert r["first_query_s"] > 0 and r["likelihood_s"] > 0
     mem = r["resident"]
@@ -68,7 +68,7 @@ def test_update_bench_medians_and_memory() -> None:
 
 
 def test_scaling_bench_one_row_per_axis_value() -> None:
-    r = scaling_bench("no-such-model", particles=(2, 3), resolutions=(32,), objects=(2,), threads=1)
+    r = scaling_bench("tiny", particles=(2, 3), resolutions=(32,), objects=(2,), threads=1)
     axes = [(row["axis"], row["particles"], row["resolution"], row["objects"]) for row in r["rows"]]
     assert axes == [
         ("particles", 2, 64, 1),

@@ -124,6 +124,11 @@ def test_serve_refuses_a_port_or_state_directory_another_server_holds(taken: str
         (["sim", "--particles", "0", "--server", "http://0:1"], "--particles"),
         (["sim", "--seed", "-1", "--server", "http://0:1"], "--seed"),
         (["demo", "--seed", "-1"], "--seed"),
+        (["sim", "--particles", "1001", "--server", "http://0:1"], "--particles"),
+        (["demo", "--particles", "1001"], "--particles"),
+        (["bench", "projection", "--particles", "0"], "--particles"),
+        (["bench", "update", "--model", "mug_overlap_7m"], "no model 'mug_overlap_7m'; shipped: aab"),
+        (["bench", "decode", "--device", "cuda:99"], "clasp bench decode: "),
         (["models", "--weights-dir", "no/such/dir"], "is not a directory"),
         (["bench", "update", "--repeats", "0"], "--repeats"),
     ],
@@ -140,3 +145,15 @@ def test_sim_refuses_an_output_that_cannot_be_a_directory_before_it_runs(tmp_pat
     result = CliRunner().invoke(app, ["sim", "--output", str(taken), "--server", "http://127.0.0.1:9"])
     assert result.exit_code == 1 and "clasp sim:" in result.output and "File exists" in result.output, result.output
     assert result.exception is None or isinstance(result.exception, SystemExit)
+
+
+@pytest.mark.parametrize("command", [["serve", "--port", "0", "--no-zenoh"], ["eval", "--quick"]])
+def test_a_path_that_cannot_be_a_directory_is_refused_in_one_line(command: list[str], tmp_path) -> None:
+    """A state directory or eval output where a file is (or that cannot be written) used to be a traceback: for
+    `serve`, from inside uvicorn's lifespan after the networks had loaded."""
+    taken = tmp_path / "afile"
+    taken.write_text("a file")
+    flag = "--state-dir" if command[0] == "serve" else "--output"
+    result = CliRunner().invoke(app, [*command, flag, str(taken)])
+    assert result.exit_code in (1, 2) and "Traceback" not in result.output, result.output
+    assert str(taken) in result.output and len(result.output.strip().splitlines()) == 1, result.output
