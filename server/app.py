@@ -42,7 +42,7 @@ def load_models(settings: Settings) -> dict[str, Any]:
     """The networks named in the settings (every shipped one if none are named), on the settings' device."""
     from server import models as registry
 
-    shipped = list(registry.shipped_models())
+    shipped = list(registry.shipped_models(settings.weights_dir))
     names = list(settings.models) or shipped
     if not names:
         raise RuntimeError("no models to serve: none shipped and none named (--models)")
@@ -53,7 +53,7 @@ def load_models(settings: Settings) -> dict[str, Any]:
             model.net.to(settings.device)
         else:
             try:
-                model = registry.load_model(name, device=settings.device)
+                model = registry.load_model(name, settings.weights_dir, device=settings.device)
             except (KeyError, FileNotFoundError, ValueError) as exc:
                 raise InvalidInput(f"cannot load model {name!r}: {exc}", code="unknown_model") from exc
         loaded[name] = model
@@ -66,10 +66,15 @@ def preflight(settings: Settings) -> None:
     inside uvicorn's lifespan the same failure is a traceback in the log, after the wait for the networks."""
     from server import models as registry
 
-    shipped = registry.shipped_models()
+    if settings.weights_dir is not None and not settings.weights_dir.is_dir():
+        raise ValueError(f"weights directory {settings.weights_dir} is not a directory")
+    shipped = registry.shipped_models(settings.weights_dir)
+    if not settings.models and not shipped:
+        raise ValueError(f"no models in {settings.weights_dir or registry.WEIGHTS_DIR} (*.safetensors + *.json)")
     unknown = [n for n in settings.models if n not in shipped and n not in _UNTRAINED]
+    where = "shipped" if settings.weights_dir is None else f"in {settings.weights_dir}"
     if unknown:
-        raise ValueError(f"no model {', '.join(unknown)}; shipped: {', '.join(shipped)}; untrained: tiny")
+        raise ValueError(f"no model {', '.join(unknown)}; {where}: {', '.join(shipped) or 'none'}; untrained: tiny")
     listening = [("HTTP", f"tcp/{settings.host}:{settings.port}")]
     if settings.zenoh_enabled:
         from server.zenoh_bridge import zenoh_config

@@ -48,6 +48,9 @@ def serve(
     models: list[str] | None = typer.Option(
         None, "--models", help="networks to load, repeatable or comma-separated (default: every shipped one)"
     ),
+    weights_dir: str | None = typer.Option(
+        None, help="load the networks from here, e.g. a clasp train --output (env CLASP_WEIGHTS_DIR; default: shipped)"
+    ),
     zenoh_listen: list[str] | None = typer.Option(
         None, "--zenoh-listen", help="Zenoh listen endpoint, repeatable (default tcp/127.0.0.1:7447)"
     ),
@@ -80,6 +83,7 @@ def serve(
         "port": port,
         "state_dir": state_dir,
         "models": ",".join(models) if models else None,
+        "weights_dir": weights_dir,
         "zenoh_listen": ",".join(zenoh_listen) if zenoh_listen else None,
         "zenoh_connect": ",".join(zenoh_connect) if zenoh_connect else None,
         "zenoh_config": zenoh_config,

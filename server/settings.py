@@ -41,6 +41,9 @@ class Settings(BaseSettings):
     # state and models
     state_dir: Path = Field(Path("clasp-state"), description="holds the SQLite store; scenes survive restarts")
     models: StrList = Field(default_factory=list, description="networks to load; empty means every shipped one")
+    weights_dir: Path | None = Field(
+        None, description="where the networks' *.safetensors + *.json are (e.g. clasp train --output); None: shipped"
+    )
     device: str = Field("cpu", description="torch device the networks run on: cpu, cuda[:N], or auto (cuda if any)")
     torch_threads: int | None = Field(None, ge=1, description="torch intra-op threads; None keeps torch's default")
 

@@ -157,3 +157,20 @@ def test_a_path_that_cannot_be_a_directory_is_refused_in_one_line(command: list[
     result = CliRunner().invoke(app, [*command, flag, str(taken)])
     assert result.exit_code in (1, 2) and "Traceback" not in result.output, result.output
     assert str(taken) in result.output and len(result.output.strip().splitlines()) == 1, result.output
+
+
+def test_serve_loads_networks_from_a_weights_directory(tmp_path) -> None:
+    """A network trained with `clasp train --output DIR` is served from DIR, with nothing copied in."""
+    from server.app import load_models, preflight
+    from server.models import build_untrained, save_model
+    from server.settings import Settings
+
+    m = build_untrained("pssnet", "tiny", seed=1)
+    save_model(tmp_path / "w", "mine", "pssnet", m.net, m.config, {"dataset": "aab"})
+    settings = Settings(weights_dir=tmp_path / "w", state_dir=tmp_path / "state", zenoh_enabled=False, port=0)
+    preflight(settings)
+    assert list(load_models(settings)) == ["mine"]  # every network of the directory, as of the shipped one
+    with pytest.raises(ValueError, match=r"no model aab; in .*/w: mine; untrained: tiny"):
+        preflight(settings.model_copy(update={"models": ["aab"]}))
+    result = CliRunner().invoke(app, ["serve", "--port", "0", "--weights-dir", str(tmp_path / "nowhere")])
+    assert result.exit_code == 2 and "is not a directory" in result.output, result.output
