@@ -528,7 +528,7 @@ def evaluate(
 @bench_app.command()
 def projection(
     json_out: bool = typer.Option(False, "--json", help="Print the figures as one JSON object."),
-    model: str = typer.Option("aab", help="Shipped model to project with."),
+    model: str = typer.Option("aab", help="Shipped model to project with (or tiny: untrained)."),
     particles: int = typer.Option(100, min=1, help="Particles in the standard update."),
     seed: int = typer.Option(0, min=0, help="Seed of the initial belief (the same for both backends)."),
     device: str = DEVICE_OPTION,
@@ -575,7 +575,7 @@ def decode(
 @bench_app.command()
 def update(
     json_out: bool = typer.Option(False, "--json", help="Print the figures as one JSON object."),
-    model: str = typer.Option("aab", help="Shipped model to project with."),
+    model: str = typer.Option("aab", help="Shipped model to project with (or tiny: untrained)."),
     particles: int = typer.Option(100, min=1, help="Particles of the belief."),
     objects: int = typer.Option(1, min=1, help="Copies of the box in one frame (2: the memory target's scene)."),
     repeats: int = typer.Option(5, min=1, help="Updates on fresh beliefs; timings are medians."),

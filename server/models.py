@@ -117,6 +117,8 @@ def resolve_device(device: str | torch.device) -> torch.device:
         raise ValueError(f"device {str(device)!r}: {str(exc).splitlines()[0]}") from None
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {str(dev)!r} was asked for, but torch sees no CUDA GPU (use 'auto' or 'cpu')")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ValueError(f"device {str(dev)!r}: torch sees {torch.cuda.device_count()} CUDA GPU(s)")
     return dev
 
 

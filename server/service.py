@@ -622,7 +622,8 @@ def _model_info(name: str, model: Any) -> ModelInfo:
     row.setdefault("metrics", dict(getattr(model, "metrics", {}) or {}))
     row["name"] = name
     row.setdefault("kind", meta.get("kind") or meta.get("dataset"))
-    row["metrics"] = {k: float(v) for k, v in row["metrics"].items() if isinstance(v, int | float)}
+    figures = row["metrics"].items()  # a flag such as {"pending": true} is not a figure
+    row["metrics"] = {k: float(v) for k, v in figures if isinstance(v, int | float) and not isinstance(v, bool)}
     return ModelInfo.model_validate(row)
 
 

@@ -99,7 +99,7 @@ class Settings(BaseSettings):
             return [part.strip() for part in text.split(",") if part.strip()]
         return value
 
-    @field_validator("zenoh_config", "ssl_certfile", "ssl_keyfile", mode="before")
+    @field_validator("zenoh_config", "ssl_certfile", "ssl_keyfile", "weights_dir", mode="before")
     @classmethod
     def _empty_is_none(cls, value: Any) -> Any:
         """An empty file setting (compose's `${ZENOH_CONFIG:-}` when unset) means no file, not the current directory."""

@@ -422,7 +422,8 @@ def evaluate_mug_handles(model: ShapeModel, n: int = 400, samples: int = 10, see
 
 
 def evaluate_saved(name: str, dataset: str, output: str | Path = WEIGHTS_DIR, n: int = 1000, samples: int = 10) -> dict:
-    """Recompute a written model's held-out figures (all of them, mug extras included) into its JSON."""
+    """Measure a written model's held-out figures (with ≥ 100 mugs, the mesh mug and handle ones too) and write
+    them into its JSON in place of what it held."""
     model = load_model(name, Path(output))
     t0 = time.monotonic()
     metrics = evaluate(model, dataset, n=n, samples=samples)
@@ -432,7 +433,6 @@ def evaluate_saved(name: str, dataset: str, output: str | Path = WEIGHTS_DIR, n:
     metrics["eval_seconds"] = round(time.monotonic() - t0, 1)
     path = Path(output) / f"{name}.json"
     doc = json.loads(path.read_text())
-    old = {k: v for k, v in doc.get("metrics", {}).items() if k != "pending"}
-    doc["metrics"] = old | metrics
+    doc["metrics"] = metrics
     write_json(path, doc)
     return doc

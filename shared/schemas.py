@@ -36,7 +36,7 @@ from pydantic import (
 from pydantic_core import PydanticCustomError
 
 from shared import codec
-from shared.errors import ErrorBody, InvalidInput
+from shared.errors import ErrorBody, InvalidInput, from_validation_error
 from shared.geometry import DEFAULT_VOXEL_SIZE, Camera, Frame
 from shared.keys import validate_scene_id
 from shared.limits import (
@@ -164,9 +164,9 @@ def _coded(code: str, limit: tuple[int, str] | None = None) -> Any:
         try:
             return handler(value)
         except ValidationError as exc:
-            first = exc.errors(include_url=False, include_context=False, include_input=False)[0]
-            if first["type"] in InvalidInput.codes:
+            if from_validation_error(exc).code != "invalid_request":  # non_finite, too_large_request, …
                 raise
+            first = exc.errors(include_url=False, include_context=False, include_input=False)[0]
             where = ".".join(str(part) for part in first["loc"])
             raise _fail(code, f"at {where}: {first['msg']}" if where else first["msg"]) from None
 
@@ -283,7 +283,7 @@ class VoxelGrid(BaseModel):
             return codec.check_shape(value)
 
     _indices = field_validator("indices", mode="wrap")(_coded("invalid_grid", (MAX_INDICES, "indices")))
-    _grid = field_validator("origin", "packed", mode="wrap")(_coded("invalid_grid"))
+    _grid = field_validator("origin", "voxel_size", "packed", mode="wrap")(_coded("invalid_grid"))
 
     @model_validator(mode="after")
     def _contents(self) -> VoxelGrid:

@@ -2,12 +2,13 @@
 
 Two checks are made and both recorded: PyBullet's own distance query between the robot and each object body
 (distance ≤ 0: the surfaces meet), and the voxel overlap of the robot with the object's ground-truth voxels in the
-object's frame (the paper's simulated sensor). With the "touch" sensor a waypoint is in contact if either says so;
-with "voxel", only the second (`sim_driver.robot.SENSORS`). Both keep the observations consistent with the truth
-grid: a waypoint reported free never has a true voxel inside the robot, and a contact's CHS always holds a true
-voxel. A touch of the mesh can leave every true voxel's centre farther than the CHS reaches (grazing a box's edge,
-whose nearest voxel centre inside can be a voxel away); the truth grid has nothing there to explain, so that
-waypoint stays free (no true voxel is inside the robot) and the arm feels the contact a little deeper.
+object's frame (the paper's simulated sensor). With the "touch" sensor a waypoint is in contact if either says so
+(and its CHS holds a true voxel, below); with "voxel", only the second (`sim_driver.robot.SENSORS`). Both keep the
+observations consistent with the truth grid: a waypoint reported free never has a true voxel inside the robot, and a
+contact's CHS always holds a true voxel. A touch of the mesh can leave every true voxel's centre farther than the
+CHS reaches (grazing a box's edge, whose nearest voxel centre inside can be a voxel away); the truth grid has
+nothing there to explain, so that waypoint stays free (no true voxel is inside the robot) and the arm feels the
+contact a little deeper.
 """
 
 from __future__ import annotations

@@ -492,7 +492,7 @@ class IGStrategy:
         it came by to the last node it passed, and the edge that was blocked is dropped from the roadmap. A
         fallback sweep starts at the current node and backs off to it.
         """
-        if self.roadmap is None:
+        if self.roadmap is None or not self.roadmap.nodes:  # no roadmap (yet, or none from home): a sweep
             return self.fallback.finished(motion, reached, contact)
         if not motion.edges:
             return self.roadmap.nodes[self.node]

@@ -33,7 +33,8 @@ HALF_DIAGONAL = 0.5 * np.sqrt(3.0)
 # The simulated contact sensor (`sim_driver.contact.sense`), and with it which voxels a contact's CHS holds:
 # - "touch" (default): contact when PyBullet says the surfaces meet, or a true voxel's centre is inside the robot.
 #   A touch can leave every true voxel's centre outside, so the CHS takes every voxel that overlaps the robot
-#   (centre within half a voxel diagonal). Like a real arm's torque sensing, it feels the first touch.
+#   (centre within half a voxel diagonal). Like a real arm's torque sensing, it feels the first touch (of one
+#   that reaches a true voxel: `sim_driver.contact`).
 # - "voxel": the paper's simulated sensor, contact when a true voxel's centre is inside the robot, so the CHS
 #   takes the voxels whose centre is. The arm only feels contact a waypoint deeper, but its CHS loses the shell of
 #   overlapping voxels around every link (most of a touch CHS, and never carved free).

@@ -53,6 +53,9 @@ from sim_driver.world import TABLE_TOP, World
 
 log = logging.getLogger(__name__)
 RESEND_DELAYS = (0.5, 1.0, 2.0, 4.0, 8.0)  # seconds before each resend of an observation the server could not take
+# what a server says when it may take the observation soon; not a timeout (one already waited the client's whole
+# timeout) nor scene_unavailable (a scene another server took or that failed: resending does not bring it back)
+RESEND_CODES = ("overloaded", "not_ready", "unreachable")
 
 # the evaluation's networks (server/eval/config.py SCENE_MODELS), so a recorded trial is the robot's own run
 DEFAULT_MODELS = {
@@ -378,13 +381,15 @@ class Simulation:
         return motion.waypoints, None
 
     def _observe(self, obs: Observation) -> ObservationResult:
-        """Send `obs`, resending the same seq while the server is busy or out of reach (an observation is applied
-        once per seq, so a resend after a lost answer returns the first one's result); after the last try the
+        """Send `obs`, resending the same seq while the server is busy or out of reach (RESEND_CODES; a seq is
+        applied once, so a resend whose first try did arrive returns that one's result); after the last try the
         error stands and the run's seq is unchanged."""
         for delay in RESEND_DELAYS:
             try:
                 return self.client.observe(self.scene_id, obs)
-            except Unavailable as exc:  # overloaded, not ready, restoring; TransportError: unreachable, timeout
+            except Unavailable as exc:
+                if exc.code not in RESEND_CODES:
+                    raise
                 log.warning("observation %d: %s (%s); resending in %.1f s", obs.seq, exc.code, exc.message, delay)
                 time.sleep(delay)
         return self.client.observe(self.scene_id, obs)

@@ -174,3 +174,4 @@ def test_serve_loads_networks_from_a_weights_directory(tmp_path) -> None:
         preflight(settings.model_copy(update={"models": ["aab"]}))
     result = CliRunner().invoke(app, ["serve", "--port", "0", "--weights-dir", str(tmp_path / "nowhere")])
     assert result.exit_code == 2 and "is not a directory" in result.output, result.output
+    assert Settings(weights_dir="").weights_dir is None  # compose's `${CLASP_WEIGHTS_DIR:-}`: the shipped ones

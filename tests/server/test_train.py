@@ -59,6 +59,11 @@ def test_the_json_says_the_figures_are_pending_while_they_are_measured(tmp_path,
     doc = train(tiny_args(tmp_path))
     assert seen == [{"pending": True}]  # `clasp models` meanwhile shows "-", and the file says why
     assert "pending" not in doc["metrics"] and "iou_best_of_n" in doc["metrics"]
+    from server.service import _model_info  # what /v1/models shows of a model still pending
+
+    pending = load_model("t", tmp_path / "w")
+    pending.metrics = {"pending": True}
+    assert _model_info("t", pending).metrics == {}  # a flag, not a figure of 1.0
 
 
 def test_resume_continues_the_same_run(tmp_path) -> None:

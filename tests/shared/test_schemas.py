@@ -236,6 +236,8 @@ def test_public_names() -> None:
         (grid_body(origin=[0, 0]), "invalid_grid"),
         (grid_body(indices=None, packed=3), "invalid_grid"),
         (grid_body(indices=[[0, 0, 0]] * (S.MAX_INDICES + 1)), "too_large_request"),
+        (grid_body(indices=[[0, 0], [float("inf"), 0, 0]]), "non_finite"),  # a specific code wins, wherever it is
+        (grid_body(voxel_size="x"), "invalid_grid"),
     ],
 )
 def test_bad_grids(body: dict[str, Any], expected: str) -> None:

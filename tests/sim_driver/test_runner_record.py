@@ -264,16 +264,16 @@ def test_multi_first_sweep_contact_lies_in_both_objects_unseen_space() -> None:
 class _Busy(FakeBelief):
     """Answers the first `busy` observations with what a loaded or unreachable server says."""
 
-    def __init__(self, busy: int) -> None:
+    def __init__(self, busy: int, lost: str = "unreachable") -> None:
         super().__init__()
-        self.busy, self.tries = busy, []
+        self.busy, self.lost, self.tries = busy, lost, []
 
     def observe(self, scene_id: str, obs):
         self.tries.append(obs.seq)
         if len(self.tries) <= self.busy and len(self.tries) % 2:
             raise Unavailable("the observation queue is full; resend later", code="overloaded")
         if len(self.tries) <= self.busy:
-            raise TransportError("observe: no answer in time", code="timeout")
+            raise TransportError(f"observe: {self.lost}", code=self.lost)
         return super().observe(scene_id, obs)
 
 
@@ -291,10 +291,16 @@ def test_an_observation_the_server_cannot_take_yet_is_resent_with_its_seq(monkey
         with pytest.raises(Unavailable):
             sim.step()
         assert sim.seq == 0 and sim.client.tries == [1, 1, 1, 1] and sim.client.observed == []
+    with Simulation(config, _Busy(busy=2, lost="timeout")) as sim:  # it waited a whole timeout already
+        sim.start()
+        with pytest.raises(TransportError):
+            sim.step()
+        assert sim.client.tries == [1, 1]
 
 
 def test_ig_falls_back_to_the_sweeps_when_the_arm_starts_where_its_map_is_not_free(world: World) -> None:
-    """Seen points beside the home pose (a shelf by the arm) leave no free roadmap node to start from."""
+    """Seen points beside the home pose (a shelf by the arm) leave no free roadmap node to start from: the sweeps
+    take over, and the arm ends each where the sweeps' own rule puts it."""
     from sim_driver.planner import Context
 
     robot = Robot(world)
@@ -302,8 +308,11 @@ def test_ig_falls_back_to_the_sweeps_when_the_arm_starts_where_its_map_is_not_fr
     seen = view.frame.to_world(np.argwhere(view.known_occupied))
     blocked = np.concatenate([seen, robot.occupancy(HOME)[::50]])
     behind = seen + np.array([0.05, 0.0, 0.0])
-    ctx = Context(world, robot, [view.frame], blocked, HOME.copy(), samples=lambda n: [[behind]] * n)
     strategy = IGStrategy(np.random.default_rng(0), n_nodes=3)
-    motion = strategy.next_motion(ctx)  # used to raise IndexError on the empty roadmap
+    ctx = Context(world, robot, [view.frame], blocked, HOME.copy(), samples=lambda n: [[behind]] * n)
+    strategy._ensure_roadmap(ctx)  # used to raise IndexError in next_motion, then in finished, on the empty map
     assert strategy.roadmap is not None and strategy.roadmap.nodes == []
-    assert motion is None or motion.kind == "sweep"
+    ctx = Context(world, robot, [view.frame], seen, HOME.copy(), samples=lambda n: [[behind]] * n)
+    motion = strategy.next_motion(ctx)
+    assert motion is not None and motion.kind == "sweep"
+    assert np.array_equal(strategy.finished(motion, len(motion.waypoints) - 1, False), motion.waypoints[0])
