@@ -266,11 +266,12 @@ def test_long_updates_do_not_hold_up_queries(zc, fake_service, make_create):
         zc.publish_observation("slow1", _obs(1))
         zc.publish_observation("slow2", _obs(1))  # both update workers are now busy
         time.sleep(0.2)
-        started = time.monotonic()
+        # a query held up behind the updates would answer only once they are applied (belief_version 1), or time
+        # out: the fake holds them until released
         for _ in range(5):
             assert zc.get_scene("fast").belief_version == 0
             assert zc.samples("slow1", n=1).belief_version == 0
-        assert time.monotonic() - started < 3
+        assert fake_service.calls.count("observe:1") == 2 and not fake_service.release.is_set()
     finally:
         fake_service.release.set()
     assert zc.wait_for_belief("slow1", 1, timeout=10).belief_version == 1

@@ -16,10 +16,19 @@ def test_auto_is_cuda_only_when_a_gpu_is_visible() -> None:
     assert Settings().device == "cpu"
 
 
-@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without a GPU")
-def test_cuda_without_a_gpu_fails_at_once() -> None:
+def test_cuda_without_a_gpu_fails_at_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # what a CPU-only machine says
     with pytest.raises(ValueError, match="no CUDA GPU"):
         resolve_device("cuda")
+    assert str(resolve_device("auto")) == "cpu"
+
+
+def test_a_cuda_index_the_machine_lacks_fails_at_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # a one-GPU machine
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    assert str(resolve_device("cuda:0")) == "cuda:0"
+    with pytest.raises(ValueError, match="torch sees 1 CUDA GPU"):
+        resolve_device("cuda:1")
 
 
 def test_untrained_build_at_another_resolution_on_a_device() -> None:

@@ -497,21 +497,18 @@ def test_update_runs_off_the_event_loop(api: httpx.Client, bodies: Any) -> None:
     t = threading.Thread(target=update)
     t.start()
     time.sleep(0.05)
-    worst = 0.0
-    checks = 0
-    while t.is_alive() and checks < 20:
-        for path in ("/healthz", "/metrics", "/v1/scenes/slow", "/v1/scenes/other_scene"):
-            started = time.perf_counter()
+    during = 0  # rounds of reads that all answered while the update was still running
+    while t.is_alive() and during < 20:
+        seen = api.get("/v1/scenes/slow")
+        assert seen.status_code == 200 and seen.json()["observations"] == 0  # the current belief, not a wait
+        for path in ("/healthz", "/metrics", "/v1/scenes/other_scene"):
             assert api.get(path).status_code == 200
-            worst = max(worst, time.perf_counter() - started)
-        checks += 1
+        during += t.is_alive()
         time.sleep(0.1)
     t.join(300)
-    assert result["r"].status_code == 200
-    assert checks >= 1, "the update finished before it could be observed; make it slower"
-    seconds = result["r"].json()["seconds"]
-    # a read that waited on the update would take about as long as the update itself
-    assert worst < max(0.25, 0.5 * seconds), f"a read took {worst:.2f}s during a {seconds:.2f}s update"
+    assert result["r"].status_code == 200 and api.get("/v1/scenes/slow").json()["observations"] == 1
+    # reads that queued behind the update would answer only as it ends: one round at most could slip in then
+    assert during >= 2, f"{during} rounds of reads answered during a {result['r'].json()['seconds']:.2f}s update"
 
 
 def test_waiting_observations_are_bounded_and_hold_no_thread_reads_need(launch: Any, bodies: Any) -> None:
@@ -524,19 +521,21 @@ def test_waiting_observations_are_bounded_and_hold_no_thread_reads_need(launch: 
         for i in range(n):
             assert api.post("/v1/scenes", json=bodies.box_scene(f"q{i}", particles=3, steps=60)).status_code == 201
         answers: dict[int, httpx.Response] = {}
+        applied = threading.Event()  # set when the first observation comes back applied
 
         def send(i: int) -> None:
             with server.client() as own:
                 answers[i] = own.post(f"/v1/scenes/q{i}/observations", json=bodies.sweep(1))
+            if answers[i].status_code == 200:
+                applied.set()
 
         threads = [threading.Thread(target=send, args=(i,)) for i in range(n)]
         for t in threads:
             t.start()
-        worst = 0.0
+        before_first = 0  # reads answered before any update had finished
         while any(t.is_alive() for t in threads):
-            started = time.perf_counter()
             assert api.get("/v1/scenes/q0").status_code == 200
-            worst = max(worst, time.perf_counter() - started)
+            before_first += not applied.is_set()
             time.sleep(0.05)
         for t in threads:
             t.join(300)
@@ -545,9 +544,9 @@ def test_waiting_observations_are_bounded_and_hold_no_thread_reads_need(launch: 
         assert {c for c in codes if c[0] != 200} == {(503, "overloaded")}, codes
         assert 1 <= len(refused) <= n - 3, codes  # one ran at once and two waited, so at least three were applied
         assert all(api.get(f"/v1/scenes/q{i}").json()["observations"] == 0 for i in refused)
-        seconds = min(r.json()["seconds"] for r in answers.values() if r.status_code == 200)
-        # a read that waited for a thread would wait out the backlog beyond 40, several updates long
-        assert worst < max(1.0, 2 * seconds), f"a read took {worst:.2f}s while {seconds:.2f}s updates waited"
+        # were every waiting observation holding one of the 40 threads, a read would get one only when the first
+        # update ends and frees it (one read might then slip in before its answer arrives here)
+        assert before_first >= 3, f"{before_first} reads answered while the first update ran"
 
 
 def test_schemathesis_finds_no_5xx_and_no_schema_violation(http_server: Any, bodies: Any, tmp_path: Path) -> None:

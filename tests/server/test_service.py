@@ -465,12 +465,11 @@ def test_updates_of_one_scene_do_not_block_others(make) -> None:
     t = threading.Thread(target=svc.observe, args=("a", _obs(1)))
     t.start()
     time.sleep(0.1)
-    try:
-        started = time.perf_counter()
+    try:  # a read that waited for the update would answer only once the gate opens: with observations == 1
         assert svc.get_scene("a").observations == 0, "reads of the updating scene answer from the current belief"
         assert svc.samples("a", 2, "points").belief_version == 0
         assert svc.list_scenes().scenes
-        assert time.perf_counter() - started < 1.0
+        assert t.is_alive()
     finally:
         FakeBelief.gate.set()
         t.join(5)
@@ -535,7 +534,10 @@ def test_concurrent_projections_are_bounded(make) -> None:
     threads = [threading.Thread(target=svc.observe, args=(name, _obs(1))) for name in "abcd"]
     for t in threads:
         t.start()
-    time.sleep(0.2)
+    deadline = time.monotonic() + 10
+    while FakeBelief.running < 2 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    time.sleep(0.2)  # room for a third to start, were the bound not kept
     assert FakeBelief.running == 2, "two project, two queue"
     assert svc.get_scene("d").observations == 0, "reads do not queue behind them"
     FakeBelief.gate.set()

@@ -102,8 +102,9 @@ def test_depth_noise_is_16x16_upsampled() -> None:
     assert np.array_equal(raw, np.random.default_rng(3).normal(0.0, 2.0, size=(16, 16)))  # identity at 16×16
     assert 1.6 < raw.std() < 2.4
     up = depth_noise(np.random.default_rng(3), (64, 64))
-    assert up.shape == (64, 64) and np.isfinite(up).all()
-    assert abs(up[:4, :4].mean() - raw[0, 0]) < abs(raw).max()  # smooth: a 4×4 block follows its coarse pixel
+    assert np.array_equal(up, bilinear_resize(raw, (64, 64)))  # the same 16×16 draw, upsampled
+    # smooth: neighbouring pixels differ by a quarter of a coarse step, not by independent draws (≈ 2.8 apart)
+    assert np.abs(np.diff(up, axis=0)).mean() < 0.5 and np.abs(np.diff(up, axis=1)).mean() < 0.5
 
 
 def test_bilinear_resize_known_values() -> None:

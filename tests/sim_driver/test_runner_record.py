@@ -316,3 +316,28 @@ def test_ig_falls_back_to_the_sweeps_when_the_arm_starts_where_its_map_is_not_fr
     motion = strategy.next_motion(ctx)
     assert motion is not None and motion.kind == "sweep"
     assert np.array_equal(strategy.finished(motion, len(motion.waypoints) - 1, False), motion.waypoints[0])
+
+
+def test_ig_takes_the_most_informative_edge_when_some_sampled_worlds_are_satisfied(world: World) -> None:
+    """The paper's rule: in some goal regions but not all, take the outgoing edge of highest information gain."""
+    from sim_driver.planner import TSR, Context
+
+    robot = Robot(world)
+    _, (view,) = see(world, None)
+    seen = view.frame.to_world(np.argwhere(view.known_occupied))
+    strategy = IGStrategy(np.random.default_rng(0), n_nodes=12)
+    asked: list[int] = []
+
+    def gains(candidates: list) -> list[float]:
+        asked.append(len(candidates))
+        return [0.1 * ((k + 1) % len(candidates)) for k in range(len(candidates))]  # the second-to-last is best
+
+    ctx = Context(world, robot, [view.frame], seen, HOME.copy(), information_gain=gains)
+    roadmap = strategy._ensure_roadmap(ctx)
+    out = roadmap.neighbours(strategy.node)
+    assert len(out) >= 2, "the roadmap must give home a choice of edges"
+    here = robot.end_effector(roadmap.nodes[strategy.node])
+    strategy.tsrs = lambda _ctx: [TSR(here), TSR(here + 1.0)]  # one sampled world satisfied, one not
+    motion = strategy.next_motion(ctx)
+    assert asked == [len(out)] and motion is not None and motion.kind == "information"
+    assert motion.edges == [(strategy.node, out[-2])] and motion.information_gain == pytest.approx(0.1 * (len(out) - 1))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 import subprocess
 import sys
 from collections import defaultdict
@@ -64,11 +65,12 @@ def test_quick_run_writes_every_output_in_its_shape(quick_run: tuple[Path, float
     assert "- command: `clasp eval --quick" in md and "- commit: `" in md and "- machine: " in md
 
 
-def test_report_only_redraws_from_the_csvs(quick_run: tuple[Path, float]) -> None:
-    out, _ = quick_run
+def test_report_only_redraws_from_the_csvs(quick_run: tuple[Path, float], tmp_path: Path) -> None:
+    out = tmp_path / "run"  # a copy: other tests read the shared quick run's files
+    shutil.copytree(quick_run[0], out)
     (out / "RESULTS.md").unlink()
     (out / "eval_cd_deep_box.png").unlink()
-    note = out.parent / "discussion.md"
+    note = tmp_path / "discussion.md"
     note.write_text("Why the quick run's figures are what they are.\n")
     done = subprocess.run(
         [sys.executable, "-m", "server.cli", "eval", "--report-only", "--output", str(out), "--note", str(note)],
