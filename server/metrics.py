@@ -52,6 +52,14 @@ class ServiceMetrics:
             "clasp_projection_failures", "failed projections per scene (cumulative)", ["scene"], registry=r
         )
         self.scenes = Gauge("clasp_scenes", "scenes held by this server", registry=r)
+        self.updates_in_progress = Gauge(
+            "clasp_updates_in_progress", "belief updates projecting right now (at most max_concurrent_updates)",
+            registry=r,
+        )  # fmt: skip
+
+    def projecting(self) -> contextlib.AbstractContextManager:
+        """Counts an update in `clasp_updates_in_progress` while it projects."""
+        return self.updates_in_progress.track_inprogress()
 
     def observe_request(self, route: str, method: str, code: int, seconds: float) -> None:
         """One finished HTTP request."""

@@ -15,6 +15,7 @@ stored result; listeners hear only about applied updates.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import logging
@@ -341,8 +342,9 @@ class BeliefService:
             true_contacts = [p.to_array() for p in obs.true_contacts] if obs.true_contacts is not None else None
             work = self._working_copy(scene)
             started = time.perf_counter()
+            counted = self._metrics.projecting() if self._metrics else contextlib.nullcontext()
             try:
-                with self._projecting:  # bounds memory and CPU oversubscription; reads never wait on it
+                with self._projecting, counted:  # bounds memory and CPU oversubscription; reads never wait on it
                     update = work.update(free, contacts, true_contacts)
             except ClaspError:
                 self._count_rejected("invalid")

@@ -88,17 +88,18 @@ def test_kill9_during_an_update_keeps_the_last_acknowledged_state(launch: Any, t
 
     t = threading.Thread(target=slow_update)
     t.start()
-    time.sleep(0.4)
+    with server.client() as api:  # kill it mid-projection, not before the request arrives or after it is done
+        deadline = time.monotonic() + 60
+        while "clasp_updates_in_progress 1.0" not in api.get("/metrics").text:
+            assert time.monotonic() < deadline and t.is_alive(), "the update never started projecting"
+            time.sleep(0.01)
     server.kill9()
     t.join(30)
-    acknowledged = "response" in outcome and outcome["response"].status_code == 200
+    assert "error" in outcome, "the update was answered although the server was killed while it projected"
 
     again = launch(state_dir)
     with again.client() as api:
         after = _state(api, "mid")
-        if acknowledged:  # the update beat the kill: then it must have survived
-            assert after["summary"]["observations"] == 2
-        else:
-            assert after == before, "an update killed before its answer leaves no trace"
-            r = api.post("/v1/scenes/mid/observations", json=bodies.noop(2))
-            assert r.status_code == 200 and r.json()["belief_version"] == 2, "its seq was never consumed"
+        assert after == before, "an update killed before its answer leaves no trace"
+        r = api.post("/v1/scenes/mid/observations", json=bodies.noop(2))
+        assert r.status_code == 200 and r.json()["belief_version"] == 2, "its seq was never consumed"
