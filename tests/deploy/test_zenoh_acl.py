@@ -240,6 +240,18 @@ def test_the_servers_keep_what_they_need(deployment: Deployment) -> None:
             gone = plain.get(f"{owner}/v1/scenes/acl-doomed")
             refused = plain.post(f"{owner}/v1/scenes", json=world.create_body("acl-held", seed=1, **FAST))
         token.undeclare()
+        # answering a robot's query and publishing a belief result, which the robot could not: heard and seen
+        with deployment.robot() as reader:
+            heard: list[str] = []
+            fake = server.declare_queryable(keys.query_key("acl-answered", "samples"), lambda q: heard.append(str(q)))
+            seen = threading.Event()
+            follower = reader.session.declare_subscriber(keys.belief_key("acl-answered"), lambda _s: seen.set())
+            time.sleep(SETTLE)
+            server.put(keys.belief_key("acl-answered"), b'{"scene_id": "acl-answered", "seq": 99}')
+            list(reader.session.get(keys.query_key("acl-answered", "samples"), timeout=2.0))
+            assert seen.wait(10.0) and heard
+            fake.undeclare()
+            follower.undeclare()
     assert gone.status_code == 404
     assert refused.status_code == 409 and refused.json()["code"] == "scene_exists", refused.text
 
