@@ -1,4 +1,5 @@
-"""Load: 20 concurrent clients on 5 scenes, mixing observations and reads over both transports, for a bounded time.
+"""Load: 20 concurrent clients on 5 scenes, mixing observations and reads over both transports, for a bounded time
+and at least MIN_OPS operations each (so the checks below never turn on the machine's speed).
 
 Default ~10 s so the suite stays quick on 2 shared cores; ``CLASP_LOAD_SECONDS=60`` gives the issue's full run.
 Checks: no 5xx or transport failure; no lost or duplicated update (every acknowledged seq is in the scene and in
@@ -23,6 +24,7 @@ from shared.errors import ClaspError
 SECONDS = float(os.environ.get("CLASP_LOAD_SECONDS", "10"))
 CLIENTS, SCENES, ZENOH_SESSIONS = 20, 5, 4
 P_OBSERVE = 0.25
+MIN_OPS = 8  # per client, however long they take: 160 operations, about 40 of them observations
 
 pytestmark = pytest.mark.timeout(int(SECONDS) + 240)
 
@@ -73,7 +75,9 @@ def test_concurrent_clients_lose_and_duplicate_nothing(server, scene_id, make_bo
         zc = zcs[i % ZENOH_SESSIONS]
         last_seen: dict[str, int] = {}
         with BeliefClient(server.http_url, timeout=60.0) as http:
-            while time.monotonic() < deadline:
+            done = 0
+            while time.monotonic() < deadline or done < MIN_OPS:  # a slow machine runs longer, not less
+                done += 1
                 sid = rng.choice(ids)
                 op = "observe" if rng.random() < P_OBSERVE else rng.choice(["info", "samples", "occupancy"])
                 transport = http if rng.random() < 0.5 else zc
