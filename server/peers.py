@@ -207,7 +207,8 @@ class Peers:
             self._seen.pop(scene_id, None)
 
     def release(self, scene_id: str) -> None:
-        """A creation that failed after its claim gives the id back at once."""
+        """A creation ended: its claim goes at once. The token stays if the scene is held (sync), else the id is
+        free again."""
         with self._lock:
             self._claims.pop(scene_id, None)
         self.sync()

@@ -142,8 +142,9 @@ class BeliefService:
         self._listeners: list[Listener] = []
         self._closed = False
         # called with a new scene's id before its belief is built; server/peers.py raises SceneExists there when
-        # another server on the Zenoh network holds the id, so two servers never own one scene. A creation that then
-        # fails calls create_release, so the id is free again at once, whichever transport asked
+        # another server on the Zenoh network holds the id, so two servers never own one scene. Every creation then
+        # calls create_release, done or failed, so the claim ends with it whichever transport asked (a scene deleted
+        # right after its creation must leave no claim behind)
         self.create_guard: Callable[[str], None] | None = None
         self.create_release: Callable[[str], None] | None = None
         self.owner: str | None = None  # this server's Zenoh id, once peers.py knows it: each summary's `owner`
@@ -217,10 +218,9 @@ class BeliefService:
             self.create_guard(scene_id)
         try:
             return self._build_scene(request, models)
-        except BaseException:
+        finally:
             if self.create_release is not None:
                 self.create_release(scene_id)
-            raise
 
     def _build_scene(self, request: SceneCreate, models: list[Any]) -> SceneSummary:
         scene_id, seed = request.scene_id, request.seed

@@ -92,3 +92,24 @@ def test_a_claim_whose_rival_check_fails_is_withdrawn_at_once(server) -> None:
         time.sleep(0.05)
     assert _owners(session, "S") == []
     peers.claim("S")  # and the id is free here too
+
+
+def test_a_scene_deleted_right_after_its_creation_leaves_no_claim(server) -> None:
+    """A creation's claim ended only when a sync round saw the scene held: deleted before that round, the scene
+    left its claim and owner token for 120 s, and its id could not be created again, here or anywhere."""
+    facade, session = server
+    body = BoxWorld.random(seed=1).create_body("X", particles=2)
+    for _ in range(3):
+        facade.create_scene(SceneCreate.model_validate(body))
+        facade.delete_scene("X")
+        assert "X" not in facade.peers._claims
+    facade.create_scene(SceneCreate.model_validate(body))  # the id is free again at once
+    deadline = time.monotonic() + 5
+    while _owners(session, "X") != [facade.peers.zid] and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert _owners(session, "X") == [facade.peers.zid]  # the scene held keeps its token
+    facade.delete_scene("X")
+    deadline = time.monotonic() + 5
+    while _owners(session, "X") and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert _owners(session, "X") == []
