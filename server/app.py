@@ -130,16 +130,17 @@ def _start(settings: Settings, metrics: ServiceMetrics, stack: ExitStack) -> Fac
         bridge_cls = _bridge_class()
         if bridge_cls is not None:
             bridge = bridge_cls(service, settings)
-            bridge.start()
+            bridge.open()
             stack.callback(bridge.close)
             if isinstance(getattr(bridge, "stats", None), dict):
                 metrics.watch_counters("clasp_zenoh", lambda: bridge.stats)
             if getattr(bridge, "session", None) is not None:
                 from server.peers import Peers
 
-                peers = Peers(service, bridge.session, settings)
+                peers = Peers(service, bridge.session, settings)  # withdraws restored ids another server holds
                 stack.callback(peers.close)  # before the bridge closes the session they share
                 bridge.missing_scene = peers.missing_scene
+            bridge.serve()  # only now can robots reach the scenes: a withdrawn copy never applies an observation
     return _federated(service, peers)
 
 

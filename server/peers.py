@@ -97,13 +97,13 @@ class Peers:
         self._declared: list[Any] = [
             session.liveliness().declare_subscriber(keys.all_servers_key(self._prefix), self._on_server, history=True),
             session.liveliness().declare_subscriber(keys.all_owners_key(self._prefix), self._on_owner, history=True),
-            session.declare_queryable(keys.server_info_key(self.zid, self._prefix), self._on_info),
         ]
+        self._yield_restored()  # before anything here answers for a scene: a copy to withdraw never serves
+        self._declared.append(session.declare_queryable(keys.server_info_key(self.zid, self._prefix), self._on_info))
         for name in keys.PEER_QUERY_NAMES:
             self._declared.append(
                 session.declare_queryable(keys.all_peer_queries_key(name, self._prefix), self._on_peer_query)
             )
-        self._yield_restored()
         self.sync()
         service.create_guard, service.create_release = self.claim, self.release
         service.owner = self.zid

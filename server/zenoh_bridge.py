@@ -168,6 +168,7 @@ class ZenohBridge:
         self._update_workers = update_workers
         self._lock = threading.Lock()
         self._session: zenoh.Session | None = None
+        self._conf: zenoh.Config | None = None  # what the session was opened with, for the log
         self._pool: ThreadPoolExecutor | None = None  # queries
         self._update_pool: ThreadPoolExecutor | None = None  # per-scene observation drains
         self._declared: list[Any] = []
@@ -209,6 +210,12 @@ class ZenohBridge:
 
     def start(self) -> None:
         """Open the session and declare the subscriber, queryables and liveliness token."""
+        self.open()
+        self.serve()
+
+    def open(self) -> None:
+        """Open the session only, so what shares it (server/peers.py) can settle which scenes are this server's
+        before `serve` lets anything reach them."""
         if self._session is not None:
             return
         self._pool = ThreadPoolExecutor(max_workers=self._workers, thread_name_prefix="zenoh-query")
@@ -219,7 +226,13 @@ class ZenohBridge:
         except Exception:  # e.g. the listen port is taken: leave nothing running behind
             self._shutdown_pools()
             raise
-        self._session = session
+        self._session, self._conf = session, conf
+
+    def serve(self) -> None:
+        """Declare the subscriber, queryables and liveliness token on the open session (once)."""
+        session = self._session
+        if session is None or self._declared:
+            return
         try:
             self._declare(session)
         except Exception:
@@ -228,7 +241,7 @@ class ZenohBridge:
         log.info(
             "zenoh bridge up: zid %s, mode %s, listen %s, connect %s",
             session.zid(),
-            *(conf.get_json(key) for key in ("mode", "listen/endpoints", "connect/endpoints")),
+            *(self._conf.get_json(key) for key in ("mode", "listen/endpoints", "connect/endpoints")),
         )
 
     def _declare(self, session: zenoh.Session) -> None:

@@ -113,3 +113,26 @@ def test_a_scene_deleted_right_after_its_creation_leaves_no_claim(server) -> Non
     while _owners(session, "X") and time.monotonic() < deadline:
         time.sleep(0.05)
     assert _owners(session, "X") == []
+
+
+def test_nothing_answers_for_a_scene_before_the_restored_ones_are_settled(tmp_path: Path, monkeypatch) -> None:
+    """A restored copy whose id another server took is withdrawn by Peers; the bridge used to declare its
+    subscriber and queryables first, so in that window the stale copy applied observations and answered."""
+    from server.peers import Peers
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    answered: list[int] = []
+    settle = Peers._yield_restored
+
+    def checked(self) -> None:
+        with zenoh.open(client_config(connect=[endpoint])) as probe:
+            answered.append(len([r for r in probe.get(keys.models_key("clasp"), timeout=1.0) if r.ok is not None]))
+        settle(self)
+
+    monkeypatch.setattr(Peers, "_yield_restored", checked)
+    settings = Settings(state_dir=tmp_path, models=["tiny"], zenoh_listen=[endpoint], torch_threads=1)
+    with ExitStack() as stack:
+        _start(settings, ServiceMetrics(), stack)
+        with zenoh.open(client_config(connect=[endpoint])) as probe:  # and once settled, the bridge serves
+            served = [r for r in probe.get(keys.models_key("clasp"), timeout=5.0) if r.ok is not None]
+    assert answered == [0] and len(served) == 1
