@@ -92,6 +92,7 @@ class Peers:
         self._claims: dict[str, float] = {}  # ids claimed for a creation in progress -> when
         self._servers: set[str] = set()  # zids whose server token is visible
         self._dropped: list[tuple[str, str, float]] = []  # owner tokens gone: (scene, zid, when), judged in sync
+        self._withdrawn: set[str] = set()  # restored copies not served: another server had taken their ids
         self._stop = threading.Event()
         self._pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="clasp-peer-query")
         self._declared: list[Any] = [
@@ -166,14 +167,23 @@ class Peers:
                 self._servers.discard(zid)
 
     def _judge_dropped(self) -> None:
-        """An owner token gone while its server's token stays (after _DROP_GRACE) was a deletion: forget it."""
+        """An owner token gone while its server's token stays (after _DROP_GRACE) was a deletion: forget it, and
+        a copy withdrawn here because that server had taken its id goes too (else it would come back, served, on
+        this server's next start)."""
         now = time.monotonic()
+        obsolete = []
         with self._lock:
             due = [d for d in self._dropped if now - d[2] >= _DROP_GRACE]
             self._dropped = [d for d in self._dropped if now - d[2] < _DROP_GRACE]
             for scene_id, zid, _ in due:
                 if zid in self._servers and self._seen.get(scene_id) == zid and scene_id not in self._owners:
                     del self._seen[scene_id]
+                    if scene_id in self._withdrawn:
+                        self._withdrawn.discard(scene_id)
+                        obsolete.append(scene_id)
+        for scene_id in obsolete:
+            self._service.delete_scene(scene_id)
+            log.info("deleted the withdrawn copy of %s: the server that had taken its id deleted it", scene_id)
 
     def _yield_restored(self) -> None:
         """Before this server takes back the tokens of the scenes it restored: one whose id another server holds
@@ -194,6 +204,19 @@ class Peers:
                 taken[scene_id] = zid
         for scene_id, zid in taken.items():
             self._service.withdraw(scene_id, f"server {zid} took its id while this server was down")
+            with self._lock:
+                self._withdrawn.add(scene_id)
+
+    def held_elsewhere(self, scene_id: str) -> bool:
+        """Whether another live server holds the scene's token (then it answers for it, not us)."""
+        with self._lock:
+            return bool(self._owners.get(scene_id, set()) - {self.zid})
+
+    def shadowed(self, scene_id: str) -> bool:
+        """A copy withdrawn here whose id a live server holds: the scene is that server's."""
+        with self._lock:
+            withdrawn = scene_id in self._withdrawn
+        return withdrawn and self.held_elsewhere(scene_id)
 
     def owner_of(self, scene_id: str) -> str | None:
         """The zid holding the scene's token (this server's first), or None when nobody does."""
@@ -326,6 +349,8 @@ class Peers:
                     self.sync()
                     query.reply(key, b"")
             except Exception as exc:
+                if _not_held(exc) and self.held_elsewhere(scene_id):  # the live owner answers; this would shadow it
+                    return
                 try:
                     query.reply_err(json.dumps(_body(exc)))
                 except Exception:  # the asker timed out and left
@@ -348,9 +373,7 @@ class Peers:
 
     def missing_scene(self, scene_id: str) -> ClaspError | None:
         """The bridge's hook for a query on a scene not held here: silent when a live server holds it."""
-        with self._lock:
-            live = self._owners.get(scene_id, set()) - {self.zid}
-        if live:
+        if self.held_elsewhere(scene_id):
             return None
         try:
             self._check_reachable(scene_id)
@@ -425,11 +448,14 @@ class FederatedService:
         return self.local.ready()
 
     def _route(self, scene_id: str, here: Callable[[], T], there: Callable[[ZenohBeliefClient], T]) -> T:
+        """Here if held here, else the owner; a copy withdrawn here whose id a live server holds is not held here."""
         try:
             return here()
-        except SceneNotFound:
-            if self.peers is None:
+        except (SceneNotFound, Unavailable) as exc:
+            if self.peers is None or not _not_held(exc):
                 raise
+            if isinstance(exc, Unavailable) and not self.peers.held_elsewhere(scene_id):
+                raise  # stored here and not served, and no other server holds it: that is the answer
         return self.peers.forward(scene_id, there)
 
     def models(self) -> list[ModelInfo]:
@@ -458,6 +484,10 @@ class FederatedService:
                 keys.peer_query_key(scene_id, "delete", self.peers.prefix), self._calls.delete_scene(scene_id)
             )
 
+        if self.peers is not None and self.peers.shadowed(scene_id):
+            # the scene is the other server's: delete it there; the copy here goes once its token does
+            self.peers.forward(scene_id, there)
+            return
         self._route(scene_id, lambda: self.local.delete_scene(scene_id), there)
         if self.peers is not None:
             self.peers.forget(scene_id)
@@ -499,3 +529,8 @@ class FederatedService:
                 out.append(infos.pop(zid, ServerInfo(zid=zid)))
         out += infos.values()  # answered info before its token reached us
         return ServerList(servers=out)
+
+
+def _not_held(exc: BaseException) -> bool:
+    """A scene this server does not serve: unknown here, or a stored copy it does not serve."""
+    return isinstance(exc, SceneNotFound) or (isinstance(exc, Unavailable) and exc.code == "scene_unavailable")

@@ -450,11 +450,13 @@ class ZenohBridge:
             try:
                 reply_key, body = self._dispatch(query)
             except Exception as exc:  # translated into the wire error body, the one boundary
-                if isinstance(exc, SceneNotFound) and self.missing_scene is not None:
+                not_held = isinstance(exc, SceneNotFound) or getattr(exc, "code", None) == "scene_unavailable"
+                if not_held and self.missing_scene is not None:
                     instead = self.missing_scene(keys.parse_query_key(key, self._prefix)[0])
-                    if instead is None:  # another server holds the scene and answers; a not-found from us is noise
+                    if instead is None:  # another server holds the scene and answers; our error would shadow it
                         return
-                    exc = instead
+                    if isinstance(exc, SceneNotFound):  # a copy stored here and not served says so itself
+                        exc = instead
                 self._count("query_errors")
                 try:
                     query.reply_err(json.dumps(_error_body(exc)))

@@ -196,7 +196,8 @@ def test_three_servers_share_scenes_and_survive_a_kill(cluster: list[ServerProce
 def test_a_restored_scene_whose_id_was_taken_meanwhile_is_not_served_twice(tmp_path: Path) -> None:
     """A server that comes back on its state directory after another one took one of its ids (made there once
     that server, restarted too, no longer remembered the first) keeps its copy stored but serves only the new
-    owner's: two owners would each apply observations to their own belief."""
+    owner's, through itself too: two owners would each apply observations to their own belief. Once the new
+    owner's scene is deleted, the old copy goes too instead of coming back with its server."""
     za, zb = free_port(), free_port()
     a = start_serve(tmp_path / "a", tmp_path / "a.log", zport=za)
     b = start_serve(tmp_path / "b", tmp_path / "b.log", zport=zb, connect=[f"tcp/127.0.0.1:{za}"])
@@ -216,12 +217,22 @@ def test_a_restored_scene_whose_id_was_taken_meanwhile_is_not_served_twice(tmp_p
             for url in (a.http_url, b.http_url):
                 listed = [(s["scene_id"], s["owner"]) for s in http.get(f"{url}/v1/scenes").json()["scenes"]]
                 assert listed == [("S", owner)], (url, listed)
-            stale = http.get(f"{a.http_url}/v1/scenes/S")
-            assert stale.status_code == 503 and stale.json()["code"] == "scene_unavailable"
-            assert owner in stale.json()["message"]
-            script = world.script(1, contact_every=0)
-            assert http.post(f"{a.http_url}/v1/scenes/S/observations", json=script[0]).status_code == 503
-            assert http.post(f"{b.http_url}/v1/scenes/S/observations", json=script[0]).status_code == 200
+            # through A, S is B's: A's copy neither answers nor applies anything
+            via_a = http.get(f"{a.http_url}/v1/scenes/S")
+            assert via_a.status_code == 200 and via_a.json()["owner"] == owner, via_a.text
+            script = world.script(2, contact_every=0)
+            assert http.post(f"{a.http_url}/v1/scenes/S/observations", json=script[0]).status_code == 200
+            assert http.post(f"{b.http_url}/v1/scenes/S/observations", json=script[1]).status_code == 200
+            assert http.get(f"{b.http_url}/v1/scenes/S").json()["observations"] == 2
+            with ZenohBeliefClient(connect=[f"tcp/127.0.0.1:{za}"], timeout=10.0) as zc:  # nor over Zenoh
+                assert zc.get_scene("S").observations == 2
+            # deleted through A, S is gone everywhere, and A's copy with it: it does not come back with A
+            assert http.delete(f"{a.http_url}/v1/scenes/S").status_code == 204
+            _wait(lambda: all(http.get(f"{u}/v1/scenes/S").status_code == 404 for u in (a.http_url, b.http_url)),
+                  10, "S is gone through both")  # fmt: skip
+            a.stop()
+            a = start_serve(a.state_dir, tmp_path / "a3.log", port=a.port, zport=za, connect=[f"tcp/127.0.0.1:{zb}"])
+            assert http.get(f"{a.http_url}/v1/scenes/S").status_code == 404
     finally:
         a.stop()
         b.stop()
