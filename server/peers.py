@@ -93,6 +93,7 @@ class Peers:
         self._servers: set[str] = set()  # zids whose server token is visible
         self._dropped: list[tuple[str, str, float]] = []  # owner tokens gone: (scene, zid, when), judged in sync
         self._withdrawn: set[str] = set()  # restored copies not served: another server had taken their ids
+        self._returned: list[tuple[str, float]] = []  # server tokens back (restart, partition healed): (zid, when)
         self._stop = threading.Event()
         self._pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="clasp-peer-query")
         self._declared: list[Any] = [
@@ -163,18 +164,24 @@ class Peers:
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self._servers.add(zid)
+                self._returned.append((zid, time.monotonic()))
             else:
                 self._servers.discard(zid)
 
     def _judge_dropped(self) -> None:
         """An owner token gone while its server's token stays (after _DROP_GRACE) was a deletion: forget it, and
         a copy withdrawn here because that server had taken its id goes too (else it would come back, served, on
-        this server's next start)."""
+        this server's next start). So was a scene remembered on a server that comes back into view without it."""
         now = time.monotonic()
         obsolete = []
         with self._lock:
             due = [d for d in self._dropped if now - d[2] >= _DROP_GRACE]
             self._dropped = [d for d in self._dropped if now - d[2] < _DROP_GRACE]
+            # a server back in view whose tokens for scenes remembered on it did not come back with it: deleted
+            # while out of view (a partition hides the owner token's going and the server's at once)
+            back = {zid for zid, t in self._returned if now - t >= _DROP_GRACE}
+            self._returned = [r for r in self._returned if now - r[1] < _DROP_GRACE]
+            due += [(s, z, now) for s, z in self._seen.items() if z in back and s not in self._owners]
             for scene_id, zid, _ in due:
                 if zid in self._servers and self._seen.get(scene_id) == zid and scene_id not in self._owners:
                     del self._seen[scene_id]

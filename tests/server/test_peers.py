@@ -136,3 +136,20 @@ def test_nothing_answers_for_a_scene_before_the_restored_ones_are_settled(tmp_pa
         with zenoh.open(client_config(connect=[endpoint])) as probe:  # and once settled, the bridge serves
             served = [r for r in probe.get(keys.models_key("clasp"), timeout=5.0) if r.ok is not None]
     assert answered == [0] and len(served) == 1
+
+
+def test_a_server_back_in_view_without_a_scene_remembered_on_it_deleted_it(server) -> None:
+    """A partition hides an owner token's going and its server's together, so a scene deleted meanwhile was
+    remembered as unreachable for good: 503 through the others, and its id refused here, with its server back."""
+    facade, _ = server
+    peers = facade.peers
+    with peers._lock:  # what this server knew before the partition: X lived on server "b0"
+        peers._seen["X"] = "b0"
+    with pytest.raises(SceneExists, match="not reachable now"):
+        peers.claim("X")
+    with peers._lock:  # "b0" is back in view; its owner token for X did not come back with it
+        peers._servers.add("b0")
+        peers._returned.append(("b0", time.monotonic() - 1.0))
+    peers.sync()
+    body = BoxWorld.random(seed=1).create_body("X", particles=2)
+    assert facade.create_scene(SceneCreate.model_validate(body)).scene_id == "X"
