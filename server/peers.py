@@ -26,6 +26,7 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from datetime import UTC, datetime
 from typing import Any, Literal, TypeVar
 
 import zenoh
@@ -65,6 +66,7 @@ _CLAIM_SETTLE = 0.1  # seconds a fresh claim waits for a rival's token to arrive
 _CLAIM_TTL = 120.0  # a claim whose creation never landed (and was not released) is withdrawn after this long
 _DROP_GRACE = 0.5  # seconds after an owner token goes before judging whether its server went too
 _FORWARD_TIMEOUT = 300.0  # a forwarded update projects for as long as it takes on the owner
+_EPOCH = datetime.min.replace(tzinfo=UTC)  # the creation time of a scene stored before summaries carried one
 
 
 class Peers:
@@ -214,6 +216,39 @@ class Peers:
             with self._lock:
                 self._withdrawn.add(scene_id)
 
+    def _settle_conflicts(self) -> None:
+        """Two live servers holding one id: one restored its copy before it could see the other, which had taken
+        the id meanwhile (`_yield_restored` misses owner tokens that have not reached it yet). As at startup, the
+        newer scene keeps the id; a tie goes to the lower zid. Both servers judge alike, so exactly one yields."""
+        held = set(self._service.scene_ids())
+        with self._lock:
+            rivals = {s: sorted(self._owners.get(s, set()) - {self.zid}) for s in held if s not in self._claims}
+        for scene_id, zids in rivals.items():
+            if not zids:
+                continue
+            mine = (self._service.get_scene(scene_id).created_at or _EPOCH, self.zid)
+            for zid in zids:
+                theirs = self._created_at_on(zid, scene_id)
+                if theirs is not None and (theirs[0] > mine[0] or (theirs[0] == mine[0] and zid < self.zid)):
+                    self._service.withdraw(scene_id, f"server {zid} holds its id too, with a newer scene")
+                    with self._lock:
+                        self._withdrawn.add(scene_id)
+                    break
+
+    def _created_at_on(self, zid: str, scene_id: str) -> tuple[datetime, str] | None:
+        """When server `zid`'s scene `scene_id` was created (None: it did not answer, or holds no such scene)."""
+        for reply in self._session.get(keys.server_info_key(zid, self._prefix), timeout=self._timeout):
+            if reply.ok is None:
+                continue
+            try:
+                info = ServerScenes.model_validate_json(reply.ok.payload.to_bytes())
+            except ValidationError:
+                continue
+            for scene in info.scenes:
+                if scene.scene_id == scene_id:
+                    return scene.created_at or _EPOCH, zid
+        return None
+
     def held_elsewhere(self, scene_id: str) -> bool:
         """Whether another live server holds the scene's token (then it answers for it, not us)."""
         with self._lock:
@@ -246,6 +281,7 @@ class Peers:
     def sync(self) -> None:
         """Hold one owner token per local scene (and per claim in progress), and none for anything else."""
         self._judge_dropped()
+        self._settle_conflicts()
         held = set(self._service.scene_ids())
         now = time.monotonic()
         with self._lock:
@@ -353,6 +389,7 @@ class Peers:
                     query.reply(key, result.model_dump_json(by_alias=True).encode())
                 else:
                     self._service.delete_scene(scene_id)
+                    self.forget(scene_id)
                     self.sync()
                     query.reply(key, b"")
             except Exception as exc:

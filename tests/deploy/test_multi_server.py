@@ -236,3 +236,39 @@ def test_a_restored_scene_whose_id_was_taken_meanwhile_is_not_served_twice(tmp_p
     finally:
         a.stop()
         b.stop()
+
+
+def test_two_servers_that_meet_holding_one_id_settle_on_the_newer_scene(tmp_path: Path) -> None:
+    """A restarted server that only listens checks for its restored ids before the others have reconnected to
+    it, so it served its old copy beside the scene another server had created under that id meanwhile: two
+    owners, each applying observations to its own belief. Once they meet, the newer scene keeps the id."""
+    za, zb = free_port(), free_port()
+    a = start_serve(tmp_path / "a", tmp_path / "a.log", zport=za)
+    b = start_serve(tmp_path / "b", tmp_path / "b.log", zport=zb, connect=[f"tcp/127.0.0.1:{za}"])
+    world = BoxWorld.random(seed=1)
+    try:
+        with httpx.Client(timeout=60.0) as http:
+            _wait(lambda: len(http.get(f"{a.http_url}/v1/servers").json()["servers"]) == 2, 20, "A and B meet")
+            assert http.post(f"{a.http_url}/v1/scenes", json=world.create_body("S", **FAST)).status_code == 201
+            a.kill9()
+            b.stop()
+            b = start_serve(b.state_dir, tmp_path / "b2.log", port=b.port, zport=zb, connect=[f"tcp/127.0.0.1:{za}"])
+            newer = http.post(f"{b.http_url}/v1/scenes", json=world.create_body("S", **FAST))
+            assert newer.status_code == 201
+            a = start_serve(a.state_dir, tmp_path / "a2.log", port=a.port, zport=za)  # B reconnects on its own
+            owner = newer.json()["owner"]
+
+            def settled() -> bool:
+                return all(
+                    [(s["scene_id"], s["owner"]) for s in http.get(f"{u}/v1/scenes").json()["scenes"]] == [("S", owner)]
+                    for u in (a.http_url, b.http_url)
+                )
+
+            _wait(settled, 30, "one owner for S, listed alike by both")
+            script = world.script(1, contact_every=0)
+            for url in (a.http_url, b.http_url):  # the same seq through both: applied once, on B
+                assert http.post(f"{url}/v1/scenes/S/observations", json=script[0]).status_code == 200
+            assert [http.get(f"{u}/v1/scenes/S").json()["observations"] for u in (a.http_url, b.http_url)] == [1, 1]
+    finally:
+        a.stop()
+        b.stop()
