@@ -12,6 +12,7 @@ import random
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -193,82 +194,91 @@ def test_three_servers_share_scenes_and_survive_a_kill(cluster: list[ServerProce
 
 
 @pytest.mark.timeout(300)
+@contextmanager
+def _pair(tmp_path: Path) -> Iterator[dict]:
+    """Servers A and B (B connecting to A), as a dict the test may restart them in; whichever run stops at exit."""
+    run: dict = {"za": free_port(), "zb": free_port()}
+    try:
+        run["a"] = start_serve(tmp_path / "a", tmp_path / "a.log", zport=run["za"])
+        run["b"] = start_serve(tmp_path / "b", tmp_path / "b.log", zport=run["zb"], connect=[_ep(run["za"])])
+        yield run
+    finally:
+        for name in ("a", "b"):
+            if name in run:
+                run[name].stop()
+
+
+def _ep(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def _take_s_while_a_is_away(run: dict, http: httpx.Client, world: BoxWorld, tmp_path: Path, b_connects: bool) -> str:
+    """A creates S and is killed; B, restarted, no longer remembers S and creates it anew: B's zid."""
+    a, b = run["a"], run["b"]
+    _wait(lambda: len(http.get(f"{a.http_url}/v1/servers").json()["servers"]) == 2, 20, "A and B meet")
+    assert http.post(f"{a.http_url}/v1/scenes", json=world.create_body("S", **FAST)).status_code == 201
+    a.kill9()
+    b.stop()
+    connect = [_ep(run["za"])] if b_connects else None
+    run["b"] = b = start_serve(b.state_dir, tmp_path / "b2.log", port=b.port, zport=run["zb"], connect=connect)
+    taken = http.post(f"{b.http_url}/v1/scenes", json=world.create_body("S", **FAST))
+    assert taken.status_code == 201
+    return taken.json()["owner"]
+
+
 def test_a_restored_scene_whose_id_was_taken_meanwhile_is_not_served_twice(tmp_path: Path) -> None:
     """A server that comes back on its state directory after another one took one of its ids (made there once
     that server, restarted too, no longer remembered the first) keeps its copy stored but serves only the new
     owner's, through itself too: two owners would each apply observations to their own belief. Once the new
     owner's scene is deleted, the old copy goes too instead of coming back with its server."""
-    za, zb = free_port(), free_port()
-    a = start_serve(tmp_path / "a", tmp_path / "a.log", zport=za)
-    b = start_serve(tmp_path / "b", tmp_path / "b.log", zport=zb, connect=[f"tcp/127.0.0.1:{za}"])
     world = BoxWorld.random(seed=1)
-    try:
-        with httpx.Client(timeout=60.0) as http:
-            _wait(lambda: len(http.get(f"{a.http_url}/v1/servers").json()["servers"]) == 2, 20, "A and B meet")
-            assert http.post(f"{a.http_url}/v1/scenes", json=world.create_body("S", **FAST)).status_code == 201
-            a.kill9()
-            b.stop()
-            b = start_serve(b.state_dir, tmp_path / "b2.log", port=b.port, zport=zb)
-            taken = http.post(f"{b.http_url}/v1/scenes", json=world.create_body("S", **FAST))
-            assert taken.status_code == 201
-            owner = taken.json()["owner"]
-            a = start_serve(a.state_dir, tmp_path / "a2.log", port=a.port, zport=za, connect=[f"tcp/127.0.0.1:{zb}"])
-            _wait(lambda: len(http.get(f"{a.http_url}/v1/servers").json()["servers"]) == 2, 20, "A is back")
-            for url in (a.http_url, b.http_url):
-                listed = [(s["scene_id"], s["owner"]) for s in http.get(f"{url}/v1/scenes").json()["scenes"]]
-                assert listed == [("S", owner)], (url, listed)
-            # through A, S is B's: A's copy neither answers nor applies anything
-            via_a = http.get(f"{a.http_url}/v1/scenes/S")
-            assert via_a.status_code == 200 and via_a.json()["owner"] == owner, via_a.text
-            script = world.script(2, contact_every=0)
-            assert http.post(f"{a.http_url}/v1/scenes/S/observations", json=script[0]).status_code == 200
-            assert http.post(f"{b.http_url}/v1/scenes/S/observations", json=script[1]).status_code == 200
-            assert http.get(f"{b.http_url}/v1/scenes/S").json()["observations"] == 2
-            with ZenohBeliefClient(connect=[f"tcp/127.0.0.1:{za}"], timeout=10.0) as zc:  # nor over Zenoh
-                assert zc.get_scene("S").observations == 2
-            # deleted through A, S is gone everywhere, and A's copy with it: it does not come back with A
-            assert http.delete(f"{a.http_url}/v1/scenes/S").status_code == 204
-            _wait(lambda: all(http.get(f"{u}/v1/scenes/S").status_code == 404 for u in (a.http_url, b.http_url)),
-                  10, "S is gone through both")  # fmt: skip
-            a.stop()
-            a = start_serve(a.state_dir, tmp_path / "a3.log", port=a.port, zport=za, connect=[f"tcp/127.0.0.1:{zb}"])
-            assert http.get(f"{a.http_url}/v1/scenes/S").status_code == 404
-    finally:
+    with _pair(tmp_path) as run, httpx.Client(timeout=60.0) as http:
+        owner = _take_s_while_a_is_away(run, http, world, tmp_path, b_connects=False)
+        a, b = run["a"], run["b"]
+        run["a"] = a = start_serve(
+            a.state_dir, tmp_path / "a2.log", port=a.port, zport=run["za"], connect=[_ep(run["zb"])]
+        )
+        _wait(lambda: len(http.get(f"{a.http_url}/v1/servers").json()["servers"]) == 2, 20, "A is back")
+        for url in (a.http_url, b.http_url):
+            listed = [(s["scene_id"], s["owner"]) for s in http.get(f"{url}/v1/scenes").json()["scenes"]]
+            assert listed == [("S", owner)], (url, listed)
+        # through A, S is B's: A's copy neither answers nor applies anything
+        via_a = http.get(f"{a.http_url}/v1/scenes/S")
+        assert via_a.status_code == 200 and via_a.json()["owner"] == owner, via_a.text
+        script = world.script(2, contact_every=0)
+        assert http.post(f"{a.http_url}/v1/scenes/S/observations", json=script[0]).status_code == 200
+        assert http.post(f"{b.http_url}/v1/scenes/S/observations", json=script[1]).status_code == 200
+        assert http.get(f"{b.http_url}/v1/scenes/S").json()["observations"] == 2
+        with ZenohBeliefClient(connect=[_ep(run["za"])], timeout=10.0) as zc:  # nor over Zenoh
+            assert zc.get_scene("S").observations == 2
+        # deleted through A, S is gone everywhere, and A's copy with it: it does not come back with A
+        assert http.delete(f"{a.http_url}/v1/scenes/S").status_code == 204
+        _wait(lambda: all(http.get(f"{u}/v1/scenes/S").status_code == 404 for u in (a.http_url, b.http_url)),
+              10, "S is gone through both")  # fmt: skip
         a.stop()
-        b.stop()
+        run["a"] = a = start_serve(
+            a.state_dir, tmp_path / "a3.log", port=a.port, zport=run["za"], connect=[_ep(run["zb"])]
+        )
+        assert http.get(f"{a.http_url}/v1/scenes/S").status_code == 404
 
 
 def test_two_servers_that_meet_holding_one_id_settle_on_the_newer_scene(tmp_path: Path) -> None:
     """A restarted server that only listens checks for its restored ids before the others have reconnected to
     it, so it served its old copy beside the scene another server had created under that id meanwhile: two
     owners, each applying observations to its own belief. Once they meet, the newer scene keeps the id."""
-    za, zb = free_port(), free_port()
-    a = start_serve(tmp_path / "a", tmp_path / "a.log", zport=za)
-    b = start_serve(tmp_path / "b", tmp_path / "b.log", zport=zb, connect=[f"tcp/127.0.0.1:{za}"])
     world = BoxWorld.random(seed=1)
-    try:
-        with httpx.Client(timeout=60.0) as http:
-            _wait(lambda: len(http.get(f"{a.http_url}/v1/servers").json()["servers"]) == 2, 20, "A and B meet")
-            assert http.post(f"{a.http_url}/v1/scenes", json=world.create_body("S", **FAST)).status_code == 201
-            a.kill9()
-            b.stop()
-            b = start_serve(b.state_dir, tmp_path / "b2.log", port=b.port, zport=zb, connect=[f"tcp/127.0.0.1:{za}"])
-            newer = http.post(f"{b.http_url}/v1/scenes", json=world.create_body("S", **FAST))
-            assert newer.status_code == 201
-            a = start_serve(a.state_dir, tmp_path / "a2.log", port=a.port, zport=za)  # B reconnects on its own
-            owner = newer.json()["owner"]
+    with _pair(tmp_path) as run, httpx.Client(timeout=60.0) as http:
+        owner = _take_s_while_a_is_away(run, http, world, tmp_path, b_connects=True)
+        a = run["a"]
+        run["a"] = a = start_serve(a.state_dir, tmp_path / "a2.log", port=a.port, zport=run["za"])  # B reconnects
+        urls = (a.http_url, run["b"].http_url)
 
-            def settled() -> bool:
-                return all(
-                    [(s["scene_id"], s["owner"]) for s in http.get(f"{u}/v1/scenes").json()["scenes"]] == [("S", owner)]
-                    for u in (a.http_url, b.http_url)
-                )
+        def settled() -> bool:
+            listed = [[(s["scene_id"], s["owner"]) for s in http.get(f"{u}/v1/scenes").json()["scenes"]] for u in urls]
+            return listed == [[("S", owner)]] * 2
 
-            _wait(settled, 30, "one owner for S, listed alike by both")
-            script = world.script(1, contact_every=0)
-            for url in (a.http_url, b.http_url):  # the same seq through both: applied once, on B
-                assert http.post(f"{url}/v1/scenes/S/observations", json=script[0]).status_code == 200
-            assert [http.get(f"{u}/v1/scenes/S").json()["observations"] for u in (a.http_url, b.http_url)] == [1, 1]
-    finally:
-        a.stop()
-        b.stop()
+        _wait(settled, 30, "one owner for S, listed alike by both")
+        script = world.script(1, contact_every=0)
+        for url in urls:  # the same seq through both: applied once, on B
+            assert http.post(f"{url}/v1/scenes/S/observations", json=script[0]).status_code == 200
+        assert [http.get(f"{u}/v1/scenes/S").json()["observations"] for u in urls] == [1, 1]
