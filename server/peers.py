@@ -20,6 +20,7 @@ Zenoh is the distributed engine; this module adds no cluster layer of its own, o
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import threading
@@ -191,15 +192,18 @@ class Peers:
                         self._withdrawn.discard(scene_id)
                         obsolete.append(scene_id)
         for scene_id in obsolete:
-            self._service.delete_scene(scene_id)
+            try:
+                self._service.delete_scene(scene_id)
+            except SceneNotFound:  # deleted through this server meanwhile
+                continue
             log.info("deleted the withdrawn copy of %s: the server that had taken its id deleted it", scene_id)
 
     def _yield_restored(self) -> None:
         """Before this server takes back the tokens of the scenes it restored: one whose id another server holds
         now (created there while this one was down) is withdrawn, stored but not served, since two owners would
         each apply updates to their own copy. Owner tokens that have not reached this session yet are missed."""
-        held = set(self._service.scene_ids())
-        if not held:
+        stored = set(self._service.scene_ids()) | set(self._service.unserved_ids())
+        if not stored:
             return
         taken: dict[str, str] = {}
         for reply in self._session.liveliness().get(keys.all_owners_key(self._prefix), timeout=self._timeout):
@@ -209,9 +213,12 @@ class Peers:
                 scene_id, zid = keys.parse_owner_key(str(reply.ok.key_expr), self._prefix)
             except ClaspError:
                 continue
-            if scene_id in held and zid != self.zid:
+            if scene_id in stored and zid != self.zid:
                 taken[scene_id] = zid
+        infos: dict[str, dict[str, datetime]] = {}
         for scene_id, zid in taken.items():
+            if scene_id not in self._scenes_on(zid, infos):  # a creation there still in progress: settled later
+                continue
             self._service.withdraw(scene_id, f"server {zid} took its id while this server was down")
             with self._lock:
                 self._withdrawn.add(scene_id)
@@ -223,31 +230,33 @@ class Peers:
         held = set(self._service.scene_ids())
         with self._lock:
             rivals = {s: sorted(self._owners.get(s, set()) - {self.zid}) for s in held if s not in self._claims}
+        infos: dict[str, dict[str, datetime]] = {}  # each rival asked once a round
         for scene_id, zids in rivals.items():
-            if not zids:
+            try:
+                mine = self._service.get_scene(scene_id).created_at or _EPOCH
+            except ClaspError:  # deleted or withdrawn since: nothing to settle
                 continue
-            mine = (self._service.get_scene(scene_id).created_at or _EPOCH, self.zid)
             for zid in zids:
-                theirs = self._created_at_on(zid, scene_id)
-                if theirs is not None and (theirs[0] > mine[0] or (theirs[0] == mine[0] and zid < self.zid)):
+                theirs = self._scenes_on(zid, infos).get(scene_id)  # None: no answer, or a claim still building
+                if theirs is not None and (theirs > mine or (theirs == mine and zid < self.zid)):
                     self._service.withdraw(scene_id, f"server {zid} holds its id too, with a newer scene")
                     with self._lock:
                         self._withdrawn.add(scene_id)
                     break
 
-    def _created_at_on(self, zid: str, scene_id: str) -> tuple[datetime, str] | None:
-        """When server `zid`'s scene `scene_id` was created (None: it did not answer, or holds no such scene)."""
-        for reply in self._session.get(keys.server_info_key(zid, self._prefix), timeout=self._timeout):
-            if reply.ok is None:
-                continue
-            try:
-                info = ServerScenes.model_validate_json(reply.ok.payload.to_bytes())
-            except ValidationError:
-                continue
-            for scene in info.scenes:
-                if scene.scene_id == scene_id:
-                    return scene.created_at or _EPOCH, zid
-        return None
+    def _scenes_on(self, zid: str, infos: dict[str, dict[str, datetime]]) -> dict[str, datetime]:
+        """Server `zid`'s scenes and when each was created, asked once per `infos` (empty: it did not answer)."""
+        if zid not in infos:
+            infos[zid] = {}
+            for reply in self._session.get(keys.server_info_key(zid, self._prefix), timeout=self._timeout):
+                if reply.ok is None:
+                    continue
+                try:
+                    info = ServerScenes.model_validate_json(reply.ok.payload.to_bytes())
+                except ValidationError:
+                    continue
+                infos[zid] = {s.scene_id: s.created_at or _EPOCH for s in info.scenes}
+        return infos[zid]
 
     def held_elsewhere(self, scene_id: str) -> bool:
         """Whether another live server holds the scene's token (then it answers for it, not us)."""
@@ -255,10 +264,8 @@ class Peers:
             return bool(self._owners.get(scene_id, set()) - {self.zid})
 
     def shadowed(self, scene_id: str) -> bool:
-        """A copy withdrawn here whose id a live server holds: the scene is that server's."""
-        with self._lock:
-            withdrawn = scene_id in self._withdrawn
-        return withdrawn and self.held_elsewhere(scene_id)
+        """A copy stored here and not served whose id a live server holds: the scene is that server's."""
+        return scene_id in self._service.unserved_ids() and self.held_elsewhere(scene_id)
 
     def owner_of(self, scene_id: str) -> str | None:
         """The zid holding the scene's token (this server's first), or None when nobody does."""
@@ -267,24 +274,29 @@ class Peers:
         return self.zid if self.zid in holders else (holders[0] if holders else None)
 
     def forget(self, scene_id: str) -> None:
-        """A scene deleted through us is gone, not unavailable."""
+        """A scene deleted through us is gone, not unavailable, and so is any copy of it withdrawn here."""
         with self._lock:
             self._seen.pop(scene_id, None)
+            self._withdrawn.discard(scene_id)
 
     def release(self, scene_id: str) -> None:
-        """A creation ended: its claim goes at once. The token stays if the scene is held (sync), else the id is
-        free again."""
+        """A creation ended: its claim goes at once. The token stays if the scene is held, else the id is free."""
         with self._lock:
             self._claims.pop(scene_id, None)
-        self.sync()
+        self.reconcile()
 
     def sync(self) -> None:
-        """Hold one owner token per local scene (and per claim in progress), and none for anything else."""
+        """The sync thread's round: judge the tokens that went, settle ids two servers hold, reconcile ours."""
         self._judge_dropped()
         self._settle_conflicts()
-        held = set(self._service.scene_ids())
+        self.reconcile()
+
+    def reconcile(self) -> None:
+        """Hold one owner token per local scene (and per claim in progress), and none for anything else. Only
+        tokens, no network queries: creations and deletions call it on their way out."""
         now = time.monotonic()
-        with self._lock:
+        with self._lock:  # the ids read under the lock: a scene inserted as its claim goes is in one or the other
+            held = set(self._service.scene_ids())
             self._claims = {s: t for s, t in self._claims.items() if s not in held and now - t < _CLAIM_TTL}
             wanted = held | set(self._claims)
             stale = [self._tokens.pop(s) for s in list(self._tokens) if s not in wanted]
@@ -390,7 +402,7 @@ class Peers:
                 else:
                     self._service.delete_scene(scene_id)
                     self.forget(scene_id)
-                    self.sync()
+                    self.reconcile()
                     query.reply(key, b"")
             except Exception as exc:
                 if _not_held(exc) and self.held_elsewhere(scene_id):  # the live owner answers; this would shadow it
@@ -529,13 +541,14 @@ class FederatedService:
             )
 
         if self.peers is not None and self.peers.shadowed(scene_id):
-            # the scene is the other server's: delete it there; the copy here goes once its token does
-            self.peers.forward(scene_id, there)
-            return
-        self._route(scene_id, lambda: self.local.delete_scene(scene_id), there)
+            self.peers.forward(scene_id, there)  # the scene is the other server's: deleted there, then the old copy
+            with contextlib.suppress(SceneNotFound):  # (the peer delete may have reached this server's own too)
+                self.local.delete_scene(scene_id)
+        else:
+            self._route(scene_id, lambda: self.local.delete_scene(scene_id), there)
         if self.peers is not None:
             self.peers.forget(scene_id)
-            self.peers.sync()
+            self.peers.reconcile()
 
     def observe(self, scene_id: str, obs: Observation) -> ObservationResult:
         def there(client: ZenohBeliefClient) -> ObservationResult:

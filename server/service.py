@@ -272,6 +272,11 @@ class BeliefService:
         with self._lock:
             return list(self._scenes)
 
+    def unserved_ids(self) -> list[str]:
+        """The ids stored here but not served: a restore that failed, or a copy withdrawn."""
+        with self._lock:
+            return list(self._unavailable)
+
     def servers(self) -> ServerList:
         """This server alone; server/peers.py lists every server on the Zenoh network instead."""
         with self._lock:

@@ -519,7 +519,8 @@ def test_waiting_observations_are_bounded_and_hold_no_thread_reads_need(launch: 
     n = 48  # more than the 40 threads
     with server.client() as api:
         for i in range(n):
-            assert api.post("/v1/scenes", json=bodies.box_scene(f"q{i}", particles=3, steps=60)).status_code == 201
+            body = bodies.box_scene(f"q{i}", particles=3, steps=200, persist=True)  # an update runs for a while
+            assert api.post("/v1/scenes", json=body).status_code == 201
         answers: dict[int, httpx.Response] = {}
         applied = threading.Event()  # set when the first observation comes back applied
 
@@ -546,7 +547,8 @@ def test_waiting_observations_are_bounded_and_hold_no_thread_reads_need(launch: 
         assert all(api.get(f"/v1/scenes/q{i}").json()["observations"] == 0 for i in refused)
         # were every waiting observation holding one of the 40 threads, a read would get one only when the first
         # update ends and frees it (one read might then slip in before its answer arrives here)
-        assert before_first >= 3, f"{before_first} reads answered while the first update ran"
+        seconds = min(r.json()["seconds"] for r in answers.values() if r.status_code == 200)
+        assert before_first >= 3, f"{before_first} reads answered while the first update ran ({seconds:.2f} s)"
 
 
 def test_schemathesis_finds_no_5xx_and_no_schema_violation(http_server: Any, bodies: Any, tmp_path: Path) -> None:
