@@ -153,3 +153,27 @@ def test_a_server_back_in_view_without_a_scene_remembered_on_it_deleted_it(serve
     peers.sync()
     body = BoxWorld.random(seed=1).create_body("X", particles=2)
     assert facade.create_scene(SceneCreate.model_validate(body)).scene_id == "X"
+
+
+def test_two_servers_holding_one_id_keep_the_newer_scene_and_delete_through_either(tmp_path: Path) -> None:
+    """In one process, two servers on one network end up holding S (the second made it without asking, as a
+    server restored before it could see the first would): the older copy is withdrawn, answers through its server
+    are the newer one's, and a DELETE there removes both."""
+    ea = f"tcp/127.0.0.1:{free_port()}"
+    with ExitStack() as stack:
+        a = _start(Settings(state_dir=tmp_path / "a", models=["tiny"], zenoh_listen=[ea]), ServiceMetrics(), stack)
+        b_settings = Settings(state_dir=tmp_path / "b", models=["tiny"], zenoh_listen=[], zenoh_connect=[ea])
+        b = _start(b_settings, ServiceMetrics(), stack)
+        body = SceneCreate.model_validate(BoxWorld.random(seed=1).create_body("S", particles=2))
+        a.create_scene(body)
+        guard, b.local.create_guard = b.local.create_guard, None
+        b.local.create_scene(body)  # newer: created second
+        b.local.create_guard = guard
+        b.peers.reconcile()
+        deadline = time.monotonic() + 10
+        while "S" not in a.local.unserved_ids() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert a.local.unserved_ids() == ["S"] and b.local.scene_ids() == ["S"]  # A's older copy yielded
+        assert a.get_scene("S").owner == b.peers.zid  # through A, S is B's
+        a.delete_scene("S")
+        assert a.local.unserved_ids() == [] and b.local.scene_ids() == []
