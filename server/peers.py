@@ -219,9 +219,13 @@ class Peers:
         for scene_id, zid in taken.items():
             if scene_id not in self._scenes_on(zid, infos):  # a creation there still in progress: settled later
                 continue
-            self._service.withdraw(scene_id, f"server {zid} took its id while this server was down")
-            with self._lock:
-                self._withdrawn.add(scene_id)
+            self._withdraw(scene_id, f"server {zid} took its id while this server was down")
+
+    def _withdraw(self, scene_id: str, reason: str) -> None:
+        """Stop serving our copy of an id another server holds; it goes when that server's scene does."""
+        self._service.withdraw(scene_id, reason)
+        with self._lock:
+            self._withdrawn.add(scene_id)
 
     def _settle_conflicts(self) -> None:
         """Two live servers holding one id: one restored its copy before it could see the other, which had taken
@@ -232,6 +236,8 @@ class Peers:
             rivals = {s: sorted(self._owners.get(s, set()) - {self.zid}) for s in held if s not in self._claims}
         infos: dict[str, dict[str, datetime]] = {}  # each rival asked once a round
         for scene_id, zids in rivals.items():
+            if not zids:  # the usual case: nothing to ask anyone
+                continue
             try:
                 mine = self._service.get_scene(scene_id).created_at or _EPOCH
             except ClaspError:  # deleted or withdrawn since: nothing to settle
@@ -239,9 +245,7 @@ class Peers:
             for zid in zids:
                 theirs = self._scenes_on(zid, infos).get(scene_id)  # None: no answer, or a claim still building
                 if theirs is not None and (theirs > mine or (theirs == mine and zid < self.zid)):
-                    self._service.withdraw(scene_id, f"server {zid} holds its id too, with a newer scene")
-                    with self._lock:
-                        self._withdrawn.add(scene_id)
+                    self._withdraw(scene_id, f"server {zid} holds its id too, with a newer scene")
                     break
 
     def _scenes_on(self, zid: str, infos: dict[str, dict[str, datetime]]) -> dict[str, datetime]:
@@ -399,6 +403,8 @@ class Peers:
                         )
                     result = self._service.observe(scene_id, Observation.model_validate_json(payload))
                     query.reply(key, result.model_dump_json(by_alias=True).encode())
+                elif self.shadowed(scene_id):  # the owner answers once it has deleted; our copy goes after it
+                    return
                 else:
                     self._service.delete_scene(scene_id)
                     self.forget(scene_id)

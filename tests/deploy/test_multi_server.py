@@ -19,6 +19,7 @@ import httpx
 import pytest
 
 from client import ZenohBeliefClient
+from client.base import TransportError
 from client.fake_driver import BoxWorld
 from client.local_server import ServerProcess, free_port
 from shared.errors import InvalidInput, Unavailable
@@ -250,7 +251,14 @@ def test_a_restored_scene_whose_id_was_taken_meanwhile_is_not_served_twice(tmp_p
         assert http.post(f"{b.http_url}/v1/scenes/S/observations", json=script[1]).status_code == 200
         assert http.get(f"{b.http_url}/v1/scenes/S").json()["observations"] == 2
         with ZenohBeliefClient(connect=[_ep(run["za"])], timeout=10.0) as zc:  # nor over Zenoh
-            assert zc.get_scene("S").observations == 2
+
+            def answered_by_b() -> bool:  # once A's routes reach B's queryables (they follow its liveliness)
+                try:
+                    return zc.get_scene("S").observations == 2
+                except TransportError:
+                    return False
+
+            _wait(answered_by_b, 10, "a Zenoh client of A gets B's S")
         # deleted through A, S is gone everywhere, and A's copy with it: it does not come back with A
         assert http.delete(f"{a.http_url}/v1/scenes/S").status_code == 204
         _wait(lambda: all(http.get(f"{u}/v1/scenes/S").status_code == 404 for u in (a.http_url, b.http_url)),
