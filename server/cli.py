@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -25,15 +26,14 @@ THREADS_OPTION = typer.Option(1, help="torch intra-op threads (0: torch's defaul
 @contextmanager
 def one_line_errors(command: str) -> Iterator[None]:
     """A value the command cannot use (ValueError: exit 2) or a path it cannot write (OSError: exit 1) as one line
-    on stderr, not a traceback."""
+    on stderr, not a traceback; CLASP_DEBUG=1 keeps the traceback, for when the error is a bug's."""
     try:
         yield
-    except ValueError as exc:
+    except (ValueError, OSError) as exc:
+        if os.environ.get("CLASP_DEBUG", "") not in ("", "0"):
+            raise
         typer.echo(f"{command}: {exc}", err=True)
-        raise typer.Exit(2) from None
-    except OSError as exc:
-        typer.echo(f"{command}: {exc}", err=True)
-        raise typer.Exit(1) from None
+        raise typer.Exit(2 if isinstance(exc, ValueError) else 1) from None
 
 
 @app.command()
@@ -100,11 +100,8 @@ def serve(
         problems = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'settings'}: {e['msg']}" for e in exc.errors())
         typer.echo(f"clasp serve: {problems}", err=True)
         raise typer.Exit(2) from None
-    try:  # a model, port, state directory or Zenoh setting it cannot use says so now, not after the models load
+    with one_line_errors("clasp serve"):  # a model, port, state dir or Zenoh setting it cannot use: now, not later
         preflight(settings)
-    except ValueError as exc:
-        typer.echo(f"clasp serve: {exc}", err=True)
-        raise typer.Exit(2) from None
     level = 5 if settings.log_level == "trace" else settings.log_level.upper()  # uvicorn's TRACE is below DEBUG
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     uvicorn.run(
@@ -207,11 +204,8 @@ def train(
     target = Path(args.output) / f"{args.name}.safetensors"
     if target.exists() and not force:  # refused before training, not found out after an hour of it
         raise typer.BadParameter(f"{target} exists; give another --name or --output, or --force to replace it")
-    try:
+    with one_line_errors("clasp train"):  # what the arguments ask cannot be done (--init, --resume, a voxel for aab)
         doc = run_training(args)
-    except ValueError as exc:  # what the arguments ask cannot be done (--init, --resume, a voxel for aab)
-        typer.echo(f"clasp train: {exc}", err=True)
-        raise typer.Exit(2) from None
     typer.echo(f"wrote {args.output}/{args.name}.safetensors ({doc['steps']} steps, {doc['train_minutes']} min)")
 
 
@@ -485,15 +479,12 @@ def evaluate(
         from server.eval.report import set_note, write_report
         from server.eval.run import merge_runs
 
-        try:
+        with one_line_errors("clasp eval"):
             if merge:
                 merge_runs([Path(m) for m in merge], out)
             if note:
                 set_note(out, note.read_text())
             typer.echo(f"wrote {write_report(out, replications=[Path(r) for r in replication or ()])}")
-        except (ValueError, FileNotFoundError) as exc:
-            typer.echo(f"clasp eval: {exc}", err=True)
-            raise typer.Exit(2) from None
         return
     from dataclasses import replace
 

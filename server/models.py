@@ -175,9 +175,20 @@ def write_json(path: Path, doc: dict) -> None:
 
 
 def shipped_models(weights_dir: Path | None = None) -> list[str]:
-    """Names of the models whose weights and JSON are both in `weights_dir` (default: the shipped ones)."""
+    """Names of the models whose weights and JSON are both in `weights_dir` (default: the shipped ones).
+
+    A training run's folder (`runs/NAME/`) holds `checkpoint.safetensors` + `.json` too, and may be the `--output`;
+    a checkpoint's JSON names no network, so it is not listed as a model."""
     d = Path(weights_dir) if weights_dir is not None else WEIGHTS_DIR
-    return sorted(p.stem for p in d.glob("*.safetensors") if p.with_suffix(".json").exists())
+    return sorted(p.stem for p in d.glob("*.safetensors") if _names_a_network(p.with_suffix(".json")))
+
+
+def _names_a_network(sidecar: Path) -> bool:
+    try:
+        doc = json.loads(sidecar.read_text())
+    except (OSError, json.JSONDecodeError):
+        return sidecar.exists()  # listed, so that loading it gives the clear error for an unreadable JSON
+    return not isinstance(doc, dict) or "network" in doc
 
 
 def _check_tensors(name: str, expected: dict[str, Tensor], found: dict[str, Tensor]) -> None:

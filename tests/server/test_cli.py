@@ -39,6 +39,19 @@ def test_an_unknown_sensor_is_refused_before_anything_starts(command: list[str],
     assert not (tmp_path / "out").exists()
 
 
+def test_a_bad_value_is_one_line_unless_clasp_debug_asks_for_the_traceback(monkeypatch) -> None:
+    from server.models import shipped_models
+
+    command = ["bench", "projection", "--model", "nosuch"]
+    result = CliRunner().invoke(app, command)
+    shipped = ", ".join(shipped_models())
+    assert result.exit_code == 2
+    assert result.output == f"clasp bench projection: no model 'nosuch'; shipped: {shipped}; untrained: tiny\n"
+    monkeypatch.setenv("CLASP_DEBUG", "1")
+    result = CliRunner().invoke(app, command)
+    assert isinstance(result.exception, ValueError) and "no model 'nosuch'" in str(result.exception)
+
+
 @pytest.mark.timeout(60)  # were the file not refused, serve would start and run until killed
 @pytest.mark.parametrize(
     ("config", "says"),

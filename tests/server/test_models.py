@@ -46,6 +46,18 @@ def test_round_trip(saved) -> None:
     assert (d / "t.safetensors").stat().st_size < 2e6  # float16
 
 
+def test_a_training_checkpoint_is_not_a_model(saved) -> None:
+    """`clasp serve --weights-dir runs/NAME` must not offer the run's checkpoint as a model named `checkpoint`."""
+    d, m = saved
+    from server.train import save_checkpoint
+
+    save_checkpoint(d, m.net, {}, {"step": 3, "elapsed": 1.0, "args": {}})
+    assert (d / "checkpoint.safetensors").exists() and shipped_models(d) == ["t"]
+    (d / "broken.safetensors").write_bytes(b"")
+    (d / "broken.json").write_text("{")  # listed: loading it says what is wrong
+    assert shipped_models(d) == ["broken", "t"]
+
+
 def test_mismatched_config_is_a_clear_error(saved) -> None:
     d, _ = saved
     doc = json.loads((d / "t.json").read_text())
