@@ -29,7 +29,8 @@ from urllib.parse import quote
 
 from pydantic import BaseModel, ValidationError
 
-from shared.errors import ClaspError, Unavailable, error_from_body
+from shared import keys
+from shared.errors import ClaspError, Unavailable, error_from_body, from_validation_error
 from shared.schemas import (
     RESPONSE,
     InformationGainRequest,
@@ -45,6 +46,7 @@ from shared.schemas import (
     SceneCreate,
     SceneList,
     SceneSummary,
+    ServerList,
 )
 
 __all__ = [
@@ -81,10 +83,14 @@ class ResponseError(ClaspError):
 
 
 def as_model(cls: type[M], value: M | Mapping[str, Any]) -> M:
-    """Accept a model or a plain dict (validated here, so a bad request fails before any I/O)."""
+    """Accept a model or a plain dict, validated here so a bad request fails before any I/O, with the
+    `InvalidInput` (and code) the server would have answered."""
     if isinstance(value, cls):
         return value
-    return cls.model_validate(value)
+    try:
+        return cls.model_validate(value)
+    except ValidationError as exc:
+        raise from_validation_error(exc) from None
 
 
 def _json(model: BaseModel) -> bytes:
@@ -127,8 +133,9 @@ def _models(content: bytes) -> list[ModelInfo]:
 
 
 def _p(scene_id: str) -> str:
-    """A scene id as one path segment, whatever it holds (the server answers 404/422 for bad ones)."""
-    return quote(str(scene_id), safe="")
+    """A scene id as one path segment, refused here as over Zenoh when it is not one ("" would be a redirect,
+    "a/b" another route's 404)."""
+    return quote(keys.validate_scene_id(scene_id), safe="")
 
 
 def _nothing(_content: bytes) -> None:
@@ -188,6 +195,9 @@ class Calls:
     def list_scenes(self) -> Call[SceneList]:
         return Call("list_scenes", "GET", "/v1/scenes", _parser(SceneList))
 
+    def list_servers(self) -> Call[ServerList]:
+        return Call("list_servers", "GET", "/v1/servers", _parser(ServerList))
+
     def get_scene(self, scene_id: str) -> Call[SceneSummary]:
         return Call("get_scene", "GET", f"/v1/scenes/{_p(scene_id)}", _parser(SceneSummary), scene_id, query="info")
 
@@ -237,11 +247,21 @@ class Calls:
         )
 
 
+_GATEWAY_CODES = {502: "unreachable", 503: "unreachable", 504: "timeout"}
+
+
 def read_http(call: Call[T], status: int, content: bytes) -> T:
-    """An HTTP answer -> the call's result, or the server's error raised as its typed exception."""
+    """An HTTP answer -> the call's result, or the server's error raised as its typed exception.
+
+    A 502/503/504 whose body is no error body of ours is a proxy's page: the server behind it was not reached or
+    did not answer in time, which is a `TransportError`, so a caller that retries those retries this too."""
     if 200 <= status < 300:
         return call.parse(content)
-    raise parse_error(content, status)
+    error = parse_error(content, status)
+    if type(error) is ClaspError and error.code == "invalid_response" and status in _GATEWAY_CODES:
+        text = content.decode("utf-8", "replace")[:200] if content else "no body"
+        raise TransportError(f"{call.name}: HTTP {status} from a proxy ({text})", code=_GATEWAY_CODES[status])
+    raise error
 
 
 def auth_headers(token: str | None) -> dict[str, str]:

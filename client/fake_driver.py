@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -170,7 +171,7 @@ class FakeDriver:
         self.http = http
         self.timeout = timeout
 
-    def create(self, world: BoxWorld, scene_id: str, **options: Any) -> Any:
+    def create(self, world: BoxWorld, scene_id: str | None, **options: Any) -> Any:
         """Create the scene over Zenoh (the ``create`` queryable), as a robot that only speaks Zenoh would."""
         return self.zenoh.create_scene(world.create_body(scene_id, **options))
 
@@ -196,8 +197,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--connect", action="append", default=None, help="Zenoh endpoint (repeatable)")
     parser.add_argument("--http", default=None, help="HTTP base URL, to read back over HTTP too")
     parser.add_argument("--token", default=None, help="API token for HTTP")
-    parser.add_argument("--scene", default="fake-driver")
-    parser.add_argument("--model", default="tiny")
+    parser.add_argument("--scene", default=None, help="scene id (default: a fresh one the server picks)")
+    parser.add_argument("--model", default="aab", help="a network the server serves, at 1 cm voxels")
     parser.add_argument("--particles", type=int, default=10)
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
@@ -206,12 +207,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     from client import BeliefClient, ZenohBeliefClient
+    from shared.errors import ClaspError
 
     world = BoxWorld.random(seed=args.seed)
-    connect = args.connect or ["tcp/127.0.0.1:7447"]
-    with ZenohBeliefClient(connect=connect) as zc:
-        http = BeliefClient(args.http, token=args.token) if args.http else None
-        try:
+    try:
+        with (
+            ZenohBeliefClient(connect=args.connect or ["tcp/127.0.0.1:7447"]) as zc,
+            BeliefClient(args.http, token=args.token) if args.http else nullcontext() as http,
+        ):
             driver = FakeDriver(zc, http)
             projection = {"max_steps": args.max_steps} if args.max_steps else None
             summary = driver.create(
@@ -224,16 +227,16 @@ def main(argv: Sequence[str] | None = None) -> int:
                 projection=projection,
             )
             print(f"created {summary.scene_id}: {summary.particles_alive} particles, version {summary.belief_version}")
-            for step in driver.play(args.scene, world.script(args.steps)):
+            for step in driver.play(summary.scene_id, world.script(args.steps)):
                 r = step.result
                 print(
                     f"seq {step.seq}: version {r.belief_version}, particles {r.particles_before}->{r.particles_after},"
                     f" failed {r.projections_failed}, {r.seconds:.2f} s (read back: zenoh {step.version_zenoh},"
                     f" http {step.version_http})"
                 )
-        finally:
-            if http is not None:
-                http.close()
+    except ClaspError as exc:  # the server's refusal (an unknown model, a taken id) or nobody there, in one line
+        print(f"fake_driver: {exc}", file=sys.stderr)
+        return 1
     return 0
 
 

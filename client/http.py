@@ -29,6 +29,7 @@ from shared.schemas import (
     SceneCreate,
     SceneList,
     SceneSummary,
+    ServerList,
 )
 
 __all__ = ["AsyncBeliefClient", "BeliefClient"]
@@ -109,6 +110,10 @@ class BeliefClient:
     def list_scenes(self) -> SceneList:
         return self._send(self._calls.list_scenes())
 
+    def list_servers(self) -> ServerList:
+        """The belief servers on the Zenoh network, this one marked `local`, with their HTTP urls and scene counts."""
+        return self._send(self._calls.list_servers())
+
     def get_scene(self, scene_id: str) -> SceneSummary:
         return self._send(self._calls.get_scene(scene_id))
 
@@ -177,6 +182,9 @@ class AsyncBeliefClient:
 
     async def list_scenes(self) -> SceneList:
         return await self._send(self._calls.list_scenes())
+
+    async def list_servers(self) -> ServerList:
+        return await self._send(self._calls.list_servers())
 
     async def get_scene(self, scene_id: str) -> SceneSummary:
         return await self._send(self._calls.get_scene(scene_id))

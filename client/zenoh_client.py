@@ -50,6 +50,7 @@ from shared.schemas import (
     SceneCreate,
     SceneList,
     SceneSummary,
+    ServerList,
 )
 
 __all__ = ["BeliefSubscription", "NotSupported", "ZenohBeliefClient", "client_config", "config_from_file"]
@@ -137,6 +138,15 @@ def _wait_until(predicate: Callable[[], bool], timeout: float) -> bool:
         time.sleep(_POLL)
 
 
+def _is_error_body(raw: bytes) -> bool:
+    """Whether an error reply is a server's ``{"code", "message", "detail"}`` rather than Zenoh's own."""
+    try:
+        body = json.loads(raw)
+    except ValueError:
+        return False
+    return isinstance(body, dict) and isinstance(body.get("code"), str)
+
+
 def _evict(entities: OrderedDict[str, Any]) -> None:
     """Undeclare the least recently used entities beyond _MAX_DECLARED (caller holds the client's lock)."""
     while len(entities) > _MAX_DECLARED:
@@ -161,6 +171,12 @@ class _BeliefLog:
         self.cond = threading.Condition()
         self.by_seq: OrderedDict[int, ObservationResult] = OrderedDict()
         self.rejected: OrderedDict[int, ObservationError] = OrderedDict()
+        self.closed = False  # the client closed: a waiter stops waiting
+
+    def close(self) -> None:
+        with self.cond:
+            self.closed = True
+            self.cond.notify_all()
 
     def add(self, result: ObservationResult) -> None:
         with self.cond:
@@ -194,7 +210,7 @@ class _BeliefLog:
             return None if error is None or (exists and error.code == SceneNotFound.code) else error
 
         with self.cond:
-            self.cond.wait_for(lambda: answer() is not None, timeout=timeout)
+            self.cond.wait_for(lambda: answer() is not None or self.closed, timeout=timeout)
             return answer()
 
 
@@ -250,6 +266,7 @@ class ZenohBeliefClient:
                 raise TransportError(f"cannot open a Zenoh session: {exc}") from exc
         self._session = session
         self._lock = threading.Lock()
+        self._closed = False
         # declared once per key and reused (declaring per call costs a round of declarations); least recently
         # used ones are undeclared beyond _MAX_DECLARED, so a client touching many scenes stays bounded
         self._queriers: OrderedDict[str, zenoh.Querier] = OrderedDict()
@@ -269,12 +286,21 @@ class ZenohBeliefClient:
         self.close()
 
     def close(self) -> None:
+        """Undeclare everything (and close an own session); waiters return at once, later calls raise
+        TransportError("unreachable")."""
         with self._lock:
+            if self._closed:
+                return
+            self._closed = True
             watchers = [sub for subs in self._watchers.values() for sub in subs]
             entities = [*watchers, *self._queriers.values(), *self._publishers.values()]
+            logs = list(self._logs.values())
             self._watchers.clear()
             self._queriers.clear()
             self._publishers.clear()
+            self._logs.clear()
+        for belief_log in logs:
+            belief_log.close()
         for entity in entities:
             try:
                 entity.undeclare()
@@ -285,8 +311,14 @@ class ZenohBeliefClient:
 
     # transport -------------------------------------------------------------------------------------------------
 
+    def _refuse_if_closed(self) -> None:
+        """Caller holds the lock: after close() every call says so in the error tree, not as zenoh.ZError."""
+        if self._closed:
+            raise TransportError("the client is closed")
+
     def _querier(self, key: str) -> zenoh.Querier:
         with self._lock:
+            self._refuse_if_closed()
             querier = self._queriers.get(key)
             if querier is None:
                 target = zenoh.QueryTarget.BEST_MATCHING
@@ -309,20 +341,25 @@ class ZenohBeliefClient:
         started = time.monotonic()
         replies = querier.get(parameters=call.params or None, payload=call.body)
         not_found: ClaspError | None = None
+        unanswered = False  # Zenoh's own error reply: a queryable that matched did not answer in time
         for reply in replies:
             ok = reply.ok
             if ok is not None:
                 return call.parse(ok.payload.to_bytes())
             err = reply.err
             if err is not None:
-                error = parse_error(err.payload.to_bytes())
+                raw = err.payload.to_bytes()
+                if not _is_error_body(raw):  # "Timeout", not a server's body
+                    unanswered = True
+                    continue
+                error = parse_error(raw)
                 if not isinstance(error, SceneNotFound):
                     raise error
                 not_found = not_found or error
+        if unanswered or time.monotonic() - started >= self._timeout * 0.9:  # the one that timed out may hold it
+            raise TransportError(f"{call.name}: no answer from {key} in {self._timeout:g} s", code="timeout")
         if not_found is not None:
             raise not_found
-        if time.monotonic() - started >= self._timeout * 0.9:
-            raise TransportError(f"{call.name}: no answer from {key} in {self._timeout:g} s", code="timeout")
         raise TransportError(f"{call.name}: the server behind {key} went away before answering")
 
     def request(self, key: str, call: Call[T]) -> T:
@@ -357,6 +394,9 @@ class ZenohBeliefClient:
 
     def list_scenes(self) -> SceneList:
         raise NotSupported("listing scenes has no Zenoh form (DESIGN §4); use BeliefClient")
+
+    def list_servers(self) -> ServerList:
+        raise NotSupported("listing servers with their urls is HTTP's (GET /v1/servers); servers() gives the zids")
 
     def get_scene(self, scene_id: str) -> SceneSummary:
         return self._scene_call(self._calls.get_scene(scene_id))
@@ -395,6 +435,8 @@ class ZenohBeliefClient:
 
     def servers(self, *, wait: bool = False) -> list[str]:
         """The zids of the servers whose liveliness token is visible; with `wait`, retry up to discovery_timeout."""
+        with self._lock:
+            self._refuse_if_closed()
         deadline = time.monotonic() + (self._discovery if wait else 0.0)
         while True:
             found = []
@@ -419,6 +461,7 @@ class ZenohBeliefClient:
             belief_log.sent(model.seq)
         key = keys.observations_key(scene_id, self._prefix)
         with self._lock:
+            self._refuse_if_closed()
             publisher = self._publishers.get(key)
             if publisher is None:
                 publisher = self._session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -452,11 +495,14 @@ class ZenohBeliefClient:
             except Exception:  # a user callback must not break Zenoh's delivery thread
                 log.exception("callback on %s failed", key)
 
+        with self._lock:
+            self._refuse_if_closed()
         return BeliefSubscription(self._session.declare_subscriber(key, on_sample))
 
     def watch(self, scene_id: str) -> None:
         """Start remembering the scene's beliefs and rejections (idempotent); wait_for_belief reads them."""
         with self._lock:
+            self._refuse_if_closed()
             if scene_id in self._watchers:
                 self._watchers.move_to_end(scene_id)
                 return
@@ -504,6 +550,8 @@ class ZenohBeliefClient:
         if isinstance(answer, ObservationError) and answer.code == SceneNotFound.code:
             self.get_scene(scene_id)  # raises SceneNotFound where no server holds it
             answer = belief_log.wait(seq, max(deadline - time.monotonic(), 0.0), exists=True)
+        if answer is None and belief_log.closed:
+            raise TransportError(f"the client closed while waiting for {scene_id} seq {seq}")
         if answer is None:
             raise TransportError(f"no belief publication of {scene_id} seq {seq} in {timeout:g} s", code="timeout")
         if isinstance(answer, ObservationError):

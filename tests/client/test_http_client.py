@@ -13,7 +13,7 @@ import pytest
 
 import client
 from client import AsyncBeliefClient, BeliefClient, ResponseError, TransportError, ZenohBeliefClient
-from shared.errors import ClaspError, InvalidInput, SceneNotFound, SeqConflict, Unauthorized
+from shared.errors import ClaspError, InvalidInput, SceneNotFound, SeqConflict, Unauthorized, Unavailable
 from shared.schemas import SceneCreate
 
 
@@ -71,14 +71,19 @@ def test_requests_are_built_as_the_contract_says(summary, make_create):
         (422, {"code": "non_finite", "message": "nan"}, InvalidInput, "non_finite"),
         (401, {"code": "unauthorized", "message": "token"}, Unauthorized, "unauthorized"),
         (422, {"detail": {"code": "invalid_grid", "message": "nested"}}, InvalidInput, "invalid_grid"),
-        (502, b"<html>bad gateway</html>", ClaspError, "invalid_response"),
+        (500, b"Internal Server Error", ClaspError, "invalid_response"),
+        # a proxy's own page: the server behind it was not reached, or not in time, so a retry may succeed
+        (502, b"<html>bad gateway</html>", TransportError, "unreachable"),
+        (503, b"", TransportError, "unreachable"),
+        (504, b"Gateway Timeout", TransportError, "timeout"),
+        (503, {"code": "not_ready", "message": "loading"}, Unavailable, "not_ready"),
     ],
 )
 def test_error_bodies_become_typed_errors(status, body, exc, code):
     rec = Recorder({("GET", "/v1/scenes/s1"): (status, body)})
     with BeliefClient("http://test", transport=httpx.MockTransport(rec)) as bc, pytest.raises(exc) as err:
         bc.get_scene("s1")
-    assert err.value.code == code
+    assert err.value.code == code and (exc is TransportError) == isinstance(err.value, TransportError)
 
 
 def test_a_success_that_breaks_the_contract_is_a_response_error():
@@ -102,11 +107,23 @@ def test_transport_failures_are_translated_once():
     assert e.value.code == "timeout"
 
 
-def test_bad_requests_fail_before_any_io():
+@pytest.mark.parametrize(
+    ("call", "code"),
+    [
+        (lambda c: c.observe("s1", {"seq": -1}), "invalid_request"),
+        (lambda c: c.observe("s1", {"seq": 1, "free": [{"points": [[0.0, float("nan"), 0.0]]}]}), "non_finite"),
+        (lambda c: c.create_scene({"model": "aab", "method": "nope", "objects": []}), "unknown_method"),
+        (lambda c: c.get_scene(""), "invalid_request"),  # over HTTP a redirect to /v1/scenes
+        (lambda c: c.delete_scene("a/b"), "invalid_request"),  # another route's 404
+        (lambda c: c.samples("x" * 65), "invalid_request"),
+    ],
+)
+def test_bad_requests_fail_before_any_io_with_the_servers_code(call, code):
+    """The client refuses what the server would, with the same InvalidInput and code, before sending anything."""
     rec = Recorder({})
-    with BeliefClient("http://test", transport=httpx.MockTransport(rec)) as bc, pytest.raises(Exception) as err:
-        bc.observe("s1", {"seq": -1})
-    assert rec.requests == [] and "seq" in str(err.value)
+    with BeliefClient("http://test", transport=httpx.MockTransport(rec)) as bc, pytest.raises(InvalidInput) as err:
+        call(bc)
+    assert rec.requests == [] and err.value.code == code
 
 
 def test_async_client_matches_the_sync_one(summary):

@@ -192,8 +192,49 @@ def test_nobody_there_is_a_transport_error(zenoh_endpoint):
         assert err.value.code == "unreachable"
         with pytest.raises(TransportError):
             client.publish_observation("s1", _obs(1))
-        with pytest.raises(NotSupported):
-            client.list_scenes()
+        for unsupported in (client.list_scenes, client.list_servers):
+            with pytest.raises(NotSupported):
+                unsupported()
+
+
+def test_a_query_answered_too_late_is_a_timeout(bridge, zenoh_endpoint, fake_service, make_create, monkeypatch):
+    """Zenoh ends a query past its timeout with an error reply of its own ("Timeout"), not a server's error body."""
+    fake_service.create_scene(SceneCreate.model_validate(make_create("s1")))
+    answer = fake_service.get_scene
+
+    def late(scene_id: str):
+        time.sleep(1.5)
+        return answer(scene_id)
+
+    monkeypatch.setattr(fake_service, "get_scene", late)
+    with ZenohBeliefClient(connect=[zenoh_endpoint], timeout=0.5) as client, pytest.raises(TransportError) as err:
+        client.get_scene("s1")
+    assert err.value.code == "timeout"
+
+
+def test_close_wakes_a_waiter_and_later_calls_say_the_client_is_closed(bridge, zenoh_endpoint, make_create):
+    import threading
+
+    client = ZenohBeliefClient(connect=[zenoh_endpoint], timeout=5.0)
+    client.create_scene(make_create("s1"))
+    ended: list[BaseException] = []
+
+    def wait() -> None:
+        try:
+            client.wait_for_belief("s1", 99, timeout=30.0)
+        except BaseException as exc:
+            ended.append(exc)
+
+    waiter = threading.Thread(target=wait)
+    waiter.start()
+    time.sleep(0.3)
+    client.close()
+    waiter.join(timeout=20.0)  # were it not woken, it would wait its 30 s
+    assert not waiter.is_alive() and isinstance(ended[0], TransportError) and "closed" in str(ended[0])
+    client.close()  # a second close is harmless
+    for call in (lambda: client.get_scene("s1"), lambda: client.observe("s1", _obs(1)), client.servers):
+        with pytest.raises(TransportError, match="the client is closed"):
+            call()
 
 
 def test_observe_on_an_unknown_scene_says_so(bridge, zenoh_endpoint):

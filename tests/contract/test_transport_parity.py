@@ -304,10 +304,14 @@ def test_fake_driver_command_line(server, capsys, scene_id):
     from client.fake_driver import main
 
     sid = scene_id("cli")
-    argv = ["--connect", server.zenoh_endpoint, "--http", server.http_url, "--scene", sid, "--particles", "2"]
-    assert main([*argv, "--steps", "2", "--max-steps", "2"]) == 0
+    argv = ["--connect", server.zenoh_endpoint, "--http", server.http_url, "--particles", "2", "--model", "tiny"]
+    assert main([*argv, "--scene", sid, "--steps", "2", "--max-steps", "2"]) == 0
     out = capsys.readouterr().out
     assert f"created {sid}" in out and "seq 2: version 2" in out
+    assert main([*argv, "--scene", sid]) == 1  # a second run under the same id: the server's refusal, in one line
+    assert capsys.readouterr().err == f"fake_driver: scene_exists: scene {sid!r} already exists\n"
+    assert main([*argv[:-2], "--steps", "1"]) == 1  # the default network, aab, is not what this server serves
+    assert "unknown_model" in capsys.readouterr().err
 
 
 def test_metrics_count_zenoh_traffic(server, zc):

@@ -7,14 +7,12 @@ itself with an https url. A client that does not trust it, or speaks plain http 
 
 from __future__ import annotations
 
-import ssl
 import subprocess
 import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-import httpx
 import pytest
 import trustme
 
@@ -66,9 +64,7 @@ def test_a_client_that_trusts_the_ca_uses_the_api(tls_server: TlsServer) -> None
         client.create_scene(world.create_body("tls", seed=1, **FAST))
         assert client.observe("tls", world.script(1)[0]).belief_version == 1
         assert client.samples("tls", n=2, format="points").belief_version == 1
-    trust = ssl.create_default_context(cafile=tls_server.ca_file)
-    listed = httpx.get(f"{tls_server.url}/v1/servers", verify=trust, timeout=10.0).json()["servers"]
-    assert [s["http_url"] for s in listed if s["local"]] == [tls_server.url]
+        assert [s.http_url for s in client.list_servers().servers if s.local] == [tls_server.url]
 
 
 def test_ssl_cert_file_is_read_when_verify_is_left_alone(
