@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 import socket
 from collections.abc import AsyncIterator
@@ -115,12 +116,20 @@ def _bridge_class() -> type | None:
     return ZenohBridge
 
 
+def default_torch_threads(concurrent_updates: int) -> int:
+    """The cores this process may use, shared among the updates that project at once: each runs torch's intra-op
+    pool, and pools that each take every core oversubscribe the CPU. On this project's 2 cores, beside one other
+    busy process, the README example's update took 11.4 s on a server with CLASP_TORCH_THREADS=2 and 4.2 s with 1.
+    """
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, cores // concurrent_updates)
+
+
 def _start(settings: Settings, metrics: ServiceMetrics, stack: ExitStack) -> Facade:
     """Blocking startup, run on a worker thread; everything opened is registered on `stack` for shutdown."""
-    if settings.torch_threads:
-        import torch
+    import torch
 
-        torch.set_num_threads(settings.torch_threads)
+    torch.set_num_threads(settings.torch_threads or default_torch_threads(settings.max_concurrent_updates))
     models = load_models(settings)
     store = stack.enter_context(SceneStore(settings.store_path))
     service = BeliefService(settings, models, store, metrics=metrics)

@@ -24,16 +24,17 @@ THREADS_OPTION = typer.Option(1, help="torch intra-op threads (0: torch's defaul
 
 
 @contextmanager
-def one_line_errors(command: str) -> Iterator[None]:
-    """A value the command cannot use (ValueError: exit 2) or a path it cannot write (OSError: exit 1) as one line
-    on stderr, not a traceback; CLASP_DEBUG=1 keeps the traceback, for when the error is a bug's."""
+def one_line_errors(command: str, *failures: type[Exception]) -> Iterator[None]:
+    """A value the command cannot use (ValueError: exit 2), a path it cannot write (OSError: exit 1) or one of
+    `failures` (how a run can fail: a server's error, exit 1) as one line on stderr, not a traceback;
+    CLASP_DEBUG=1 keeps the traceback, for when the error is a bug's."""
     try:
         yield
-    except (ValueError, OSError) as exc:
+    except (ValueError, OSError, *failures) as exc:
         if os.environ.get("CLASP_DEBUG", "") not in ("", "0"):
             raise
         typer.echo(f"{command}: {exc}", err=True)
-        raise typer.Exit(2 if isinstance(exc, ValueError) else 1) from None
+        raise typer.Exit(2 if isinstance(exc, ValueError) and not isinstance(exc, failures) else 1) from None
 
 
 @app.command()
@@ -60,6 +61,12 @@ def serve(
     scouting: bool | None = typer.Option(None, "--scouting/--no-scouting", help="Zenoh multicast scouting (off)"),
     device: str | None = typer.Option(
         None, help="torch device: cpu, cuda[:N] or auto (cuda when a GPU is visible); env CLASP_DEVICE, default cpu"
+    ),
+    torch_threads: int | None = typer.Option(
+        None,
+        min=1,
+        help="torch threads of each update (env CLASP_TORCH_THREADS; default: torch's, split among the"
+        " concurrent updates)",
     ),
     log_level: str | None = typer.Option(None, help="log level (env CLASP_LOG_LEVEL, default info)"),
     ssl_certfile: str | None = typer.Option(
@@ -90,6 +97,7 @@ def serve(
         "zenoh_enabled": zenoh,
         "zenoh_scouting": scouting,
         "device": device,
+        "torch_threads": torch_threads,
         "log_level": log_level,
         "ssl_certfile": ssl_certfile,
         "ssl_keyfile": ssl_keyfile,
@@ -365,7 +373,7 @@ def sim(
     from client import BeliefClient, ZenohBeliefClient
     from shared.errors import ClaspError  # TransportError included: the server is unreachable
 
-    try:
+    with one_line_errors("clasp sim", ClaspError):
         if server:
             with BeliefClient(server, token=token, timeout=300.0) as client:
                 run_sim(config, client, out, rec, typer.echo)
@@ -378,9 +386,6 @@ def sim(
                 typer.echo(f"no CLASP server visible over Zenoh at {where} (key prefix {zenoh_prefix!r})", err=True)
                 raise typer.Exit(1)
             run_sim(config, client, out, rec, typer.echo)
-    except (ClaspError, ValueError, OSError) as exc:
-        typer.echo(f"clasp sim: {exc}", err=True)
-        raise typer.Exit(1) from None
 
 
 @app.command()
@@ -412,11 +417,8 @@ def demo(
     )
     from shared.errors import ClaspError
 
-    try:
+    with one_line_errors("clasp demo", RuntimeError, ClaspError):  # RuntimeError: its server did not come up
         run_demo(config, Path(output), typer.echo)
-    except (RuntimeError, ClaspError, ValueError, OSError) as exc:
-        typer.echo(f"demo failed: {exc}", err=True)
-        raise typer.Exit(1) from None
 
 
 @app.command(name="eval")

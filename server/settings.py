@@ -45,7 +45,11 @@ class Settings(BaseSettings):
         None, description="where the networks' *.safetensors + *.json are (e.g. clasp train --output); None: shipped"
     )
     device: str = Field("cpu", description="torch device the networks run on: cpu, cuda[:N], or auto (cuda if any)")
-    torch_threads: int | None = Field(None, ge=1, description="torch intra-op threads; None keeps torch's default")
+    torch_threads: int | None = Field(
+        None,
+        ge=1,
+        description="torch intra-op threads; None: torch's default split among max_concurrent_updates (at least 1)",
+    )
 
     # per-request work bounds beyond shared.limits (which the schemas enforce already)
     max_scenes: int = Field(256, ge=1, description="scenes held at once; creation beyond it is refused")
@@ -99,10 +103,11 @@ class Settings(BaseSettings):
             return [part.strip() for part in text.split(",") if part.strip()]
         return value
 
-    @field_validator("zenoh_config", "ssl_certfile", "ssl_keyfile", "weights_dir", mode="before")
+    @field_validator("zenoh_config", "ssl_certfile", "ssl_keyfile", "weights_dir", "torch_threads", mode="before")
     @classmethod
     def _empty_is_none(cls, value: Any) -> Any:
-        """An empty file setting (compose's `${ZENOH_CONFIG:-}` when unset) means no file, not the current directory."""
+        """An empty setting (compose's `${ZENOH_CONFIG:-}` when unset) means none: no file, not the current directory;
+        torch's threads, not a parse error."""
         return None if isinstance(value, str) and not value.strip() else value
 
     @field_validator("log_level")

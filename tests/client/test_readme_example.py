@@ -33,7 +33,7 @@ def test_the_readme_example_runs_and_the_contact_brings_the_belief_closer(tmp_pa
         state_dir=tmp_path / "state",
         log_path=tmp_path / "server.log",
         zenoh=False,
-        env=isolated_env({"CLASP_TORCH_THREADS": "1"}),
+        env=isolated_env(),  # torch's threads as a user's server has them (server.app.default_torch_threads)
         cwd=ROOT,
     ) as server:
         out = io.StringIO()

@@ -58,6 +58,14 @@ def test_compose_services_are_the_documented_ones() -> None:
     assert service_env(server)["CLASP_PUBLIC_URL"] == "http://server:8000"
     https = load_compose({"CLASP_PUBLIC_SCHEME": "https"})["services"]["server"]
     assert service_env(https)["CLASP_PUBLIC_URL"] == "https://server:8000"  # what /v1/servers lists under HTTPS
+    # an operator's own router setup (client mode, listening nowhere) passes through, as DEPLOYMENT says
+    own = load_compose({"CLASP_ZENOH_MODE": "client", "CLASP_ZENOH_LISTEN": "", "CLASP_TORCH_THREADS": "4"})
+    assert {k: service_env(own["services"]["server"])[k] for k in ("CLASP_ZENOH_MODE", "CLASP_ZENOH_LISTEN")} == {
+        "CLASP_ZENOH_MODE": "client",
+        "CLASP_ZENOH_LISTEN": "",
+    }
+    assert service_env(own["services"]["server"])["CLASP_TORCH_THREADS"] == "4"
+    assert service_env(server)["CLASP_ZENOH_MODE"] == "peer" and service_env(server)["CLASP_TORCH_THREADS"] == ""
 
 
 def test_the_gpu_overlay_gives_each_server_a_gpu_and_the_cuda_image() -> None:

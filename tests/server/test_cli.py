@@ -67,7 +67,7 @@ def test_sim_refuses_the_shipped_placeholder_password(tmp_path) -> None:
     result = CliRunner().invoke(
         app, ["sim", "--zenoh-config", "deploy/zenoh/robot.json5", "--output", str(tmp_path / "out")]
     )
-    assert result.exit_code == 1 and "replace the 'CHANGE-ME-robot' password" in result.output
+    assert result.exit_code == 2 and "replace the 'CHANGE-ME-robot' password" in result.output
     assert not (tmp_path / "out").exists()
 
 

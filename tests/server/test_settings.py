@@ -72,3 +72,15 @@ def test_clasp_zenoh_config_wins_over_an_empty_or_other_zenoh_config(monkeypatch
     for other in ("", "/etc/zenoh.json5"):
         monkeypatch.setenv("ZENOH_CONFIG", other)
         assert str(Settings().zenoh_config) == "/etc/clasp-zenoh/server.json5"
+
+
+def test_torch_threads_default_to_the_cores_shared_among_concurrent_updates(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Each concurrent update runs torch's intra-op pool; one pool per update of every core oversubscribes."""
+    from server.app import default_torch_threads
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda _pid: set(range(16)), raising=False)
+    assert [default_torch_threads(n) for n in (1, 2, 3, 32)] == [16, 8, 5, 1]
+    monkeypatch.setenv("CLASP_TORCH_THREADS", "")  # compose's `${CLASP_TORCH_THREADS:-}` when unset
+    assert Settings().torch_threads is None
+    monkeypatch.setenv("CLASP_TORCH_THREADS", "3")
+    assert Settings().torch_threads == 3
