@@ -191,7 +191,9 @@ async def observe(scene_id: SceneId, obs: Observation, service: ServiceDep, requ
     # updates run in threads of their own limiter, so those waiting on a scene's lock or for a projection slot hold
     # none of the threads that reads run in, and the waiting ones are bounded as the Zenoh bridge's queue is
     turns: anyio.CapacityLimiter = request.app.state.updates
-    if turns.statistics().tasks_waiting >= request.app.state.settings.max_queued_updates:
+    now = turns.statistics()
+    busy = now.borrowed_tokens >= now.total_tokens  # else this one starts at once, whatever the queue allows
+    if busy and now.tasks_waiting >= request.app.state.settings.max_queued_updates:
         raise Unavailable("too many observations wait for their turn; resend later", code="overloaded")
     return await anyio.to_thread.run_sync(service.observe, scene_id, obs, limiter=turns)
 

@@ -33,7 +33,7 @@ from typing import Any, Literal, TypeVar
 import zenoh
 from pydantic import ValidationError
 
-from client.base import Calls, TransportError
+from client.base import Calls, TransportError, parse_error
 from client.zenoh_client import ZenohBeliefClient
 from server.service import BeliefService
 from server.settings import Settings
@@ -335,14 +335,19 @@ class Peers:
         if others or seen:
             where = ", ".join(sorted(others)) or f"{seen} (not reachable now)"
             raise SceneExists(f"scene {scene_id!r} already exists on server {where}")
-        try:
-            self._quick.get_scene(scene_id)
-        except SceneNotFound:
-            pass
-        except TransportError:  # nobody answered in time: no other server is there to hold it
-            pass
-        else:
-            raise SceneExists(f"scene {scene_id!r} already exists on another server")
+        # a server whose owner token has not reached us yet still answers for its scene; asked remotely only, since
+        # this server's own bridge would answer scene_not_found, counted as a query error (silence: nobody holds it)
+        replies = self._session.get(
+            keys.query_key(scene_id, "info", self._prefix),
+            timeout=self._timeout,
+            allowed_destination=zenoh.Locality.REMOTE,
+        )
+        for reply in replies:
+            if reply.ok is not None:
+                raise SceneExists(f"scene {scene_id!r} already exists on another server")
+            error = parse_error(reply.err.payload.to_bytes()) if reply.err is not None else None
+            if isinstance(error, Unavailable):  # held by a server that cannot serve it yet: try again later
+                raise error
         with self._lock:
             self._claims[scene_id] = time.monotonic()
         try:

@@ -225,6 +225,8 @@ class BeliefService:
     def _build_scene(self, request: SceneCreate, models: list[Any]) -> SceneSummary:
         scene_id, seed = request.scene_id, request.seed
         objects = self._object_inputs(request, models)
+        for o in objects:
+            _check_frame(o.object_id, o.frame)
         engine = _engine()
         projection = [self._projection(m, request.projection) for m in models] if request.projection else None
         try:
@@ -604,6 +606,19 @@ class BeliefService:
 
 
 # engine boundary: everything below adapts the engine's return values to the wire schemas ---------------------------
+
+
+def _check_frame(object_id: str, frame: Frame) -> None:
+    """Refuse a grid whose voxel centres float32 cannot tell apart: points go out as float32 (the wire's b64), and
+    a frame at 1e300 m (a depth image's camera pose, say) was created only for every later points answer to fail."""
+    far = float(np.max(np.abs(np.asarray(frame.origin)) + np.asarray(frame.shape) * frame.voxel_size))
+    reach = frame.voxel_size * 2**19  # float32's spacing there is voxel_size / 16
+    if not far <= reach:
+        raise InvalidInput(
+            f"object {object_id!r}: its grid reaches {far:.3g} m from the world origin; float32 points tell its "
+            f"{frame.voxel_size:g} m voxels apart only within {reach:.3g} m",
+            code="invalid_grid",
+        )
 
 
 def _engine() -> Any:

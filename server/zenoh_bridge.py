@@ -185,6 +185,7 @@ class ZenohBridge:
             (
                 "observations_received",
                 "observations_applied",
+                "observations_repeated",
                 "observations_rejected",
                 "observations_dropped",
                 "decode_errors",
@@ -385,10 +386,12 @@ class ZenohBridge:
             log.log(level, "observation %s/%s rejected: %s", scene_id, obs.seq, error)
             self._reject(scene_id, obs.seq, error)
             return
-        self._count("observations_applied")
-        if getattr(self._local, "published", None) != (result.scene_id, result.seq):
+        if getattr(self._local, "published", None) == (result.scene_id, result.seq):
+            self._count("observations_applied")
+        else:
             # a repeated delivery of an applied seq: the service answered from its stored result without telling
             # its listeners; publish it again so a robot that missed the first publication still learns it
+            self._count("observations_repeated")
             self._publish(result)
 
     def _reject(self, scene_id: str, seq: int | None, error: ClaspError) -> None:

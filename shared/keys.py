@@ -81,7 +81,7 @@ _SCENE_SUFFIXES = (_OBSERVATIONS, _BELIEF, _ERRORS, _CREATE, *QUERY_NAMES)
 
 def validate_scene_id(scene_id: str) -> str:
     """The id itself when it is a safe single key chunk ("invalid_request" otherwise)."""
-    if not isinstance(scene_id, str) or not _SCENE_ID.match(scene_id) or scene_id in (".", ".."):
+    if not isinstance(scene_id, str) or not _SCENE_ID.fullmatch(scene_id) or scene_id in (".", ".."):
         raise InvalidInput(
             f"scene id must match [A-Za-z0-9_.-]{{1,{MAX_ID_LENGTH}}}, got {scene_id!r}", code="invalid_request"
         )
@@ -95,7 +95,7 @@ def new_scene_id() -> str:
 
 def validate_prefix(prefix: str) -> str:
     """A prefix of one or more plain chunks (no wildcards, no empty chunks, no leading or trailing '/')."""
-    if not isinstance(prefix, str) or not prefix or not all(_CHUNK.match(c) for c in prefix.split("/")):
+    if not isinstance(prefix, str) or not prefix or not all(_CHUNK.fullmatch(c) for c in prefix.split("/")):
         raise InvalidInput(f"invalid key prefix {prefix!r}", code="invalid_request")
     return prefix
 
@@ -171,7 +171,7 @@ def models_key(prefix: str = DEFAULT_PREFIX) -> str:
 def server_token_key(zid: str, prefix: str = DEFAULT_PREFIX) -> str:
     """The liveliness token a running server holds (`zid`: its Zenoh session id)."""
     zid = str(zid)
-    if not _CHUNK.match(zid):
+    if not _CHUNK.fullmatch(zid):
         raise InvalidInput(f"invalid server id {zid!r}", code="invalid_request")
     return f"{validate_prefix(prefix)}/servers/{zid}"
 
@@ -190,7 +190,7 @@ def parse_scene_key(key: str, prefix: str = DEFAULT_PREFIX) -> tuple[str, str]:
     key = str(key)
     if key.startswith(head):
         parts = key[len(head) :].split("/")
-        if len(parts) == 2 and parts[1] in _SCENE_SUFFIXES and _SCENE_ID.match(parts[0]):
+        if len(parts) == 2 and parts[1] in _SCENE_SUFFIXES and _SCENE_ID.fullmatch(parts[0]):
             return parts[0], parts[1]
     raise InvalidInput(f"not a scene key under {prefix!r}: {key!r}", code="invalid_request")
 
@@ -230,7 +230,7 @@ def parse_server_token_key(key: str, prefix: str = DEFAULT_PREFIX) -> str:
     head = f"{validate_prefix(prefix)}/servers/"
     key = str(key)
     rest = key[len(head) :] if key.startswith(head) else ""
-    if not rest or not _CHUNK.match(rest):
+    if not rest or not _CHUNK.fullmatch(rest):
         raise InvalidInput(f"not a server token key under {prefix!r}: {key!r}", code="invalid_request")
     return rest
 
@@ -262,7 +262,7 @@ def all_server_infos_key(prefix: str = DEFAULT_PREFIX) -> str:
 def scene_owner_key(scene_id: str, zid: str, prefix: str = DEFAULT_PREFIX) -> str:
     """The liveliness token server `zid` holds for as long as it owns the scene."""
     zid = str(zid)
-    if not _CHUNK.match(zid):
+    if not _CHUNK.fullmatch(zid):
         raise InvalidInput(f"invalid server id {zid!r}", code="invalid_request")
     return f"{validate_prefix(prefix)}/owners/{validate_scene_id(scene_id)}/{zid}"
 
@@ -278,6 +278,6 @@ def parse_owner_key(key: str, prefix: str = DEFAULT_PREFIX) -> tuple[str, str]:
     head = f"{validate_prefix(prefix)}/owners/"
     key = str(key)
     parts = key[len(head) :].split("/") if key.startswith(head) else []
-    if len(parts) != 2 or not _SCENE_ID.match(parts[0]) or not _CHUNK.match(parts[1]):
+    if len(parts) != 2 or not _SCENE_ID.fullmatch(parts[0]) or not _CHUNK.fullmatch(parts[1]):
         raise InvalidInput(f"not an owner token key under {prefix!r}: {key!r}", code="invalid_request")
     return parts[0], parts[1]

@@ -173,7 +173,8 @@ def _replenish(spec: MethodSpec, ctx: Context, st: BeliefState) -> None:
     survivor is near. Where the prior cannot reach the data (a box deeper than vision suggests), those draws fail
     again, so later rounds copy a uniformly chosen survivor (latent, contact assignment) with a little latent
     jitter: the copy starts next to a satisfying shape and its projection succeeds in a few steps. A prior draw's
-    contacts are assigned uniformly among the objects found able to explain them.
+    contacts are assigned uniformly among the objects found able to explain them (where none was, among every
+    object whose grid holds part of the CHS: a contact is never dropped).
     """
     for attempt in range(spec.replenish_tries):
         slots = np.flatnonzero(~st.alive)
@@ -185,7 +186,7 @@ def _replenish(spec: MethodSpec, ctx: Context, st: BeliefState) -> None:
                 st.latents[j, slots] = ctx.draw_prior(st, j, slots.size)
             st.assign[:, slots, :] = False
             for k in range(st.assign.shape[0]):
-                pool = st.feasible[k]
+                pool = st.feasible[k] or candidates(ctx, k)  # none found able: a draw must still explain it
                 if pool:
                     st.assign[k, slots, np.asarray(pool)[ctx.rng.integers(len(pool), size=slots.size)]] = True
         else:

@@ -120,7 +120,7 @@ def test_observations_apply_in_order_and_publish_beliefs(zc, fake_service, bridg
     assert bridge.stats["observations_applied"] == 20 and bridge.stats["observations_rejected"] == 0
 
 
-def test_observe_returns_the_result_and_repeats_are_republished(zc, fake_service, make_create):
+def test_observe_returns_the_result_and_repeats_are_republished(zc, fake_service, bridge, make_create):
     zc.create_scene(make_create("s1"))
     first = zc.observe("s1", _obs(5))
     assert first.seq == 5 and first.belief_version == 1
@@ -132,6 +132,7 @@ def test_observe_returns_the_result_and_repeats_are_republished(zc, fake_service
             time.sleep(0.02)
     assert seen == [first]
     assert fake_service.get_scene("s1").belief_version == 1
+    assert (bridge.stats["observations_applied"], bridge.stats["observations_repeated"]) == (1, 1)
 
 
 def test_a_scene_made_again_answers_its_own_seqs_not_the_old_ones(zc, fake_service, make_create):

@@ -314,16 +314,22 @@ def test_fake_driver_command_line(server, capsys, scene_id):
     assert "unknown_model" in capsys.readouterr().err
 
 
-def test_metrics_count_zenoh_traffic(server, zc):
+def test_metrics_count_zenoh_traffic(server, zc, http, scene_id, make_body):
+    def counters() -> dict[str, float]:
+        text = httpx.get(f"{server.http_url}/metrics", timeout=10).text
+        return {line.split()[0]: float(line.split()[1]) for line in text.splitlines() if line.startswith("clasp_zenoh")}
+
     zc.healthz()
     with pytest.raises(SceneNotFound):
         zc.get_scene("no-such-scene")
-    text = httpx.get(f"{server.http_url}/metrics", timeout=10).text
-    counters = {
-        line.split()[0]: float(line.split()[1]) for line in text.splitlines() if line.startswith("clasp_zenoh_")
-    }
-    assert counters.get("clasp_zenoh_queries_total", 0) >= 1
-    assert counters.get("clasp_zenoh_query_errors_total", 0) >= 1
+    before = counters()
+    assert before.get("clasp_zenoh_queries_total", 0) >= 1
+    assert before.get("clasp_zenoh_query_errors_total", 0) >= 1
+    # a creation asks the other servers whether one holds the id: not its own bridge, whose "not found" would be
+    # counted as a query error on every creation
+    http.create_scene(make_body(BoxWorld.random(seed=9), scene_id("metrics")))
+    after = counters()
+    assert after["clasp_zenoh_query_errors_total"] == before["clasp_zenoh_query_errors_total"]
 
 
 def test_the_typed_http_client_covers_every_route(server, http, zc, scene_id, make_body):

@@ -551,6 +551,15 @@ def test_waiting_observations_are_bounded_and_hold_no_thread_reads_need(launch: 
         assert before_first >= 3, f"{before_first} reads answered while the first update ran ({seconds:.2f} s)"
 
 
+def test_no_queue_still_applies_an_observation_that_finds_a_free_slot(launch: Any, bodies: Any) -> None:
+    """CLASP_MAX_QUEUED_UPDATES=0 means none waits, not none runs: it refused every observation of an idle server."""
+    server = launch(CLASP_MAX_QUEUED_UPDATES="0")
+    with server.client() as api:
+        assert api.post("/v1/scenes", json=bodies.box_scene("idle", particles=2)).status_code == 201
+        answer = api.post("/v1/scenes/idle/observations", json=bodies.sweep(1))
+        assert answer.status_code == 200, answer.text
+
+
 def test_schemathesis_finds_no_5xx_and_no_schema_violation(http_server: Any, bodies: Any, tmp_path: Path) -> None:
     """Property-based requests from /openapi.json: bounded in examples and time (about a minute at most).
 

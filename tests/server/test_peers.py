@@ -65,6 +65,9 @@ class _LostSession:
     def __init__(self, session: zenoh.Session) -> None:
         self.session = session
 
+    def __getattr__(self, name: str) -> Any:  # queries work: the session broke only for liveliness
+        return getattr(self.session, name)
+
     def liveliness(self) -> Any:
         real = self.session.liveliness()
 

@@ -511,6 +511,10 @@ def test_depth_image_creation_builds_frames_around_each_label(make) -> None:
         svc.create_scene(
             req.model_copy(update={"scene_id": "c", "depth_image": DepthImage.from_array(np.full((h, w), np.nan), cam)})
         )
+    far = Camera(w, h, 20.0, 20.0, 8.0, 8.0, (1e300, 0.0, 0.0), (0.5, -0.5, 0.5, -0.5))
+    with pytest.raises(InvalidInput, match=r"float32 points tell its 0\.02 m voxels apart only within") as refused:
+        svc.create_scene(req.model_copy(update={"scene_id": "far", "depth_image": DepthImage.from_array(depth, far)}))
+    assert refused.value.code == "invalid_grid" and "far" not in [x.scene_id for x in svc.list_scenes().scenes]
     # without a voxel_size, each object's frame is at its own network's voxel (ModelInfo.voxel_size)
     own = [{"object_id": "a", "label": 1}, {"object_id": "b", "label": 2, "model": "fine"}]
     fine = SceneCreate.model_validate({**req.model_dump(exclude={"voxel_size"}), "scene_id": "v", "objects": own})

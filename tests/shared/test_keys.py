@@ -52,7 +52,7 @@ def test_server_token_parses_back(zid: str, prefix: str) -> None:
 
 
 @pytest.mark.parametrize(
-    "bad", ["", "a/b", "*", "**", "a*", "a$b", "a#b", "a?b", "x" * 65, ".", "..", "a b", "é", None, 7, "a\nb"]
+    "bad", ["", "a/b", "*", "**", "a*", "a$b", "a#b", "a?b", "x" * 65, ".", "..", "a b", "é", None, 7, "a\nb", "nl\n"]
 )
 def test_unsafe_scene_ids_are_rejected(bad) -> None:
     with pytest.raises(InvalidInput) as info:
@@ -69,7 +69,7 @@ def test_any_accepted_id_is_one_safe_chunk(text: str) -> None:
         keys.validate_scene_id(text)
     except InvalidInput:
         return
-    assert not set(text) & set("/*$#? ") and 1 <= len(text) <= 64
+    assert not set(text) & set("/*$#? \n") and 1 <= len(text) <= 64
 
 
 def test_new_scene_ids_are_valid_and_distinct() -> None:

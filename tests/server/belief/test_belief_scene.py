@@ -248,6 +248,17 @@ def test_assignment_picks_only_objects_that_can_explain_the_contact() -> None:
     assert s._state.feasible[0] == [1]
 
 
+def test_replenish_never_drops_a_contact_no_object_could_explain_at_first() -> None:
+    """Where every projection of an ambiguous contact fails, the refills must still be held to it: a refill left
+    unassigned would survive without touching what the robot felt, and every later update would leave it so."""
+    far = [world(block(range(9, 11), range(14, 16), range(14, 16)), 0.0)]  # in both grids, out of both boxes' reach
+    s = two_objects("clasp_replenish", n=6, settings=make_settings(SETTINGS, max_steps=2))
+    r = s.update([], far)
+    assert r.particles_after == 0 and s._state.feasible[0] == []
+    r = s.update([], [])  # the next update's refills are drawn again, and fail the contact again
+    assert r.particles_after == 0 and s._state.assign[0].any(axis=1).all()
+
+
 def test_ambiguous_contact_is_split_uniformly() -> None:
     s = two_objects(n=24)
     # world x ∈ [0.09, 0.11): a's voxels 9-10, b's voxels 1-2: both boxes must stretch 1-2 voxels to reach it
