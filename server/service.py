@@ -499,6 +499,13 @@ class BeliefService:
         """The model's projection settings with the scene's overrides (an optional "preset" plus fields), bounded."""
         fields = dict(overrides)
         preset = fields.pop("preset", None)
+        how = sorted(set(fields) & _HOW_FIELDS)
+        if how:
+            raise InvalidInput(
+                f"projection {', '.join(how)}: how this server computes an update (the result is the same), and what"
+                " bounds its memory and time, is the server's to choose, not a scene's",
+                code="invalid_request",
+            )
         engine = _engine()
         try:
             base = engine.settings_for_model(model) if preset is None else engine.make_settings(str(preset))
@@ -606,6 +613,11 @@ class BeliefService:
 
 
 # engine boundary: everything below adapts the engine's return values to the wire schemas ---------------------------
+
+
+# ProjectionSettings fields that change how an update is computed, not its result: a scene that set `chunk` to a
+# million or `sparse` off lifted the memory bound of every later update (about 10 MB a particle in one pass)
+_HOW_FIELDS = frozenset({"backend", "sparse", "active_set", "active_margin", "active_refresh", "chunk"})
 
 
 def _check_frame(object_id: str, frame: Frame) -> None:

@@ -550,8 +550,9 @@ class SceneCreate(BaseModel):
     at the voxel its network was trained at, `ModelInfo.voxel_size`). A `voxel_size` given, and each ObjectView's
     grid voxel, must equal that network's (else voxel_mismatch: the network draws shapes in its own voxels).
     `projection` overrides the model's projection settings (lr, max_steps, delta, prior_mode, rejuvenate_steps, …);
-    the server validates its keys. `support_height` (depth form) is the world z of the table top the objects rest
-    on: the frames put it on a voxel boundary and the voxels below it are known free
+    the server validates its keys, and refuses those that change only how it computes an update (chunk, sparse,
+    backend, active_*: its memory and time bounds). `support_height` (depth form) is the world z of the table top
+    the objects rest on: the frames put it on a voxel boundary and the voxels below it are known free
     (`shared.geometry.object_view`).
     """
 

@@ -263,6 +263,9 @@ def test_create_get_list_delete(make) -> None:
         ({"projection": {"max_steps": 10**6}}, "too_large_request"),
         ({"projection": {"rejuvenate_steps": 600}}, "too_large_request"),
         ({"projection": {"preset": "nope"}}, "invalid_request"),
+        ({"projection": {"chunk": 10**6}}, "invalid_request"),  # the server's memory bound, not a scene's
+        ({"projection": {"sparse": False}}, "invalid_request"),
+        ({"projection": {"backend": "reference"}}, "invalid_request"),
     ],
 )
 def test_create_rejections(make, change: dict, code: str) -> None:
