@@ -446,11 +446,13 @@ class BeliefService:
     def likelihood(self, scene_id: str, req: LikelihoodRequest) -> LikelihoodResult:
         """How well the belief explains a candidate scene (mean over particles of 1 / Chamfer distance)."""
         scene = self._scene(scene_id)
-        known = {oid for oid, _ in scene.frames}
-        unknown = [o.object_id for o in req.objects if o.object_id not in known]
+        frames = dict(scene.frames)
+        unknown = [o.object_id for o in req.objects if o.object_id not in frames]
         if unknown:
-            raise ObjectNotFound(f"unknown object ids {unknown}; the scene has {sorted(known)}")
-        truth = {o.object_id: _points(o.occupied) for o in req.objects}
+            raise ObjectNotFound(f"unknown object ids {unknown}; the scene has {sorted(frames)}")
+        truth = {
+            o.object_id: _voxel_centres(o.object_id, frames[o.object_id], _points(o.occupied)) for o in req.objects
+        }
         belief = scene.current()
         version = belief.version
         value, chamfer, mean = belief.likelihood(truth)
@@ -694,6 +696,22 @@ def _occupied(frame: Frame, grid: np.ndarray, format: str) -> VoxelGrid | PointS
 def _points(occupied: VoxelGrid | PointSet) -> np.ndarray:
     """World points of an occupancy given either way (a grid's occupied voxel centres)."""
     return occupied.centres() if isinstance(occupied, VoxelGrid) else occupied.to_array()
+
+
+def _voxel_centres(object_id: str, frame: Frame, points: np.ndarray) -> np.ndarray:
+    """The centres of the object's voxels that truth points fall in: DESIGN §3's Chamfer distance is over occupied
+    voxel centres, and off them the distances take a slow exact path (16k surface points took 13 s and 0.4 GB
+    with 10 particles; a million, hours). A point outside the object's grid is refused: no particle reaches it."""
+    idx = frame.to_index(points)
+    outside = int((~frame.inside(idx)).sum())
+    if outside:
+        lo, hi = np.asarray(frame.origin), np.asarray(frame.origin) + np.asarray(frame.shape) * frame.voxel_size
+        raise InvalidInput(
+            f"object {object_id!r}: {outside} of {len(idx)} truth points lie outside its grid, which spans"
+            f" {lo.round(4).tolist()} to {hi.round(4).tolist()} m",
+            code="invalid_points",
+        )
+    return frame.to_world(np.unique(idx, axis=0))
 
 
 _FLOAT_MAX = float(np.finfo(np.float64).max)

@@ -866,7 +866,11 @@ class LikelihoodObject(BaseModel):
 
 
 class LikelihoodRequest(BaseModel):
-    """A candidate scene (ground truth in evaluation): each object's occupancy in the world frame."""
+    """A candidate scene (ground truth in evaluation): each object's occupancy in the world frame.
+
+    The distances are between occupied voxel centres (DESIGN §3), so each object's points (or grid voxel centres)
+    count as the voxels of the object's grid they fall in; a point outside that grid is refused (invalid_points).
+    """
 
     model_config = _REQUEST
 

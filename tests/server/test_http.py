@@ -19,8 +19,16 @@ import httpx
 import numpy as np
 import pytest
 
-from shared.geometry import Camera
-from shared.schemas import DepthImage, InformationGainResult, LikelihoodResult, Samples, Segmentation, VoxelGrid
+from shared.geometry import Camera, Frame
+from shared.schemas import (
+    DepthImage,
+    InformationGainResult,
+    LikelihoodResult,
+    PointSet,
+    Samples,
+    Segmentation,
+    VoxelGrid,
+)
 
 SCENE = "rows"  # the scene every bad-input row aims at
 
@@ -199,6 +207,14 @@ ROWS: list[tuple[str, str, str, Any, int, str]] = [
         {"json": {"objects": [{"object_id": "box", "occupied": _grid(packed=base64.b64encode(b"\0" * 10).decode())}]}},
         422,
         "invalid_grid",
+    ),
+    (
+        "likelihood_point_outside_grid",
+        "POST",
+        f"/v1/scenes/{SCENE}/likelihood",
+        {"json": {"objects": [{"object_id": "box", "occupied": {"points": [[0.1, 0.1, 0.1], [0.7, 0.1, 0.1]]}}]}},
+        422,
+        "invalid_points",
     ),
     (
         "likelihood_unknown_object",
@@ -428,6 +444,16 @@ def test_every_route(api: httpx.Client, bodies: Any) -> None:
         api.post("/v1/scenes/walk/likelihood", json={"objects": [{"object_id": "box", "occupied": truth}]}).json()
     )
     assert len(lik.chamfer) == res["particles_after"] and lik.likelihood >= 0
+    # points off the voxel centres (a mesh's samples, say) count as the voxels they fall in: the same distances
+    centres = Frame((0.0, 0.0, 0.0), 0.01).to_world(np.argwhere(bodies.BOX))
+    jittered = np.concatenate([centres + 0.003, centres - 0.0045])
+    answer = api.post(
+        "/v1/scenes/walk/likelihood",
+        json={
+            "objects": [{"object_id": "box", "occupied": PointSet.from_array(jittered).model_dump(exclude_none=True)}]
+        },
+    )
+    assert LikelihoodResult.model_validate(answer.json()).chamfer == lik.chamfer
 
     waypoints = [{"points": bodies.centres([[x, 32, 32]])} for x in (2, 10, 25)]
     ig = InformationGainResult.model_validate(
