@@ -19,7 +19,7 @@ from typing import Any
 import anyio.to_thread
 from fastapi import FastAPI
 
-from server.http import install
+from server.http import UpdateTurns, install
 from server.metrics import ServiceMetrics
 from server.service import BeliefService, Facade
 from server.settings import Settings, get_settings
@@ -168,7 +168,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         with ExitStack() as stack:
-            app.state.updates = anyio.CapacityLimiter(settings.max_concurrent_updates)  # see http.observe
+            app.state.updates = UpdateTurns(settings.max_concurrent_updates, settings.max_queued_updates)
             app.state.service = await anyio.to_thread.run_sync(_start, settings, metrics, stack)
             try:
                 yield

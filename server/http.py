@@ -188,14 +188,8 @@ async def observe(scene_id: SceneId, obs: Observation, service: ServiceDep, requ
     """Apply one observation; a repeated seq returns its stored result. Acknowledged only once durable.
 
     503 `overloaded` when `max_queued_updates` observations already wait for their turn: resend later."""
-    # updates run in threads of their own limiter, so those waiting on a scene's lock or for a projection slot hold
-    # none of the threads that reads run in, and the waiting ones are bounded as the Zenoh bridge's queue is
-    turns: anyio.CapacityLimiter = request.app.state.updates
-    now = turns.statistics()
-    busy = now.borrowed_tokens >= now.total_tokens  # else this one starts at once, whatever the queue allows
-    if busy and now.tasks_waiting >= request.app.state.settings.max_queued_updates:
-        raise Unavailable("too many observations wait for their turn; resend later", code="overloaded")
-    return await anyio.to_thread.run_sync(service.observe, scene_id, obs, limiter=turns)
+    turns: UpdateTurns = request.app.state.updates
+    return await turns.run(scene_id, service.observe, scene_id, obs)
 
 
 @v1.get("/scenes/{scene_id}/samples", response_model=Samples, tags=["queries"])
@@ -272,6 +266,36 @@ async def _on_http_error(request: Request, exc: Exception) -> JSONResponse:
 async def _on_unexpected(request: Request, exc: Exception) -> JSONResponse:
     log.exception("%s %s failed", request.method, request.url.path, exc_info=exc)
     return _error_response(ClaspError("internal server error"))
+
+
+class UpdateTurns:
+    """Where HTTP observations wait: first for their scene's turn, on the event loop, then for one of
+    `max_concurrent_updates` threads, so none waiting holds a thread that reads need, and one busy scene's backlog
+    holds no slot another scene's observation could use (it did: three queued on one scene held both slots, and a
+    no-op observation of another scene waited 7 s over HTTP, none over Zenoh, whose bridge queues per scene).
+    The observations waiting, both ways, are at most `max_queued`, as the bridge's queue bounds its own."""
+
+    def __init__(self, slots: int, max_queued: int) -> None:
+        self.slots = anyio.CapacityLimiter(slots)
+        self.max_queued = max_queued
+        self._scenes: dict[str, anyio.Lock] = {}
+        self._inside: dict[str, int] = {}  # per scene: observations waiting or running (its lock lives while > 0)
+
+    async def run(self, scene_id: str, fn: Any, *args: Any) -> Any:
+        lock = self._scenes.get(scene_id) or anyio.Lock()
+        running = int(self.slots.borrowed_tokens)
+        starts_now = not lock.locked() and running < self.slots.total_tokens
+        if not starts_now and sum(self._inside.values()) - running >= self.max_queued:
+            raise Unavailable("too many observations wait for their turn; resend later", code="overloaded")
+        self._scenes[scene_id] = lock
+        self._inside[scene_id] = self._inside.get(scene_id, 0) + 1
+        try:
+            async with lock:
+                return await anyio.to_thread.run_sync(fn, *args, limiter=self.slots)
+        finally:
+            self._inside[scene_id] -= 1
+            if not self._inside[scene_id]:
+                del self._inside[scene_id], self._scenes[scene_id]
 
 
 # the gate: auth, body limit, request metrics --------------------------------------------------------------------

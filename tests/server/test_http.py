@@ -577,6 +577,36 @@ def test_waiting_observations_are_bounded_and_hold_no_thread_reads_need(launch: 
         assert before_first >= 3, f"{before_first} reads answered while the first update ran ({seconds:.2f} s)"
 
 
+def test_one_scenes_backlog_holds_no_slot_another_scenes_observation_could_use(launch: Any, bodies: Any) -> None:
+    """Observations wait for their scene's turn before they take an update slot. Before, three queued on one scene
+    took both slots (the second waiting inside on the scene's lock), and another scene's observation waited for
+    two of them to finish; the Zenoh bridge, which queues per scene, never had that. And the scene's own wait is in
+    arrival order: the two behind the first raced for its lock, so seq 3 could win and seq 2 come back stale."""
+    server = launch(CLASP_MAX_CONCURRENT_UPDATES="2")
+    with server.client() as api:
+        assert api.post("/v1/scenes", json=bodies.box_scene("busy", steps=300, persist=True)).status_code == 201
+        assert api.post("/v1/scenes", json=bodies.box_scene("other", steps=1)).status_code == 201
+        answers: dict[int, int] = {}
+
+        def send(seq: int) -> None:
+            with server.client() as own:
+                answers[seq] = own.post("/v1/scenes/busy/observations", json=bodies.sweep(seq)).status_code
+
+        backlog = [threading.Thread(target=send, args=(seq,)) for seq in (1, 2, 3)]
+        backlog[0].start()
+        while "clasp_updates_in_progress 1.0" not in api.get("/metrics").text:
+            time.sleep(0.02)
+        for t in backlog[1:]:  # in turn, so they arrive in seq order
+            t.start()
+            time.sleep(0.3)
+        assert api.post("/v1/scenes/other/observations", json=bodies.noop(1)).status_code == 200
+        applied = api.get("/v1/scenes/busy").json()["observations"]
+        for t in backlog:
+            t.join(300)
+    assert answers == {1: 200, 2: 200, 3: 200}
+    assert applied <= 1, f"{applied} of the busy scene's observations ran before the other scene's"
+
+
 def test_no_queue_still_applies_an_observation_that_finds_a_free_slot(launch: Any, bodies: Any) -> None:
     """CLASP_MAX_QUEUED_UPDATES=0 means none waits, not none runs: it refused every observation of an idle server."""
     server = launch(CLASP_MAX_QUEUED_UPDATES="0")
