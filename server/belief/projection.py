@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
+from functools import cached_property
 from typing import Protocol
 
 import numpy as np
@@ -184,6 +185,25 @@ class Problem:
         """The same constraints for a subset of particles (the batch after some rows left)."""
         return replace(self, assigned=self.assigned[rows])
 
+    @cached_property
+    def chs_groups(self) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor]:
+        """The CHSs in blocks of like length (lengths within a factor of two, each block padded to its longest),
+        and the order that puts the blocks' columns back in CHS order: ([(idx (c, k), valid (c, k)), …], (C,)).
+
+        One (C, K) block padded to the longest CHS made the loss gather B·C·K logits every step, so one whole-arm
+        contact of 18,800 voxels among 64 of one voxel took 22 s and 335 MB where either alone took under 1 s;
+        blocks gather at most twice the CHS voxels. The max of each CHS, and its gradient, are the same."""
+        lengths = self.chs_valid.sum(1)
+        bucket = torch.ceil(torch.log2(lengths.clamp_min(1).double())).long()
+        groups, order = [], []
+        for b in torch.unique(bucket).tolist():
+            rows = torch.nonzero(bucket == b).flatten()
+            k = int(lengths[rows].max().clamp_min(1))
+            groups.append((self.chs_idx[rows, :k], self.chs_valid[rows, :k]))
+            order.append(rows)
+        positions = torch.argsort(torch.cat(order)) if order else torch.zeros(0, dtype=torch.long)
+        return groups, positions.to(self.chs_idx.device)
+
 
 def prior_log_density(z: torch.Tensor, mean: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
     """(B, L) -> (B,): log N(z; μ, diag σ²) = −½ Σ_l [(z−μ)²/σ² + log σ² + log 2π]."""
@@ -237,9 +257,9 @@ def losses(
     # L_occ: the argmax voxel of each CHS, recomputed from the current logits
     assigned = problem.assigned
     if assigned.shape[1] > 0:
-        lc = logits[:, problem.chs_idx]  # (B, C, K)
-        lc = lc.masked_fill(~problem.chs_valid, -torch.inf)
-        top = lc.max(2).values  # (B, C) max logit per CHS
+        groups, positions = problem.chs_groups
+        tops = [logits[:, idx].masked_fill(~valid, -torch.inf).max(2).values for idx, valid in groups]
+        top = torch.cat(tops, 1)[:, positions]  # (B, C) max logit per CHS
         w_top = torch.sigmoid(top)
         per_chs = torch.nn.functional.softplus(-top) if settings.occ_on_logits else 1 - w_top
         l_occ = torch.where(assigned, per_chs, torch.zeros_like(per_chs)).sum(1)

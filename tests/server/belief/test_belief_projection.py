@@ -197,3 +197,23 @@ def test_settings_come_from_the_model() -> None:
 def test_settings_that_would_break_every_update_are_refused(bad: dict) -> None:
     with pytest.raises(ValueError):
         make_settings("paper", **bad)
+
+
+def test_the_loss_reads_each_chs_max_as_one_padded_block_would() -> None:
+    """CHSs of very different lengths are gathered in blocks of like length; each CHS's max and its gradient (which
+    goes to its argmax voxel) must be those of the single block padded to the longest, in CHS order."""
+    rng = np.random.default_rng(0)
+    lengths = [1, 300, 2, 3, 17, 1, 0, 64]
+    chs = [rng.choice(R**3, size=n, replace=False) for n in lengths]
+    p = Problem.build(np.zeros(0, np.int64), chs, np.ones((3, len(chs)), bool), torch.zeros(6), torch.zeros(6))
+    assert sorted(len(idx[0]) for idx, _ in p.chs_groups[0]) == [1, 2, 3, 17, 64, 300]
+    logits = torch.randn(3, R**3, dtype=torch.float64, requires_grad=True)
+    settings = make_settings(SETTINGS, occ_on_logits=True, prior_mode="none")
+    loss, _ = losses(logits, torch.zeros(3, 6), p, settings, 0.0)
+    (grad,) = torch.autograd.grad(loss.sum(), logits)
+    padded = logits[:, p.chs_idx].masked_fill(~p.chs_valid, -torch.inf).max(2).values  # (3, C)
+    per_chs = torch.nn.functional.softplus(-padded)
+    expected = torch.where(p.assigned, per_chs, torch.zeros_like(per_chs)).sum(1)  # the empty CHS constrains nothing
+    (expected_grad,) = torch.autograd.grad(expected.sum(), logits)
+    assert torch.equal(loss, expected)
+    assert torch.equal(grad, expected_grad) and int((grad != 0).sum()) == 3 * 7
