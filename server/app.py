@@ -131,7 +131,7 @@ def _start(settings: Settings, metrics: ServiceMetrics, stack: ExitStack) -> Fac
 
     torch.set_num_threads(settings.torch_threads or default_torch_threads(settings.max_concurrent_updates))
     models = load_models(settings)
-    store = stack.enter_context(SceneStore(settings.store_path))
+    store = stack.enter_context(SceneStore(settings.store_path, keep_requests=settings.observation_log_requests))
     service = BeliefService(settings, models, store, metrics=metrics)
     stack.callback(service.close)
     peers = None

@@ -64,6 +64,9 @@ class Settings(BaseSettings):
     max_queued_updates: int = Field(
         64, ge=0, description="HTTP observations waiting for their turn; one more is refused (503 overloaded)"
     )
+    observation_log_requests: int | None = Field(
+        1000, ge=0, description="what a scene's last this many observations asked stays in its log; None: all"
+    )
 
     # Zenoh
     zenoh_enabled: bool = Field(True, description="start the Zenoh bridge beside HTTP")
@@ -103,7 +106,15 @@ class Settings(BaseSettings):
             return [part.strip() for part in text.split(",") if part.strip()]
         return value
 
-    @field_validator("zenoh_config", "ssl_certfile", "ssl_keyfile", "weights_dir", "torch_threads", mode="before")
+    @field_validator(
+        "zenoh_config",
+        "ssl_certfile",
+        "ssl_keyfile",
+        "weights_dir",
+        "torch_threads",
+        "observation_log_requests",
+        mode="before",
+    )
     @classmethod
     def _empty_is_none(cls, value: Any) -> Any:
         """An empty setting (compose's `${ZENOH_CONFIG:-}` when unset) means none: no file, not the current directory;

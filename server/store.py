@@ -1,7 +1,8 @@
 """The embedded store that makes scenes survive restarts: SQLite under the state directory.
 
 Three tables: ``scenes`` (the creation input, as the JSON the client sent plus the resolved id and seed),
-``observations`` (the log: seq, request JSON, result JSON) and ``beliefs`` (the latest engine state of each scene).
+``observations`` (the log: seq, result JSON, and the request JSON of a scene's last `keep_requests`) and
+``beliefs`` (the latest engine state of each scene).
 An observation and the belief it produced are written in ONE transaction, and the service acknowledges the
 observation only after that commit returns; with WAL and ``synchronous=FULL`` a commit that returned survives
 ``kill -9`` and power loss, so no acknowledged observation is lost and none is half-recorded.
@@ -75,8 +76,12 @@ class StoredScene:
 class SceneStore:
     """Thread-safe access to the SQLite file; one connection, serialized by a lock (writes are short)."""
 
-    def __init__(self, path: Path | str) -> None:
+    def __init__(self, path: Path | str, keep_requests: int | None = None) -> None:
+        """`keep_requests`: each scene's log keeps what its last this many observations asked (None: all); older
+        entries keep their seq and result, which repeats need. A robot streaming 50 KB observations at 10 Hz
+        would otherwise add 40 GB a day, and on a full disk every commit, so every update, fails."""
         self.path = Path(path)
+        self.keep_requests = keep_requests
         self._owner: IO[bytes] | None = None
         if str(self.path) != ":memory:":
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -145,6 +150,12 @@ class SceneStore:
                 "INSERT INTO observations (scene_id, seq, request, result) VALUES (?, ?, ?, ?)",
                 (scene_id, seq, request, result),
             )
+            if self.keep_requests is not None:  # seqs only grow, so one entry leaves the window per insert
+                db.execute(
+                    "UPDATE observations SET request = '' WHERE scene_id = ? AND seq = (SELECT seq FROM observations"
+                    " WHERE scene_id = ? ORDER BY seq DESC LIMIT 1 OFFSET ?)",
+                    (scene_id, scene_id, self.keep_requests),
+                )
 
     def scene_ids(self) -> list[str]:
         """Every stored scene id, in creation order."""

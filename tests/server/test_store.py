@@ -76,6 +76,19 @@ def test_scene_lifecycle_and_reopen(tmp_path: Path) -> None:
         assert store._db.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
 
 
+def test_the_log_keeps_what_the_last_observations_asked_and_every_result(tmp_path: Path) -> None:
+    """Every result stays (a repeat of any applied seq answers with it); only the last requests' bodies do."""
+    with SceneStore(tmp_path / "k.sqlite3", keep_requests=2) as store:
+        store.add_scene("a", "{}", 0, encode_state({"v": 0}))
+        store.add_scene("b", "{}", 0, encode_state({"v": 0}))
+        for seq in (1, 2, 4, 7):
+            store.record_observation("a", seq, f'{{"seq":{seq}}}', f"r{seq}", seq, encode_state({"v": seq}))
+        store.record_observation("b", 1, '{"seq":1}', "r1", 1, encode_state({"v": 1}))
+        log = store._db.execute("SELECT scene_id, seq, request FROM observations ORDER BY scene_id, seq").fetchall()
+        assert log == [("a", 1, ""), ("a", 2, ""), ("a", 4, '{"seq":4}'), ("a", 7, '{"seq":7}'), ("b", 1, '{"seq":1}')]
+        assert [(o.seq, o.result) for o in store.load("a").observations] == [(1, "r1"), (2, "r2"), (4, "r4"), (7, "r7")]
+
+
 def test_failed_record_leaves_nothing(tmp_path: Path) -> None:
     with SceneStore(tmp_path / "c.sqlite3") as store:
         store.add_scene("a", "{}", 0, encode_state({"v": 0}))
