@@ -64,6 +64,12 @@ class Settings(BaseSettings):
     max_queued_updates: int = Field(
         64, ge=0, description="HTTP observations waiting for their turn; one more is refused (503 overloaded)"
     )
+    max_update_work: int = Field(
+        20_000_000,
+        ge=1,
+        description="particle-steps of projection one observation may plan at most (20 M: 50 projections of 1000"
+        " particles of 400 steps); more is refused (too_large_request)",
+    )
     observation_log_requests: int | None = Field(
         1000, ge=0, description="what a scene's last this many observations asked stays in its log; None: all"
     )
