@@ -130,6 +130,9 @@ def _start(settings: Settings, metrics: ServiceMetrics, stack: ExitStack) -> Fac
     import torch
 
     torch.set_num_threads(settings.torch_threads or default_torch_threads(settings.max_concurrent_updates))
+    from server.belief.cache_budget import BUDGET
+
+    BUDGET.limit = settings.decode_cache_bytes
     models = load_models(settings)
     store = stack.enter_context(SceneStore(settings.store_path, keep_requests=settings.observation_log_requests))
     service = BeliefService(settings, models, store, metrics=metrics)

@@ -70,6 +70,12 @@ class Settings(BaseSettings):
         description="particle-steps of projection one observation may plan at most (20 M: 50 projections of 1000"
         " particles of 400 steps); more is refused (too_large_request)",
     )
+    decode_cache_bytes: int = Field(
+        2 * 1024**3,
+        ge=0,
+        description="bytes of decoded shapes all scenes keep between queries (32 KiB a particle and object at 64³);"
+        " beyond it the least recently queried are dropped, and decode again when next asked",
+    )
     observation_log_requests: int | None = Field(
         1000, ge=0, description="what a scene's last this many observations asked stays in its log; None: all"
     )

@@ -22,6 +22,7 @@ from typing import Any, TypeVar
 import numpy as np
 import torch
 
+from server.belief.cache_budget import BUDGET
 from server.belief.chamfer_batch import chamfer_batch
 from server.belief.constraints import ObjectConstraints, pack, points_to_mask, unpack
 from server.belief.decode import occupied
@@ -105,6 +106,13 @@ def _check_points(name: str, sets: list[np.ndarray] | None) -> list[np.ndarray]:
 
 
 _POPCOUNT = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).sum(axis=1)  # set bits of each byte
+
+
+_PACK_ROWS = 64  # particles decoded and packed at once when a cache is filled
+
+
+def _cache_bytes(cache: tuple[int, np.ndarray, list[np.ndarray]]) -> int:
+    return cache[1].nbytes + sum(b.nbytes for b in cache[2])
 
 
 class SceneBelief:
@@ -322,7 +330,7 @@ class SceneBelief:
         self._objects, self._state = objects, st
         self.version += 1
         self.observations += 1
-        self._cache = None
+        self.drop_cache()
         rows = np.flatnonzero(st.valid)
         all_ids = [
             [[self.object_ids[j] for j in np.flatnonzero(st.assign[k, i])] for i in rows]
@@ -353,25 +361,35 @@ class SceneBelief:
         return int(self._state.assign.shape[0])
 
     def _decoded(self) -> tuple[np.ndarray, list[np.ndarray]]:
-        """(P,) particle indices and per object (P, V/8) packed thresholded grids, cached per belief version."""
-        if self._cache is not None and self._cache[0] == self.version:
-            return self._cache[1], self._cache[2]
+        """(P,) particle indices and per object (P, V/8) packed thresholded grids, cached per belief version within
+        the process's budget for such caches (`cache_budget`)."""
+        cache = self._cache
+        if cache is not None and cache[0] == self.version:
+            BUDGET.used(self, _cache_bytes(cache))
+            return cache[1], cache[2]
         st = self._state
         rows = np.flatnonzero(st.valid)
         packed = []
         for j, o in enumerate(self._objects):
-            if rows.size == 0:
-                packed.append(np.zeros((0, (int(np.prod(o.frame.shape)) + 7) // 8), dtype=np.uint8))
-                continue
-            z = torch.as_tensor(st.latents[j, rows], device=self.device)
-            grid = occupied(self.models[j], z).cpu().numpy()  # (P, V) bool
             free = o.robot_free.ravel()
-            for b in np.flatnonzero(st.edited[j, rows]):
-                grid[b] &= ~free
-                grid[b, st.added[j][rows[b]]] = True
-            packed.append(np.packbits(grid, axis=1))
-        self._cache = (self.version, rows, packed)
+            parts = [np.zeros((0, (int(np.prod(o.frame.shape)) + 7) // 8), dtype=np.uint8)]
+            for s in range(0, rows.size, _PACK_ROWS):  # packed a block at a time: (P, V) bool would be P·V bytes
+                block = rows[s : s + _PACK_ROWS]
+                grid = occupied(self.models[j], torch.as_tensor(st.latents[j, block], device=self.device)).cpu().numpy()
+                for b in np.flatnonzero(st.edited[j, block]):
+                    grid[b] &= ~free
+                    grid[b, st.added[j][block[b]]] = True
+                parts.append(np.packbits(grid, axis=1))
+            packed.append(np.concatenate(parts))
+        self._cache = cache = (self.version, rows, packed)
+        BUDGET.used(self, _cache_bytes(cache))
         return rows, packed
+
+    def drop_cache(self) -> None:
+        """Forget the decoded grids (stale after an update, or their bytes are the budget's); the next query
+        decodes again."""
+        self._cache = None
+        BUDGET.released(self)
 
     def _grids(self, j: int, p: slice | np.ndarray = slice(None)) -> np.ndarray:
         """(P, V) bool flat thresholded grids of object j for cached particles `p`."""
@@ -474,7 +492,7 @@ class SceneBelief:
         grids += [g for o in self._objects for g in (*o.contacts, *o.true_contacts)]
         unique = {id(g): g for g in grids}  # copies of a constraint share the vision grids
         constraints = sum(g.nbytes for g in unique.values())
-        cache = 0 if self._cache is None else self._cache[1].nbytes + sum(b.nbytes for b in self._cache[2])
+        cache = 0 if self._cache is None else _cache_bytes(self._cache)
         return {"state": state, "constraints": constraints, "cache": cache, "total": state + constraints + cache}
 
     def constraints(self, object_id: str) -> ObjectConstraints:
