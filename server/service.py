@@ -346,25 +346,24 @@ class BeliefService:
                 )
             free = [p.to_array() for p in obs.free]
             contacts = [p.to_array() for p in obs.contacts]
-            planned = _planned_work(scene, contacts)
-            if planned > self._settings.max_update_work:
-                self._count_rejected("invalid")
-                raise InvalidInput(
-                    f"this observation may take up to {planned:,} particle-steps of projection; this server allows"
-                    f" {self._settings.max_update_work:,} (CLASP_MAX_UPDATE_WORK): send its contacts in several",
-                    code="too_large_request",
-                    detail={"planned": planned, "limit": self._settings.max_update_work},
-                )
             true_contacts = [p.to_array() for p in obs.true_contacts] if obs.true_contacts is not None else None
             work = self._working_copy(scene)
             started = time.perf_counter()
             counted = self._metrics.projecting() if self._metrics else contextlib.nullcontext()
             try:
                 with self._projecting, counted:  # bounds memory and CPU oversubscription; reads never wait on it
-                    update = work.update(free, contacts, true_contacts)
+                    update = work.update(free, contacts, true_contacts, max_work=self._settings.max_update_work)
             except ClaspError:
                 self._count_rejected("invalid")
                 raise
+            except _engine().WorkLimitExceeded as exc:  # the working copy is dropped: nothing of it is applied
+                self._count_rejected("invalid")
+                raise InvalidInput(
+                    f"observation refused: {exc} (CLASP_MAX_UPDATE_WORK); send its contacts in several, or make the"
+                    " scene with fewer particles or projection steps",
+                    code="too_large_request",
+                    detail={"limit": exc.limit},
+                ) from exc
             except ValueError as exc:
                 self._count_rejected("invalid")
                 raise InvalidInput(f"observation rejected: {exc}", code="invalid_request") from exc
@@ -629,22 +628,6 @@ class BeliefService:
 # ProjectionSettings fields that change how an update is computed, not its result: a scene that set `chunk` to a
 # million or `sparse` off lifted the memory bound of every later update (about 10 MB a particle in one pass)
 _HOW_FIELDS = frozenset({"backend", "sparse", "active_set", "active_margin", "active_refresh", "chunk"})
-
-
-def _planned_work(scene: _Scene, contacts: list[np.ndarray]) -> int:
-    """The most particle-steps an update of these contacts can take: the final projection of every particle onto
-    each object, one more per object for each new contact more than one object's grid may hold (disambiguation,
-    paper §4.3), each up to max_steps, then the resample-move steps. A frame's box holding a contact point stands
-    in for its grid holding part of the CHS (a superset), so the figure is an upper bound, known before any work."""
-    settings = _projection_settings(scene.current())
-    steps = max((int(s.get("max_steps", 0)) for s in settings), default=0)
-    moves = max((int(s.get("rejuvenate_steps", 0)) for s in settings), default=0)
-    objects = len(scene.frames)
-    ambiguous = 0
-    for points in contacts:
-        holders = sum(bool(frame.inside(frame.to_index(points)).any()) for _, frame in scene.frames)
-        ambiguous += holders if holders > 1 else 0
-    return scene.request.num_particles * (steps * (objects + ambiguous) + moves * objects)
 
 
 def _check_frame(object_id: str, frame: Frame) -> None:

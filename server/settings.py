@@ -65,10 +65,11 @@ class Settings(BaseSettings):
         64, ge=0, description="HTTP observations waiting for their turn; one more is refused (503 overloaded)"
     )
     max_update_work: int = Field(
-        20_000_000,
+        2_000_000,
         ge=1,
-        description="particle-steps of projection one observation may plan at most (20 M: 50 projections of 1000"
-        " particles of 400 steps); more is refused (too_large_request)",
+        description="particle-steps (a particle's decode in a projection step or a resample-move) one update may"
+        " take; past it the update stops, nothing applied (too_large_request). The evaluation's largest update"
+        " took 29,356 (multi, 100 particles)",
     )
     decode_cache_bytes: int = Field(
         2 * 1024**3,

@@ -8,6 +8,7 @@ from server.belief.methods import METHODS, MethodSpec, get_method
 from server.belief.metrics import chamfer, chamfer_grids, chamfer_paper, chamfer_scene, iou
 from server.belief.projection import PRESETS, ProjectionSettings, make_settings, project, settings_for_model
 from server.belief.scene import ObjectInput, SceneBelief, UpdateResult, VoxelMismatch
+from server.belief.state import WorkLimitExceeded
 
 __all__ = [
     "METHODS",
@@ -18,6 +19,7 @@ __all__ = [
     "SceneBelief",
     "UpdateResult",
     "VoxelMismatch",
+    "WorkLimitExceeded",
     "chamfer",
     "chamfer_grids",
     "chamfer_paper",

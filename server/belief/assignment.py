@@ -44,7 +44,7 @@ def disambiguate(
     for j in cands:
         res = project(ctx.models[j], ctx.latents(st, j, rows), ctx.problem(st, j, rows, extra=k), ctx.settings[j])
         ok[:, j] = res.success
-        ctx.steps.extend(int(x) for x in res.steps)
+        ctx.projected(res.steps)
         projected[j] = res.z.detach().cpu().numpy()
     feasible = [j for j in cands if ok[:, j].any()]
     st.feasible[k] = feasible

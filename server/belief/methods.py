@@ -157,7 +157,7 @@ def _project_all(ctx: Context, st: BeliefState, rows: np.ndarray, accept_failed:
         if ctx.free(j).size == 0 and not st.assign[:, rows, j].any():
             continue  # nothing constrains this object: every particle is satisfied as it is
         res = project(ctx.models[j], ctx.latents(st, j, rows), ctx.problem(st, j, rows), ctx.settings[j])
-        ctx.steps.extend(int(x) for x in res.steps)
+        ctx.projected(res.steps)
         st.latents[j, rows] = res.z.detach().cpu().numpy()
         bad = rows[~res.success]
         failed[bad] = True
@@ -223,6 +223,7 @@ def _rejuvenate(ctx: Context, st: BeliefState) -> None:
         rows, at = rows[ok], torch.as_tensor(np.flatnonzero(ok), device=ctx.device)
         mean, sigma = st.prior_mean[j], np.exp(0.5 * st.prior_logvar[j])
         for _ in range(s.rejuvenate_steps if rows.size else 0):
+            ctx.spend(rows.size)
             z = st.latents[j, rows]
             eps = ctx.rng.standard_normal(z.shape)
             proposal = (mean + s.rejuvenate_rho * (z - mean) + spread * sigma * eps).astype(np.float32)

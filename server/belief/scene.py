@@ -301,11 +301,14 @@ class SceneBelief:
         free: list[np.ndarray],
         contacts: list[np.ndarray],
         true_contacts: list[np.ndarray] | None = None,
+        *,
+        max_work: int | None = None,
     ) -> UpdateResult:
         """Apply one observation: swept free space and contacts, world-frame (N, 3) point sets.
 
         `true_contacts[c]` (evaluation only: `direct_edit`, `ood` and soft rejection's edits use it) are the true
-        object points the robot touched at contact c.
+        object points the robot touched at contact c. Past `max_work` particle-steps (`Context.spend`) the update
+        raises WorkLimitExceeded and nothing of it is applied.
         """
         free = _check_points("free", free)
         contacts = _check_points("contacts", contacts)
@@ -323,6 +326,7 @@ class SceneBelief:
             st.add_contacts(len(contacts))
             before = int(st.valid.sum())
             ctx = self._context(objects)
+            ctx.max_work = max_work
             st, failed = update(self.spec, ctx, st, list(range(k0, k0 + len(contacts))))
         except BaseException:
             self.rng.bit_generator.state = rng_state

@@ -53,10 +53,19 @@ class BeliefState:
         self.feasible.extend([] for _ in range(k))
 
 
+class WorkLimitExceeded(ValueError):
+    """The update took more particle-steps than it was allowed (`Context.max_work`); nothing of it is applied."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__(f"the update passed {limit:,} particle-steps of projection and resample-move")
+        self.limit = limit
+
+
 @dataclass
 class Context:
     """What one update works with: per object its network and projection settings, the RNG, and the constraints
-    *after* this observation."""
+    *after* this observation; `max_work` bounds the particle-steps (one particle's decode in a projection step or a
+    resample-move) the update may take."""
 
     models: list[object]
     settings: list[ProjectionSettings]
@@ -64,6 +73,19 @@ class Context:
     device: torch.device
     objects: list[ObjectConstraints]
     steps: list[int] = field(default_factory=list)  # Adam steps of every particle projection of this update
+    max_work: int | None = None
+    work: int = 0
+
+    def spend(self, particle_steps: int) -> None:
+        """Count work done; past `max_work` the update stops (between projections, so by at most one)."""
+        self.work += int(particle_steps)
+        if self.max_work is not None and self.work > self.max_work:
+            raise WorkLimitExceeded(self.max_work)
+
+    def projected(self, steps: np.ndarray) -> None:
+        """One projection's Adam steps per particle: kept for the update's figures, and spent."""
+        self.steps.extend(int(x) for x in steps)
+        self.spend(int(np.sum(steps)))
     _free: dict[int, np.ndarray] = field(default_factory=dict)
     _chs: dict[int, list[np.ndarray]] = field(default_factory=dict)
 

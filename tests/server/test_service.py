@@ -91,7 +91,7 @@ class FakeBelief:
     most_running = 0
     count_lock = threading.Lock()
 
-    def update(self, free: list, contacts: list, true_contacts: Any) -> dict:
+    def update(self, free: list, contacts: list, true_contacts: Any, *, max_work: int | None = None) -> dict:
         with FakeBelief.count_lock:
             FakeBelief.running += 1
             FakeBelief.most_running = max(FakeBelief.most_running, FakeBelief.running)
@@ -169,8 +169,11 @@ class FakeBelief:
 def fake_engine(monkeypatch: pytest.MonkeyPatch) -> None:
     from server.belief.projection import make_settings, settings_for_model
 
+    from server.belief import WorkLimitExceeded
+
     engine = SimpleNamespace(
         SceneBelief=FakeBelief,
+        WorkLimitExceeded=WorkLimitExceeded,
         make_settings=make_settings,
         settings_for_model=settings_for_model,
         ObjectInput=lambda object_id, frame, known_occupied, known_free: SimpleNamespace(
@@ -345,22 +348,6 @@ def test_a_scene_holds_at_most_max_contacts(make, monkeypatch: pytest.MonkeyPatc
     assert svc.get_scene("s1") == before  # nothing applied, and the seq is still free
     assert svc.observe("s1", Observation(seq=2, contacts=[touch])).seq == 2
     assert svc.get_scene("s1").contacts == 3
-
-
-def test_an_observation_whose_planned_work_passes_the_bound_is_refused_before_any(make) -> None:
-    """Each new contact two objects' grids may hold costs a projection of every particle onto each (paper §4.3):
-    20 particles, 30 steps, 2 objects, so the final pass plans 1200 particle-steps and each such contact 1200."""
-    svc = make(max_update_work=2400)
-    svc.create_scene(_create(objects=[_view("a"), _view("b")], projection={"max_steps": 30, "rejuvenate_steps": 0}))
-    both = PointSet(points=[(0.035, 0.035, 0.035)])  # in both objects' grids
-    nowhere = PointSet(points=[(5.0, 5.0, 5.0)])  # in neither: no disambiguation, no work
-    assert svc.observe("s1", Observation(seq=1, contacts=[both, nowhere, nowhere])).seq == 1
-    before = svc.get_scene("s1")
-    with pytest.raises(InvalidInput) as err:
-        svc.observe("s1", Observation(seq=2, contacts=[both, both]))
-    assert err.value.code == "too_large_request" and err.value.detail == {"planned": 3600, "limit": 2400}
-    assert svc.get_scene("s1") == before  # nothing applied, and the seq is still free
-    assert svc.observe("s1", Observation(seq=2, contacts=[both])).seq == 2
 
 
 def test_store_failure_is_not_acknowledged(make, monkeypatch: pytest.MonkeyPatch) -> None:
