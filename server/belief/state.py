@@ -86,6 +86,7 @@ class Context:
         """One projection's Adam steps per particle: kept for the update's figures, and spent."""
         self.steps.extend(int(x) for x in steps)
         self.spend(int(np.sum(steps)))
+
     _free: dict[int, np.ndarray] = field(default_factory=dict)
     _chs: dict[int, list[np.ndarray]] = field(default_factory=dict)
 

@@ -167,9 +167,8 @@ class FakeBelief:
 
 @pytest.fixture(autouse=True)
 def fake_engine(monkeypatch: pytest.MonkeyPatch) -> None:
-    from server.belief.projection import make_settings, settings_for_model
-
     from server.belief import WorkLimitExceeded
+    from server.belief.projection import make_settings, settings_for_model
 
     engine = SimpleNamespace(
         SceneBelief=FakeBelief,
