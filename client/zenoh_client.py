@@ -311,6 +311,15 @@ class ZenohBeliefClient:
 
     # transport -------------------------------------------------------------------------------------------------
 
+    @contextmanager
+    def _zenoh_errors(self) -> Iterator[None]:
+        """A Zenoh call that fails (the session closed under it, by close() or the network) is a TransportError,
+        inside the error tree callers catch, not zenoh.ZError."""
+        try:
+            yield
+        except zenoh.ZError as exc:
+            raise TransportError("the client is closed" if self._closed else f"zenoh: {exc}") from exc
+
     def _refuse_if_closed(self) -> None:
         """Caller holds the lock: after close() every call says so in the error tree, not as zenoh.ZError."""
         if self._closed:
@@ -339,23 +348,23 @@ class ZenohBeliefClient:
         if not _wait_until(lambda: querier.matching_status.matching, self._discovery):
             raise TransportError(f"{call.name}: no server answers {key} (waited {self._discovery:g} s)")
         started = time.monotonic()
-        replies = querier.get(parameters=call.params or None, payload=call.body)
         not_found: ClaspError | None = None
         unanswered = False  # Zenoh's own error reply: a queryable that matched did not answer in time
-        for reply in replies:
-            ok = reply.ok
-            if ok is not None:
-                return call.parse(ok.payload.to_bytes())
-            err = reply.err
-            if err is not None:
-                raw = err.payload.to_bytes()
-                if not _is_error_body(raw):  # "Timeout", not a server's body
-                    unanswered = True
-                    continue
-                error = parse_error(raw)
-                if not isinstance(error, SceneNotFound):
-                    raise error
-                not_found = not_found or error
+        with self._zenoh_errors():  # replies stream in: the first success answers, without waiting for the rest
+            for reply in querier.get(parameters=call.params or None, payload=call.body):
+                ok = reply.ok
+                if ok is not None:
+                    return call.parse(ok.payload.to_bytes())
+                err = reply.err
+                if err is not None:
+                    raw = err.payload.to_bytes()
+                    if not _is_error_body(raw):  # "Timeout", not a server's body
+                        unanswered = True
+                        continue
+                    error = parse_error(raw)
+                    if not isinstance(error, SceneNotFound):
+                        raise error
+                    not_found = not_found or error
         if unanswered or time.monotonic() - started >= self._timeout * 0.9:  # the one that timed out may hold it
             raise TransportError(f"{call.name}: no answer from {key} in {self._timeout:g} s", code="timeout")
         if not_found is not None:
@@ -470,7 +479,8 @@ class ZenohBeliefClient:
             self._publishers.move_to_end(key)
         if not _wait_until(lambda: publisher.matching_status.matching, self._discovery):
             raise TransportError(f"no server subscribes to {key} (waited {self._discovery:g} s)")
-        publisher.put(model.model_dump_json(by_alias=True, exclude_none=True))
+        with self._zenoh_errors():
+            publisher.put(model.model_dump_json(by_alias=True, exclude_none=True))
 
     def subscribe_belief(self, scene_id: str, callback: Callable[[ObservationResult], Any]) -> BeliefSubscription:
         """Call `callback` (on a Zenoh thread: keep it short) with every belief publication of the scene."""
@@ -513,7 +523,7 @@ class ZenohBeliefClient:
         ]
         stale: list[zenoh.Subscriber[Any]] = []
         with self._lock:
-            if scene_id in self._watchers:
+            if self._closed or scene_id in self._watchers:  # closed meanwhile: close() cannot see these
                 stale = [s._subscriber for s in subscriptions]
             else:
                 self._watchers[scene_id] = [s._subscriber for s in subscriptions]
@@ -523,6 +533,8 @@ class ZenohBeliefClient:
                 stale += subscribers
         for subscriber in stale:
             BeliefSubscription(subscriber).close()
+        with self._lock:
+            self._refuse_if_closed()
 
     def unwatch(self, scene_id: str) -> None:
         """Stop remembering the scene's beliefs and rejections (and forget those remembered)."""
@@ -543,8 +555,9 @@ class ZenohBeliefClient:
         self.watch(scene_id)
         with self._lock:
             belief_log = self._logs.get(scene_id)
-        if belief_log is None:  # unwatch() ran meanwhile
-            raise TransportError(f"stopped watching {scene_id} while waiting for seq {seq}")
+        if belief_log is None:  # close() or unwatch() ran meanwhile
+            why = "the client closed" if self._closed else "stopped watching"
+            raise TransportError(f"{why} while waiting for {scene_id} seq {seq}")
         deadline = time.monotonic() + timeout
         answer = belief_log.wait(seq, timeout)
         if isinstance(answer, ObservationError) and answer.code == SceneNotFound.code:

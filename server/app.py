@@ -171,7 +171,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         with ExitStack() as stack:
-            app.state.updates = UpdateTurns(settings.max_concurrent_updates, settings.max_queued_updates)
+            app.state.updates = UpdateTurns(
+                settings.max_concurrent_updates, settings.max_queued_updates, metrics.updates_waiting.set
+            )
             app.state.service = await anyio.to_thread.run_sync(_start, settings, metrics, stack)
             try:
                 yield

@@ -25,7 +25,7 @@ THREADS_OPTION = typer.Option(1, help="torch intra-op threads (0: torch's defaul
 
 @contextmanager
 def one_line_errors(command: str, *failures: type[Exception]) -> Iterator[None]:
-    """A value the command cannot use (ValueError: exit 2), a path it cannot write (OSError: exit 1) or one of
+    """A value or input file the command cannot use (exit 2), a path it cannot write (OSError: exit 1) or one of
     `failures` (how a run can fail: a server's error, exit 1) as one line on stderr, not a traceback;
     CLASP_DEBUG=1 keeps the traceback, for when the error is a bug's."""
     try:
@@ -34,7 +34,8 @@ def one_line_errors(command: str, *failures: type[Exception]) -> Iterator[None]:
         if os.environ.get("CLASP_DEBUG", "") not in ("", "0"):
             raise
         typer.echo(f"{command}: {exc}", err=True)
-        raise typer.Exit(2 if isinstance(exc, ValueError) and not isinstance(exc, failures) else 1) from None
+        refused = isinstance(exc, ValueError | FileNotFoundError) and not isinstance(exc, failures)  # a missing input
+        raise typer.Exit(2 if refused else 1) from None
 
 
 @app.command()

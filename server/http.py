@@ -273,29 +273,41 @@ class UpdateTurns:
     `max_concurrent_updates` threads, so none waiting holds a thread that reads need, and one busy scene's backlog
     holds no slot another scene's observation could use (it did: three queued on one scene held both slots, and a
     no-op observation of another scene waited 7 s over HTTP, none over Zenoh, whose bridge queues per scene).
-    The observations waiting, both ways, are at most `max_queued`, as the bridge's queue bounds its own."""
+    The observations waiting, both ways, are at most `max_queued`, as the bridge's queue bounds its own; the count
+    is this object's own, so a burst that arrives before any thread starts is bounded too."""
 
-    def __init__(self, slots: int, max_queued: int) -> None:
-        self.slots = anyio.CapacityLimiter(slots)
+    def __init__(self, slots: int, max_queued: int, on_waiting: Any = None) -> None:
+        self._slots = anyio.CapacityLimiter(slots)
         self.max_queued = max_queued
-        self._scenes: dict[str, anyio.Lock] = {}
-        self._inside: dict[str, int] = {}  # per scene: observations waiting or running (its lock lives while > 0)
+        self._scenes: dict[str, tuple[anyio.Lock, int]] = {}  # scene -> its turn, and observations inside for it
+        self._on_waiting = on_waiting  # called with the count waiting, on every change (a gauge)
+
+    def waiting(self) -> int:
+        """Observations inside that hold no slot: each scene's beyond its first, and first ones beyond the slots."""
+        inside = sum(n for _, n in self._scenes.values())
+        return inside - min(len(self._scenes), int(self._slots.total_tokens))
 
     async def run(self, scene_id: str, fn: Any, *args: Any) -> Any:
-        lock = self._scenes.get(scene_id) or anyio.Lock()
-        running = int(self.slots.borrowed_tokens)
-        starts_now = not lock.locked() and running < self.slots.total_tokens
-        if not starts_now and sum(self._inside.values()) - running >= self.max_queued:
+        starts_now = scene_id not in self._scenes and len(self._scenes) < self._slots.total_tokens
+        if not starts_now and self.waiting() >= self.max_queued:
             raise Unavailable("too many observations wait for their turn; resend later", code="overloaded")
-        self._scenes[scene_id] = lock
-        self._inside[scene_id] = self._inside.get(scene_id, 0) + 1
+        lock, inside = self._scenes.get(scene_id) or (anyio.Lock(), 0)
+        self._scenes[scene_id] = (lock, inside + 1)
+        self._changed()
         try:
             async with lock:
-                return await anyio.to_thread.run_sync(fn, *args, limiter=self.slots)
+                return await anyio.to_thread.run_sync(fn, *args, limiter=self._slots)
         finally:
-            self._inside[scene_id] -= 1
-            if not self._inside[scene_id]:
-                del self._inside[scene_id], self._scenes[scene_id]
+            lock, inside = self._scenes[scene_id]
+            if inside > 1:
+                self._scenes[scene_id] = (lock, inside - 1)
+            else:
+                del self._scenes[scene_id]
+            self._changed()
+
+    def _changed(self) -> None:
+        if self._on_waiting is not None:
+            self._on_waiting(self.waiting())
 
 
 # the gate: auth, body limit, request metrics --------------------------------------------------------------------

@@ -57,6 +57,11 @@ class ServiceMetrics:
             registry=r,
         )  # fmt: skip
 
+        self.updates_waiting = Gauge(
+            "clasp_updates_waiting", "HTTP observations waiting for their turn (at most max_queued_updates)",
+            registry=r,
+        )  # fmt: skip
+
     def projecting(self) -> contextlib.AbstractContextManager:
         """Counts an update in `clasp_updates_in_progress` while it projects."""
         return self.updates_in_progress.track_inprogress()

@@ -96,6 +96,12 @@ class SceneStore:
             raise RuntimeError(f"{self.path}: store schema {version}, this server reads {_SCHEMA_VERSION}")
         self._db.executescript(_SCHEMA)
         self._db.execute(f"PRAGMA user_version={_SCHEMA_VERSION}")
+        if keep_requests is not None:  # a log written before, or under a larger setting: trimmed once, here
+            self._db.execute(
+                "UPDATE observations SET request = '' WHERE request != '' AND seq <= (SELECT o.seq FROM observations o"
+                " WHERE o.scene_id = observations.scene_id ORDER BY o.seq DESC LIMIT 1 OFFSET ?)",
+                (keep_requests,),
+            )
 
     def close(self) -> None:
         """Checkpoint and close; safe to call twice."""

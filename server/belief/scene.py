@@ -395,9 +395,9 @@ class SceneBelief:
         self._cache = None
         BUDGET.released(self)
 
-    def _grids(self, j: int, p: slice | np.ndarray = slice(None)) -> np.ndarray:
-        """(P, V) bool flat thresholded grids of object j for cached particles `p`."""
-        _, packed = self._decoded()
+    def _grids(self, packed: list[np.ndarray], j: int, p: slice | np.ndarray = slice(None)) -> np.ndarray:
+        """(P, V) bool flat thresholded grids of object j for particles `p` of one `_decoded()` (a query reads it
+        once: the budget may drop the cache meanwhile, and a second read would decode every particle again)."""
         v = int(np.prod(self.frames[j].shape))
         return np.unpackbits(packed[j][p], axis=1, count=v).astype(bool)
 
@@ -410,9 +410,9 @@ class SceneBelief:
 
     def samples(self, n: int | None = None) -> list[tuple[int, dict[str, np.ndarray]]]:
         """Up to n surviving particles (all when None), each {object_id: (X, Y, Z) bool grid}; [] when none."""
-        rows, _ = self._decoded()
+        rows, packed = self._decoded()
         count = rows.size if n is None else max(0, min(int(n), rows.size))
-        grids = [self._grids(j, slice(0, count)) for j in range(len(self.frames))]
+        grids = [self._grids(packed, j, slice(0, count)) for j in range(len(self.frames))]
         return [
             (int(rows[p]), {oid: grids[j][p].reshape(f.shape) for j, (oid, f) in enumerate(self._id_frames())})
             for p in range(count)
@@ -423,13 +423,15 @@ class SceneBelief:
 
     def occupancy(self) -> dict[str, np.ndarray]:
         """Per object, the mean over surviving particles of the thresholded occupancy, (X, Y, Z) float32."""
-        rows, _ = self._decoded()
+        rows, packed = self._decoded()
         out = {}
         for j, (oid, f) in enumerate(self._id_frames()):
             if rows.size == 0:
                 out[oid] = np.zeros(f.shape, dtype=np.float32)
             else:  # summed 64 particles at a time: unpacked at once, they would take P·V bytes
-                count = sum(self._grids(j, slice(s, s + 64)).sum(0, dtype=np.int64) for s in range(0, rows.size, 64))
+                count = sum(
+                    self._grids(packed, j, slice(s, s + 64)).sum(0, dtype=np.int64) for s in range(0, rows.size, 64)
+                )
                 out[oid] = (count / rows.size).astype(np.float32).reshape(f.shape)
         return out
 

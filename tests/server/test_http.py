@@ -592,13 +592,18 @@ def test_one_scenes_backlog_holds_no_slot_another_scenes_observation_could_use(l
             with server.client() as own:
                 answers[seq] = own.post("/v1/scenes/busy/observations", json=bodies.sweep(seq)).status_code
 
+        def wait_for(line: str) -> None:
+            deadline = time.monotonic() + 60
+            while line not in api.get("/metrics").text:
+                assert time.monotonic() < deadline, f"no {line!r} in 60 s"
+                time.sleep(0.02)
+
         backlog = [threading.Thread(target=send, args=(seq,)) for seq in (1, 2, 3)]
         backlog[0].start()
-        while "clasp_updates_in_progress 1.0" not in api.get("/metrics").text:
-            time.sleep(0.02)
-        for t in backlog[1:]:  # in turn, so they arrive in seq order
+        wait_for("clasp_updates_in_progress 1.0")
+        for waiting, t in enumerate(backlog[1:], 1):  # in turn, so they arrive in seq order
             t.start()
-            time.sleep(0.3)
+            wait_for(f"clasp_updates_waiting {waiting:.1f}")
         assert api.post("/v1/scenes/other/observations", json=bodies.noop(1)).status_code == 200
         applied = api.get("/v1/scenes/busy").json()["observations"]
         for t in backlog:
@@ -715,3 +720,36 @@ def test_each_object_keeps_its_own_network_over_a_restart(launch: Any, tmp_path:
     server.kill9()
     with launch(state_dir, models="aab,mug").client() as api:
         assert snapshot(api, "pair") == before
+
+
+@pytest.mark.parametrize(("slots", "max_queued", "admitted"), [(1, 0, 1), (2, 1, 3), (2, 0, 2)])
+def test_a_burst_of_observations_is_bounded_before_any_thread_starts(
+    slots: int, max_queued: int, admitted: int
+) -> None:
+    """Every one of a burst arrives before any has a thread: the bound reads the turns' own count, not the
+    limiter's (which changes only once a thread starts), or all of them got in."""
+    import anyio
+
+    from server.http import UpdateTurns
+    from shared.errors import Unavailable
+
+    async def burst() -> tuple[int, int, list[int]]:
+        seen: list[int] = []
+        turns = UpdateTurns(slots, max_queued, seen.append)
+        outcomes: list[bool] = []
+
+        async def one(i: int) -> None:
+            try:
+                await turns.run(f"s{i}", time.sleep, 0.2)
+                outcomes.append(True)
+            except Unavailable:
+                outcomes.append(False)
+
+        async with anyio.create_task_group() as group:
+            for i in range(6):
+                group.start_soon(one, i)
+        return outcomes.count(True), outcomes.count(False), seen
+
+    done, refused, seen = anyio.run(burst)
+    assert (done, refused) == (admitted, 6 - admitted) and max(seen) == admitted - min(admitted, slots)
+    assert seen[-1] == 0

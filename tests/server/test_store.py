@@ -87,6 +87,9 @@ def test_the_log_keeps_what_the_last_observations_asked_and_every_result(tmp_pat
         log = store._db.execute("SELECT scene_id, seq, request FROM observations ORDER BY scene_id, seq").fetchall()
         assert log == [("a", 1, ""), ("a", 2, ""), ("a", 4, '{"seq":4}'), ("a", 7, '{"seq":7}'), ("b", 1, '{"seq":1}')]
         assert [(o.seq, o.result) for o in store.load("a").observations] == [(1, "r1"), (2, "r2"), (4, "r4"), (7, "r7")]
+    with SceneStore(tmp_path / "k.sqlite3", keep_requests=1) as store:  # a smaller window trims what is there
+        log = store._db.execute("SELECT scene_id, seq, request FROM observations ORDER BY scene_id, seq").fetchall()
+        assert log == [("a", 1, ""), ("a", 2, ""), ("a", 4, ""), ("a", 7, '{"seq":7}'), ("b", 1, '{"seq":1}')]
 
 
 def test_failed_record_leaves_nothing(tmp_path: Path) -> None:
