@@ -71,19 +71,20 @@ class BoxWorld:
     rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
 
     @classmethod
-    def random(cls, n_objects: int = 1, seed: int = 0, resolution: int = RESOLUTION) -> BoxWorld:
-        """AAB-style boxes: sides 2…40 voxels, centred then shifted by up to ±10 voxels (clipped to the grid)."""
+    def random(
+        cls, n_objects: int = 1, seed: int = 0, resolution: int = RESOLUTION, voxel_size: float = DEFAULT_VOXEL_SIZE
+    ) -> BoxWorld:
+        """AAB-style boxes: sides 2…40 voxels, centred then shifted by up to ±10 voxels (clipped to the grid), at
+        the voxel of the network the scene will name (`ModelInfo.voxel_size`)."""
         rng = np.random.default_rng(seed)
         objects = []
-        extent = resolution * DEFAULT_VOXEL_SIZE
+        extent = resolution * voxel_size
         for i in range(n_objects):
             side = rng.integers(MIN_SIDE, MAX_SIDE + 1, size=3)
             shift = rng.integers(-10, 11, size=3)
             lo = np.clip(resolution // 2 - side // 2 + shift, 0, resolution - side)
             hi = lo + side
-            frame = Frame(
-                origin=(0.5, i * (extent + 0.05), 0.0), voxel_size=DEFAULT_VOXEL_SIZE, shape=(resolution,) * 3
-            )
+            frame = Frame(origin=(0.5, i * (extent + 0.05), 0.0), voxel_size=voxel_size, shape=(resolution,) * 3)
             objects.append(BoxObject(f"box{i}", frame, tuple(int(v) for v in lo), tuple(int(v) for v in hi)))
         return cls(objects, np.random.default_rng(seed + 1))
 

@@ -105,14 +105,7 @@ def service_bench(
     from client.local_server import ServerProcess
 
     say = progress or (lambda _msg: None)
-    world = BoxWorld.random(seed=0)
-    lik_body, ig_body = _bodies(world, candidates, waypoints)
     scene = "bench"
-    calls: dict[str, Callable[[Any], Any]] = {
-        "samples": lambda c: c.samples(scene, n=10),
-        "likelihood": lambda c: c.likelihood(scene, lik_body),
-        "information_gain": lambda c: c.information_gain(scene, ig_body),
-    }
     results = []
     say("starting the server …")
     env = {k: v for k, v in os.environ.items() if k != "CLASP_API_TOKEN"}
@@ -125,6 +118,14 @@ def service_bench(
         http_clients = [BeliefClient(server.http_url, timeout=120.0) for _ in range(most)]
         zenoh_client = ZenohBeliefClient(connect=[server.zenoh_endpoint], timeout=120.0)
         try:
+            voxel = {m.name: m.voxel_size for m in http_clients[0].models()}[model]  # 0.7 cm for the fine mugs
+            world = BoxWorld.random(seed=0, voxel_size=voxel)
+            lik_body, ig_body = _bodies(world, candidates, waypoints)
+            calls: dict[str, Callable[[Any], Any]] = {
+                "samples": lambda c: c.samples(scene, n=10),
+                "likelihood": lambda c: c.likelihood(scene, lik_body),
+                "information_gain": lambda c: c.information_gain(scene, ig_body),
+            }
             http_clients[0].create_scene(world.create_body(scene, model=model, particles=particles, seed=0))
             for query in QUERIES:
                 for n_clients in concurrency:

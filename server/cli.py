@@ -20,7 +20,9 @@ app.add_typer(bench_app, name="bench")
 
 
 DEVICE_OPTION = typer.Option("cpu", help="torch device: cpu, cuda[:N], or auto (cuda when a GPU is visible).")
-THREADS_OPTION = typer.Option(1, help="torch intra-op threads (0: torch's default; 1 resists a shared, busy CPU).")
+THREADS_OPTION = typer.Option(
+    1, min=0, help="torch intra-op threads (0: torch's default; 1 resists a shared, busy CPU)."
+)
 
 
 @contextmanager
@@ -126,7 +128,7 @@ def serve(
 
 @app.command()
 def train(
-    dataset: str = typer.Option("aab", help="aab | mug"),
+    dataset: str = typer.Option(None, help="aab | mug (default aab; with --eval-only, the model's own)"),
     network: str = typer.Option("pssnet", help="pssnet | vae_gan"),
     config: str = typer.Option(
         "cpu",
@@ -141,8 +143,10 @@ def train(
         help="metres per voxel the shapes are rasterised at (mug only: its sizes are drawn in cm; the model's JSON"
         " keeps it). The sensor noise stays 2 voxels",
     ),
-    minutes: float = typer.Option(None, help="wall-clock budget; the learning-rate schedule follows elapsed time"),
-    steps: int = typer.Option(None, help="step budget instead of --minutes"),
+    minutes: float = typer.Option(
+        None, min=0.01, help="wall-clock budget; the learning-rate schedule follows elapsed time"
+    ),
+    steps: int = typer.Option(None, min=1, help="step budget instead of --minutes"),
     output: str = typer.Option(None, help="directory for <name>.safetensors + .json (default: server/weights)"),
     runs: str = typer.Option("runs", help="checkpoints go to <runs>/<name>/"),
     resume: bool = typer.Option(False, help="continue from <runs>/<name>/checkpoint.* with the same schedule"),
@@ -151,16 +155,16 @@ def train(
         help="start from a trained model's weights, e.g. server/weights/mug.safetensors (same --network and"
         " --config; new Adam state and schedule; its projection settings carry over)",
     ),
-    batch_size: int = typer.Option(16),
+    batch_size: int = typer.Option(16, min=1, help="shapes per step"),
     lr: float = typer.Option(None, help="peak learning rate (default 2e-3 PSSNet, 1e-4 VAE_GAN generator)"),
-    seed: int = typer.Option(0, min=0),
-    threads: int = typer.Option(1, help="torch CPU threads"),
+    seed: int = typer.Option(0, min=0, help="weights, data and noise: the same seed trains the same weights"),
+    threads: int = typer.Option(1, min=1, help="torch CPU threads"),
     bf16: bool = typer.Option(
         None,
         "--bf16/--no-bf16",
         help="bf16 autocast (default: only where the CPU computes bf16 in hardware; emulated, it is ~15x slower)",
     ),
-    eval_shapes: int = typer.Option(1000, help="held-out shapes evaluated at the end (noise on, fixed seed)"),
+    eval_shapes: int = typer.Option(1000, min=1, help="held-out shapes evaluated at the end (noise on, fixed seed)"),
     eval_only: bool = typer.Option(False, help="only recompute the held-out figures of <output>/<name> into its JSON"),
     force: bool = typer.Option(False, "--force", help="replace an existing <output>/<name> (a shipped model, say)"),
 ) -> None:
@@ -171,10 +175,14 @@ def train(
     from server.train import train as run_training
 
     if eval_only:
-        out = name or (dataset if network == "pssnet" else f"{dataset}_{network}")
-        doc = evaluate_saved(out, dataset, output or TrainArgs().output, n=eval_shapes)
+        out = name or (dataset or "aab") + ("" if network == "pssnet" else f"_{network}")
+        with one_line_errors("clasp train"):  # no such model, or a --dataset other than its own
+            doc = evaluate_saved(out, dataset, output or TrainArgs().output, n=eval_shapes)
         typer.echo(json.dumps(doc["metrics"], indent=2))
         return
+    dataset = dataset or "aab"
+    if not 0 < voxel_size < 1:
+        raise typer.BadParameter(f"{voxel_size}: metres per voxel, above 0 and below 1", param_hint="--voxel-size")
     if (minutes is None) == (steps is None):
         raise typer.BadParameter("give exactly one of --minutes or --steps")
     from server.data import DATASETS
@@ -213,6 +221,11 @@ def train(
     target = Path(args.output) / f"{args.name}.safetensors"
     if target.exists() and not force:  # refused before training, not found out after an hour of it
         raise typer.BadParameter(f"{target} exists; give another --name or --output, or --force to replace it")
+    checkpoint = Path(runs) / args.name / "checkpoint.json"
+    if resume and not checkpoint.exists():
+        raise typer.BadParameter(f"no checkpoint {checkpoint} to resume (check --name and --runs)")
+    if checkpoint.exists() and not (resume or force):
+        raise typer.BadParameter(f"{checkpoint} holds a run: --resume to go on with it, or --force to start over")
     with one_line_errors("clasp train"):  # what the arguments ask cannot be done (--init, --resume, a voxel for aab)
         doc = run_training(args)
     typer.echo(f"wrote {args.output}/{args.name}.safetensors ({doc['steps']} steps, {doc['train_minutes']} min)")
@@ -231,7 +244,8 @@ def models(
     d = Path(weights_dir) if weights_dir else None
     if d is not None and not d.is_dir():
         raise typer.BadParameter(f"{d} is not a directory", param_hint="--weights-dir")
-    rows = [load_model(n, d).summary() for n in shipped_models(d)]
+    with one_line_errors("clasp models"):  # an unreadable model names its file
+        rows = [load_model(n, d).summary() for n in shipped_models(d)]
     if json_output:
         typer.echo(json.dumps(rows, indent=2))
         return
@@ -527,7 +541,7 @@ def projection(
     seed: int = typer.Option(0, min=0, help="Seed of the initial belief (the same for both backends)."),
     device: str = DEVICE_OPTION,
     threads: int = typer.Option(
-        1, help="torch intra-op threads for both backends (0: torch's default; 1 resists a shared, busy CPU)."
+        1, min=0, help="torch intra-op threads for both backends (0: torch's default; 1 resists a shared, busy CPU)."
     ),
     repeats: int = typer.Option(5, min=1, help="Batched runs, of which the median counts (the reference runs once)."),
 ) -> None:
@@ -551,7 +565,7 @@ def decode(
     repeats: int = typer.Option(3, min=1, help="Timed repeats of each path; the median is reported."),
     seed: int = typer.Option(0, min=0, help="Seed of the particles."),
     device: str = DEVICE_OPTION,
-    threads: int = typer.Option(1, help="torch intra-op threads (0: torch's default)."),
+    threads: int = typer.Option(1, min=0, help="torch intra-op threads (0: torch's default)."),
 ) -> None:
     """Time a projection step's decode: the sparse decode of the constrained voxels against the dense one.
 
@@ -625,7 +639,7 @@ def service(
     model: str = typer.Option("tiny", help="Model the bench scene uses (tiny needs no trained weights)."),
     particles: int = typer.Option(20, min=1, help="Particles of the bench scene."),
     requests: int = typer.Option(20, min=1, help="Timed requests per client in each cell."),
-    concurrency: list[int] = typer.Option([1, 16], help="Concurrent clients, repeatable."),
+    concurrency: list[int] = typer.Option([1, 16], min=1, help="Concurrent clients, repeatable."),
     torch_threads: int | None = typer.Option(None, help="torch threads of the server under test."),
     device: str = DEVICE_OPTION,
 ) -> None:

@@ -8,6 +8,7 @@ Weights are stored as float16 to keep files a few MB; they are loaded as float32
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -152,6 +153,7 @@ def save_model(
     weights, sidecar = directory / f"{name}.safetensors", directory / f"{name}.json"
     tmp = weights.with_suffix(".tmp")
     save_file(tensors, str(tmp), metadata={"name": name, "network": network})
+    readable_as_umask_allows(tmp)
     tmp.replace(weights)
     doc = {
         "name": name,
@@ -165,6 +167,14 @@ def save_model(
     }
     write_json(sidecar, doc)
     return weights, sidecar
+
+
+def readable_as_umask_allows(path: Path) -> None:
+    """safetensors writes its files 0600 whatever the umask; a model is for other users to serve too (the
+    container's server runs as its own user), as every other file written here is."""
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(path, 0o666 & ~mask)
 
 
 def write_json(path: Path, doc: dict) -> None:

@@ -25,7 +25,16 @@ from safetensors.torch import load_file, save_file
 from torch import Tensor
 
 from server.data import ShapeBatch, get_dataset
-from server.models import WEIGHTS_DIR, ShapeModel, build_net, inference_net, load_model, save_model, write_json
+from server.models import (
+    WEIGHTS_DIR,
+    ShapeModel,
+    build_net,
+    inference_net,
+    load_model,
+    readable_as_umask_allows,
+    save_model,
+    write_json,
+)
 
 EVAL_SEED = 1_000_003  # held-out stream: disjoint from every training seed used here
 
@@ -57,12 +66,25 @@ class TrainArgs:
     extra: dict = field(default_factory=dict)
 
 
+def _check_writable(directory: Path) -> None:
+    directory.mkdir(parents=True, exist_ok=True)
+    probe = directory / ".clasp-write-check"
+    probe.write_bytes(b"")
+    probe.unlink()
+
+
 def git_commit() -> str:
+    """This checkout's commit (+dirty with uncommitted changes), whatever directory the command runs in."""
+    root = Path(__file__).resolve().parents[1]
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
-        return out.stdout.strip() or "unknown"
+        run = [subprocess.run(["git", *a], cwd=root, capture_output=True, text=True, timeout=5) for a in _GIT]
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+    commit, status = (r.stdout.strip() for r in run)
+    return (commit + ("+dirty" if status else "")) if commit else "unknown"
+
+
+_GIT = (("rev-parse", "HEAD"), ("status", "--porcelain", "--untracked-files=no"))
 
 
 def native_bf16() -> bool:
@@ -112,6 +134,7 @@ def save_checkpoint(run: Path, net: torch.nn.Module, opts: dict[str, torch.optim
     info = {**info, "critic_steps": getattr(net, "critic_steps", None)}  # VAE_GAN: which steps carry the penalty
     tmp = run / "checkpoint.safetensors.tmp"
     save_file(tensors, str(tmp))
+    readable_as_umask_allows(tmp)
     tmp.replace(run / "checkpoint.safetensors")
     tmpj = run / "checkpoint.json.tmp"
     tmpj.write_text(json.dumps(info, indent=2))
@@ -195,7 +218,10 @@ def evaluate(
     data = get_dataset(dataset, seed=seed, noise=True, resolution=model.resolution, voxel_size=model.voxel_size)
     gen = torch.Generator().manual_seed(seed)
     parts: dict[str, list[Tensor]] = {}
-    for i in range(0, n, batch_size):
+    from tqdm import tqdm
+
+    # minutes of work after the training's own bar: its own bar, on a terminal only (disable=None)
+    for i in tqdm(range(0, n, batch_size), desc=f"held-out {dataset}", unit="batch", leave=False, disable=None):
         out = evaluate_batch(model, data.batch(i // batch_size, min(batch_size, n - i)), samples, gen)
         for k, v in out.items():
             parts.setdefault(k, []).append(v)
@@ -259,6 +285,10 @@ def train(args: TrainArgs) -> dict:
     """Run (or resume) one training job to its budget, then evaluate and write the model. Returns the JSON doc."""
     if (args.minutes is None) == (args.steps is None):
         raise ValueError("give exactly one of minutes or steps")
+    if not (args.steps is None or args.steps >= 1) or not (args.minutes is None or 0 < args.minutes < math.inf):
+        raise ValueError(f"a budget above 0: steps {args.steps}, minutes {args.minutes}")
+    for directory in (Path(args.output), Path(args.runs) / args.name):  # found now, not after the training
+        _check_writable(directory)
     commit = git_commit()  # the code that starts the run: a long run outlives the checkout's HEAD
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -421,10 +451,19 @@ def evaluate_mug_handles(model: ShapeModel, n: int = 400, samples: int = 10, see
     }
 
 
-def evaluate_saved(name: str, dataset: str, output: str | Path = WEIGHTS_DIR, n: int = 1000, samples: int = 10) -> dict:
+def evaluate_saved(
+    name: str, dataset: str | None, output: str | Path = WEIGHTS_DIR, n: int = 1000, samples: int = 10
+) -> dict:
     """Measure a written model's held-out figures (with ≥ 100 mugs, the mesh mug and handle ones too) and write
-    them into its JSON in place of what it held."""
+    them into its JSON in place of what it held: on the dataset it was trained on (its JSON's), which `dataset`,
+    when given, must be (a mug network scored on boxes would replace its figures with meaningless ones)."""
     model = load_model(name, Path(output))
+    own = model.meta.get("dataset")
+    if dataset is not None and own is not None and dataset != own:
+        raise ValueError(f"model {name!r} was trained on {own}, not {dataset}")
+    dataset = dataset or own
+    if dataset is None:
+        raise ValueError(f"model {name!r}: its JSON names no dataset; give --dataset")
     t0 = time.monotonic()
     metrics = evaluate(model, dataset, n=n, samples=samples)
     if dataset == "mug" and n >= 100:  # the mesh mug and handle figures mean little beside a smoke test's few shapes

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -153,6 +154,36 @@ def test_cli_train(tmp_path) -> None:
     assert again.exit_code == 2 and "--force" in again.output and (out / "c.safetensors").read_bytes() == shipped
     replaced = CliRunner().invoke(app, [*argv, "--seed", "1", "--force"])
     assert replaced.exit_code == 0 and (out / "c.safetensors").read_bytes() != shipped
+    # the run's checkpoint is not replaced unasked, nor a mistyped name resumed from scratch
+    (out / "c.safetensors").unlink()
+    kept = CliRunner().invoke(app, argv)
+    assert kept.exit_code == 2 and "--resume to go on with it, or --force" in " ".join(kept.output.split())
+    nothing = CliRunner().invoke(app, [*argv[:6], "typo", *argv[7:], "--resume"])
+    assert nothing.exit_code == 2 and "no checkpoint" in nothing.output
+    # --eval-only scores a model on its own dataset, and refuses another
+    wrong = CliRunner().invoke(app, ["train", "--eval-only", "--name", "c16", "--dataset", "mug", "--output", str(out)])
+    assert wrong.exit_code == 2 and wrong.output == "clasp train: model 'c16' was trained on aab, not mug\n"
+
+
+def test_written_files_are_readable_as_the_umask_allows_and_name_this_checkout(tmp_path, monkeypatch) -> None:
+    """safetensors writes 0600: a model trained for a container's server (its own user) could not be read there.
+    The commit is this checkout's, wherever the command runs."""
+    import os
+    import subprocess
+
+    from server.train import git_commit
+
+    old = os.umask(0o022)
+    try:
+        train(tiny_args(tmp_path, name="u", steps=1))
+    finally:
+        os.umask(old)
+    assert (tmp_path / "w" / "u.safetensors").stat().st_mode & 0o777 == 0o644
+    assert (tmp_path / "runs" / "u" / "checkpoint.safetensors").stat().st_mode & 0o777 == 0o644
+    monkeypatch.chdir(tmp_path)
+    here = Path(__file__).resolve().parent
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True).stdout.strip()
+    assert git_commit().removesuffix("+dirty") == head
 
 
 def test_schedule_warms_up_then_decays() -> None:
