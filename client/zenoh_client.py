@@ -345,7 +345,9 @@ class ZenohBeliefClient:
         error from the server that holds the scene).
         """
         querier = self._querier(key)
-        if not _wait_until(lambda: querier.matching_status.matching, self._discovery):
+        with self._zenoh_errors():
+            matched = _wait_until(lambda: querier.matching_status.matching, self._discovery)
+        if not matched:
             raise TransportError(f"{call.name}: no server answers {key} (waited {self._discovery:g} s)")
         started = time.monotonic()
         not_found: ClaspError | None = None
@@ -449,7 +451,9 @@ class ZenohBeliefClient:
         deadline = time.monotonic() + (self._discovery if wait else 0.0)
         while True:
             found = []
-            for reply in self._session.liveliness().get(keys.all_servers_key(self._prefix), timeout=1.0):
+            with self._zenoh_errors():
+                replies = list(self._session.liveliness().get(keys.all_servers_key(self._prefix), timeout=1.0))
+            for reply in replies:
                 if reply.ok is not None:
                     found.append(keys.parse_server_token_key(str(reply.ok.key_expr), self._prefix))
             if found or time.monotonic() >= deadline:
@@ -477,7 +481,9 @@ class ZenohBeliefClient:
                 self._publishers[key] = publisher
                 _evict(self._publishers)
             self._publishers.move_to_end(key)
-        if not _wait_until(lambda: publisher.matching_status.matching, self._discovery):
+        with self._zenoh_errors():
+            matched = _wait_until(lambda: publisher.matching_status.matching, self._discovery)
+        if not matched:
             raise TransportError(f"no server subscribes to {key} (waited {self._discovery:g} s)")
         with self._zenoh_errors():
             publisher.put(model.model_dump_json(by_alias=True, exclude_none=True))
@@ -507,7 +513,8 @@ class ZenohBeliefClient:
 
         with self._lock:
             self._refuse_if_closed()
-        return BeliefSubscription(self._session.declare_subscriber(key, on_sample))
+        with self._zenoh_errors():
+            return BeliefSubscription(self._session.declare_subscriber(key, on_sample))
 
     def watch(self, scene_id: str) -> None:
         """Start remembering the scene's beliefs and rejections (idempotent); wait_for_belief reads them."""

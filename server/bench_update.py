@@ -74,7 +74,7 @@ def reference_queries(belief, scene) -> dict[str, Any]:
     from server.belief.decode import occupied
     from server.belief.metrics import GridTarget, chamfer_scene, points_on_lattice
 
-    rows, _ = belief._decoded()
+    rows, packed = belief._decoded()
     z = torch.as_tensor(belief._state.latents[0, rows], device=belief.device)
     t0 = time.perf_counter()
     with torch.no_grad():
@@ -91,7 +91,7 @@ def reference_queries(belief, scene) -> dict[str, Any]:
     t3 = time.perf_counter()
     ref_cds = []
     for p in range(rows.size):
-        parts = [(belief._grids(j, [p])[0].reshape(f.shape), f) for j, f in enumerate(frames)]
+        parts = [(belief._grids(packed, j, [p])[0].reshape(f.shape), f) for j, f in enumerate(frames)]
         ref_cds.append(chamfer_scene(parts, targets))
     t4 = time.perf_counter()
     a, b = np.asarray(cds), np.asarray(ref_cds)

@@ -69,7 +69,7 @@ class Settings(BaseSettings):
         ge=1,
         description="particle-steps (a particle's decode in a projection step or a resample-move) one update may"
         " take; past it the update stops, nothing applied (too_large_request). The evaluation's largest update"
-        " took 29,356 (multi, 100 particles)",
+        " took 29,929 (multi, 100 particles)",
     )
     decode_cache_bytes: int = Field(
         2 * 1024**3,

@@ -98,8 +98,9 @@ class SceneStore:
         self._db.execute(f"PRAGMA user_version={_SCHEMA_VERSION}")
         if keep_requests is not None:  # a log written before, or under a larger setting: trimmed once, here
             self._db.execute(
-                "UPDATE observations SET request = '' WHERE request != '' AND seq <= (SELECT o.seq FROM observations o"
-                " WHERE o.scene_id = observations.scene_id ORDER BY o.seq DESC LIMIT 1 OFFSET ?)",
+                "UPDATE observations SET request = '' WHERE rowid IN (SELECT rowid FROM (SELECT rowid, request,"
+                " ROW_NUMBER() OVER (PARTITION BY scene_id ORDER BY seq DESC) AS newer FROM observations)"
+                " WHERE newer > ? AND request != '')",
                 (keep_requests,),
             )
 

@@ -219,6 +219,7 @@ def _rejuvenate(ctx: Context, st: BeliefState) -> None:
         spread = math.sqrt(1.0 - s.rejuvenate_rho**2)
         problem = ctx.problem(st, j, rows)
         satisfies = Satisfaction(model, problem, s)
+        ctx.spend(rows.size)
         ok = satisfies(ctx.latents(st, j, rows))  # the first call also sets its screen from the satisfying particles
         rows, at = rows[ok], torch.as_tensor(np.flatnonzero(ok), device=ctx.device)
         mean, sigma = st.prior_mean[j], np.exp(0.5 * st.prior_logvar[j])
@@ -243,6 +244,7 @@ def particle_grids(ctx: Context, st: BeliefState, j: int, rows: np.ndarray, chun
     free = ctx.objects[j].robot_free.ravel()
     for s in range(0, rows.size, chunk):
         r = rows[s : s + chunk]
+        ctx.spend(r.size)  # rejection, soft rejection and direct edit decode here, each update, for every contact
         with torch.no_grad():
             w = torch.sigmoid(ctx.models[j].decode(ctx.latents(st, j, r)).reshape(r.size, -1)).cpu().numpy()
         for b, i in enumerate(r):

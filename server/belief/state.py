@@ -83,9 +83,10 @@ class Context:
             raise WorkLimitExceeded(self.max_work)
 
     def projected(self, steps: np.ndarray) -> None:
-        """One projection's Adam steps per particle: kept for the update's figures, and spent."""
+        """One projection's Adam steps per particle: kept for the update's figures, and spent with the check
+        before the first step (a particle that already satisfies still decodes once)."""
         self.steps.extend(int(x) for x in steps)
-        self.spend(int(np.sum(steps)))
+        self.spend(int(np.sum(steps)) + len(steps))
 
     _free: dict[int, np.ndarray] = field(default_factory=dict)
     _chs: dict[int, list[np.ndarray]] = field(default_factory=dict)

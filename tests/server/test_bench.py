@@ -54,7 +54,8 @@ def test_peak_sgemm_is_a_rate() -> None:
 
 
 def test_update_bench_medians_and_memory() -> None:
-    r = update_bench("tiny", particles=4, objects=2, repeats=3, threads=1)
+    r = update_bench("tiny", particles=20, objects=2, repeats=3, threads=1)
+    assert r["kept"] > 0, "the reference Chamfer loop runs only over kept particles"
     assert len(r["update_all_s"]) == 3 and r["update_s"] > 0
     assert r["first_query_s"] > 0 and r["likelihood_s"] > 0
     mem = r["resident"]

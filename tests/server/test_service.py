@@ -92,6 +92,10 @@ class FakeBelief:
     count_lock = threading.Lock()
 
     def update(self, free: list, contacts: list, true_contacts: Any, *, max_work: int | None = None) -> dict:
+        if max_work is not None and 100 * len(contacts) > max_work:  # the fake's work: 100 particle-steps a contact
+            from server.belief import WorkLimitExceeded
+
+            raise WorkLimitExceeded(max_work)
         with FakeBelief.count_lock:
             FakeBelief.running += 1
             FakeBelief.most_running = max(FakeBelief.most_running, FakeBelief.running)
@@ -347,6 +351,18 @@ def test_a_scene_holds_at_most_max_contacts(make, monkeypatch: pytest.MonkeyPatc
     assert svc.get_scene("s1") == before  # nothing applied, and the seq is still free
     assert svc.observe("s1", Observation(seq=2, contacts=[touch])).seq == 2
     assert svc.get_scene("s1").contacts == 3
+
+
+def test_an_update_past_the_work_bound_is_refused_and_leaves_its_seq_free(make) -> None:
+    svc = make(max_update_work=150)
+    svc.create_scene(_create())
+    touch = PointSet(points=[(0.0, 0.0, 0.0)])
+    before = svc.get_scene("s1")
+    with pytest.raises(InvalidInput, match="passed 150 particle-steps") as err:
+        svc.observe("s1", Observation(seq=1, contacts=[touch, touch]))
+    assert err.value.code == "too_large_request" and err.value.detail == {"limit": 150}
+    assert svc.get_scene("s1") == before
+    assert svc.observe("s1", Observation(seq=1, contacts=[touch])).belief_version == 1
 
 
 def test_store_failure_is_not_acknowledged(make, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -150,19 +150,22 @@ def test_direct_edit_without_true_contacts_adds_the_likeliest_chs_voxel() -> Non
 
 
 def test_an_update_past_its_work_bound_stops_and_applies_nothing() -> None:
-    """Every projection counts, replenishment's refill rounds too: two steps for 8 particles is CLASP's whole
-    update here (every projection fails), and the refills of clasp_replenish go past it."""
+    """Every projection counts, replenishment's refill rounds too: the check before the first step and two steps,
+    for 8 particles, is CLASP's whole update here (every projection fails), and clasp_replenish's refills pass it."""
     from server.belief import WorkLimitExceeded
 
     tight = make_settings(SETTINGS, max_steps=2)
-    assert scene("clasp", settings=tight).update([FAR_FREE], [FAR_CONTACT], max_work=16).particles_after == 0
+    assert scene("clasp", settings=tight).update([FAR_FREE], [FAR_CONTACT], max_work=24).particles_after == 0
     s = scene("clasp_replenish", settings=tight)
     latents, rng = s._state.latents.copy(), s.rng.bit_generator.state
-    with pytest.raises(WorkLimitExceeded, match="passed 16 particle-steps"):
-        s.update([FAR_FREE], [FAR_CONTACT], max_work=16)
+    with pytest.raises(WorkLimitExceeded, match="passed 24 particle-steps"):
+        s.update([FAR_FREE], [FAR_CONTACT], max_work=24)
     assert (s.version, s.contacts, s.rng.bit_generator.state) == (0, 0, rng)
     assert np.array_equal(s._state.latents, latents)
     assert s.update([FAR_FREE], [FAR_CONTACT]).particles_before == 8  # unbounded, the same update runs
+    for method in ("direct_edit", "soft_rejection", "rejection"):  # their decodes count as well
+        with pytest.raises(WorkLimitExceeded):
+            scene(method).update([FAR_FREE], [FAR_CONTACT], max_work=1)
 
 
 def test_replenish_keeps_the_belief_size() -> None:
