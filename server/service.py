@@ -512,8 +512,8 @@ class BeliefService:
         how = sorted(set(fields) & _HOW_FIELDS)
         if how:
             raise InvalidInput(
-                f"projection {', '.join(how)}: how this server computes an update (the result is the same), and what"
-                " bounds its memory and time, is the server's to choose, not a scene's",
+                f"projection {', '.join(how)}: how this server computes an update (the same result, to float"
+                " rounding), and what bounds its memory and time, is the server's to choose, not a scene's",
                 code="invalid_request",
             )
         engine = _engine()
