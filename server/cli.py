@@ -608,9 +608,11 @@ def scaling(
     ),
     json_out: bool = typer.Option(False, "--json", help="Print the figures as one JSON object."),
     model: str = typer.Option("aab", help="Shipped model of the particle and object rows."),
-    particles: list[int] = typer.Option([10, 100, 1000], help="Particle counts, repeatable (1000 takes ~a minute)."),
+    particles: list[int] = typer.Option(
+        [10, 100, 1000], min=1, help="Particle counts, repeatable (1000 takes ~a minute)."
+    ),
     resolution: list[int] = typer.Option([32, 64], help="Grid sides, repeatable (untrained builds of the cpu config)."),
-    objects: list[int] = typer.Option([1, 2, 4], help="Object counts, repeatable."),
+    objects: list[int] = typer.Option([1, 2, 4], min=1, help="Object counts, repeatable."),
     seed: int = typer.Option(0, min=0, help="Seed of every initial belief."),
     device: str = DEVICE_OPTION,
     threads: int = THREADS_OPTION,
