@@ -526,7 +526,9 @@ def test_update_runs_off_the_event_loop(api: httpx.Client, bodies: Any) -> None:
     during = 0  # rounds of reads that all answered while the update was still running
     while t.is_alive() and during < 20:
         seen = api.get("/v1/scenes/slow")
-        assert seen.status_code == 200 and seen.json()["observations"] == 0  # the current belief, not a wait
+        assert seen.status_code == 200
+        if seen.json()["observations"] == 1:  # applied (its answer on the way to the thread): no longer "during"
+            break
         for path in ("/healthz", "/metrics", "/v1/scenes/other_scene"):
             assert api.get(path).status_code == 200
         during += t.is_alive()
