@@ -105,7 +105,7 @@ class _Scene:
     results: dict[int, str] = field(default_factory=dict)  # applied seq -> stored result JSON
     update_lock: threading.Lock = field(default_factory=threading.Lock)
     lock: threading.RLock = field(default_factory=threading.RLock)
-    deleted: bool = False
+    deleted: bool = False  # deleted or withdrawn: an observation that waited for its turn must not apply to it
     last_seq: int | None = None
 
     def __post_init__(self) -> None:
@@ -289,8 +289,10 @@ class BeliefService:
         """Stop serving a restored scene, keeping it stored: answered 503 scene_unavailable with `reason`, and
         deleted only when asked (server/peers.py: another server took its id while this one was down)."""
         with self._lock:
-            if self._scenes.pop(scene_id, None) is None:
+            scene = self._scenes.pop(scene_id, None)
+            if scene is None:
                 return
+            scene.deleted = True  # an update already running finishes, stored with this copy; none starts after
             self._unavailable[scene_id] = reason
             count = len(self._scenes)
         log.error("scene %s not served: %s", scene_id, reason)
@@ -324,7 +326,8 @@ class BeliefService:
         scene = self._scene(scene_id)
         with scene.update_lock:
             if scene.deleted:
-                raise SceneNotFound(f"no scene {scene_id!r}")
+                with self._lock:
+                    raise self._missing(scene_id, self._unavailable.get(scene_id))
             stored = scene.results.get(obs.seq)
             if stored is not None:
                 self._count_rejected("repeat")
@@ -537,9 +540,13 @@ class BeliefService:
             reason = self._unavailable.get(scene_id)
         if scene is not None:
             return scene
-        if reason is not None:
-            raise Unavailable(f"scene {scene_id!r} is stored but not loaded: {reason}", code="scene_unavailable")
-        raise SceneNotFound(f"no scene {scene_id!r}")
+        raise self._missing(scene_id, reason)
+
+    @staticmethod
+    def _missing(scene_id: str, unavailable: str | None) -> ClaspError:
+        if unavailable is not None:
+            return Unavailable(f"scene {scene_id!r} is stored but not loaded: {unavailable}", code="scene_unavailable")
+        return SceneNotFound(f"no scene {scene_id!r}")
 
     def _check_free(self, scene_id: str) -> None:
         """Under `_lock`: the id is not taken and there is room for one more scene."""

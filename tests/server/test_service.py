@@ -497,6 +497,39 @@ def test_updates_of_one_scene_do_not_block_others(make) -> None:
     assert svc.get_scene("a").observations == 1
 
 
+def test_an_observation_waiting_on_a_withdrawn_copy_is_refused_not_applied(make) -> None:
+    """A withdrawn copy's id belongs to another server: the update already running finishes (stored with the copy),
+    but one that queued behind it used to be applied to the copy too, and acknowledged."""
+    svc = make()
+    svc.create_scene(_create("a"))
+    FakeBelief.gate.clear()
+    outcomes: dict[int, object] = {}
+
+    def observe(seq: int) -> None:
+        try:
+            outcomes[seq] = svc.observe("a", _obs(seq))
+        except Exception as exc:
+            outcomes[seq] = exc
+
+    running = threading.Thread(target=observe, args=(1,))
+    running.start()
+    time.sleep(0.1)
+    queued = threading.Thread(target=observe, args=(2,))
+    queued.start()
+    time.sleep(0.1)
+    try:
+        svc.withdraw("a", "another server took its id")
+    finally:
+        FakeBelief.gate.set()
+        running.join(5)
+        queued.join(5)
+    assert isinstance(outcomes[1], ObservationResult)
+    assert isinstance(outcomes[2], Unavailable) and outcomes[2].code == "scene_unavailable"
+    assert svc.unserved_ids() == ["a"]
+    with pytest.raises(Unavailable):
+        svc.get_scene("a")
+
+
 def test_depth_image_creation_builds_frames_around_each_label(make) -> None:
     svc = make()
     h = w = 16
