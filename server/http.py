@@ -237,6 +237,8 @@ async def _on_request_validation(request: Request, exc: Exception) -> JSONRespon
         # FastAPI hands over the raw bytes when the Content-Type is not JSON: say which of the two is wrong
         try:
             json.loads(exc.body)
+        except RecursionError:  # as pydantic's parser says of the same body sent as JSON
+            return _error_response(InvalidInput("malformed JSON: nested too deeply", code="invalid_json"))
         except ValueError as err:
             return _error_response(InvalidInput(f"malformed JSON: {err}", code="invalid_json"))
         return _error_response(InvalidInput("send the body as Content-Type: application/json", code="invalid_request"))

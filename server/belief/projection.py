@@ -88,13 +88,17 @@ class ProjectionSettings:
             raise ValueError(f"box_grad_tau is a width in voxels in [0, 64], got {self.box_grad_tau}")
         # a client's overrides reach here (scene creation): a value that would break every later update is refused
         if not (
-            math.isfinite(self.lr) and self.lr > 0 and self.eps > 0 and 0 <= self.beta1 < 1 and 0 <= self.beta2 < 1
+            all(map(math.isfinite, (self.lr, self.eps)))
+            and self.lr > 0
+            and self.eps > 0
+            and 0 <= self.beta1 < 1
+            and 0 <= self.beta2 < 1
         ):
             raise ValueError("lr and eps must be finite and > 0, beta1 and beta2 in [0, 1)")
         if self.max_steps < 0 or self.chunk < 1 or self.active_refresh < 1:
             raise ValueError("max_steps must be ≥ 0, chunk and active_refresh ≥ 1")
-        if not (0.0 < self.hinge_quantile < 1.0 and self.alpha >= 0 and self.hinge_weight >= 0):
-            raise ValueError("hinge_quantile is in (0, 1); alpha and hinge_weight are ≥ 0")
+        if not (0.0 < self.hinge_quantile < 1.0 and 0 <= self.alpha < math.inf and 0 <= self.hinge_weight < math.inf):
+            raise ValueError("hinge_quantile is in (0, 1); alpha and hinge_weight are finite and ≥ 0")
         if not math.isfinite(self.active_margin):
             raise ValueError("active_margin is a finite logit margin")
 

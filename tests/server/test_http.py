@@ -120,6 +120,14 @@ ROWS: list[tuple[str, str, str, Any, int, str]] = [
         422,
         "invalid_json",
     ),
+    (
+        "deeply_nested_json_text_type",  # json.loads raised RecursionError in the handler: a 500 and a reset
+        "POST",
+        OBS,
+        {"content": b"[" * 100_000, "headers": {"content-type": "text/plain"}},
+        422,
+        "invalid_json",
+    ),
     ("body_not_an_object", "POST", OBS, {"json": [1, 2, 3]}, 422, "invalid_request"),
     ("empty_body", "POST", OBS, {}, 422, "invalid_request"),
     ("unknown_field", "POST", OBS, {"json": {"seq": 9, "junk": 1}}, 422, "invalid_request"),

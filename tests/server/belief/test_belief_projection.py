@@ -185,6 +185,9 @@ def test_settings_come_from_the_model() -> None:
         {"hinge_quantile": 2.0},
         {"max_steps": -1},
         {"alpha": -1.0},
+        {"alpha": float("inf")},  # JSON's 1e999: the summary showed null and projections failed
+        {"hinge_weight": float("inf")},
+        {"eps": float("inf")},  # every Adam step 0
         {"active_margin": float("inf")},
         {"max_steps": 1.5},
         {"max_steps": "2"},
