@@ -90,9 +90,12 @@ def checks(results: Results, info: dict) -> list[Check]:
                     fig += f", {closest} {_cm(results.pooled(s, closest, 2).mean())} cm"
                 out.append(Check(lowest, s, fig, ok))
         if "ood" in present:
-            a, b = _mean(results, s, "ood", 0), _mean(results, s, "ood", FINAL)
-            ok = None if a is None or b is None else b > a
-            out.append(Check("OOD is worse than vision alone (final vs obs 0)", s, f"{_cm(a)} → {_cm(b)} cm", ok))
+            course = paired(results.cell(s, "ood", FINAL), results.cell(s, "ood", 0))
+            ok = None if course is None else course.a > course.b
+            fig = f"{_cm(_mean(results, s, 'ood', 0))} → {_cm(_mean(results, s, 'ood', FINAL))} cm pooled"
+            if course is not None:
+                fig += f"; trial means {_vs(course, 'final', 'obs 0')}"
+            out.append(Check("OOD is worse than vision alone (final vs obs 0)", s, fig, ok))
         if "clasp_accept_failed" in present and "clasp" in present:
             obs = results.observations(s)
             means = [(_mean(results, s, "clasp_accept_failed", k), _mean(results, s, "clasp", k)) for k in obs]

@@ -211,3 +211,11 @@ def test_the_time_check_needs_a_run_that_finished_every_trial(tmp_path: Path) ->
     assert _verdicts(tmp_path, spec, failed)["the"] is False
     interrupted = {k: v for k, v in done.items() if k != "finished"} | {"units_done": 3}
     assert _verdicts(tmp_path, spec, interrupted)["the"] is False
+
+
+def test_ood_worse_than_vision_is_judged_per_trial_as_clasp_lowers_is(tmp_path: Path) -> None:
+    falls, rises = [(0, 1.0, 10), (1, 0.5, 10)], [(0, 0.2, 10), (1, 0.3, 1)]
+    # pooled, the trial that fell counts 10 shapes to each other's 1: 0.36 -> 0.44 cm, "worse"
+    spec = {("ood", 0): falls, **{("ood", t): rises for t in (1, 2, 3, 4)}}
+    assert _verdicts(tmp_path, spec)["OOD"] is False
+    assert _verdicts(tmp_path, {("ood", t): rises for t in range(5)})["OOD"] is True
