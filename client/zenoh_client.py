@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 import threading
 import time
@@ -267,6 +268,9 @@ class ZenohBeliefClient:
         self._session = session
         self._lock = threading.Lock()
         self._closed = False
+        # attached to every observation put; the server attaches it to the put's rejection, so `observe` takes
+        # only its own (robots sharing a scene may send the same seq, and one's bad body would fail the other)
+        self._origin = os.urandom(16)
         # declared once per key and reused (declaring per call costs a round of declarations); least recently
         # used ones are undeclared beyond _MAX_DECLARED, so a client touching many scenes stays bounded
         self._queriers: OrderedDict[str, zenoh.Querier] = OrderedDict()
@@ -486,7 +490,7 @@ class ZenohBeliefClient:
         if not matched:
             raise TransportError(f"no server subscribes to {key} (waited {self._discovery:g} s)")
         with self._zenoh_errors():
-            publisher.put(model.model_dump_json(by_alias=True, exclude_none=True))
+            publisher.put(model.model_dump_json(by_alias=True, exclude_none=True), attachment=self._origin)
 
     def subscribe_belief(self, scene_id: str, callback: Callable[[ObservationResult], Any]) -> BeliefSubscription:
         """Call `callback` (on a Zenoh thread: keep it short) with every belief publication of the scene."""
@@ -499,8 +503,14 @@ class ZenohBeliefClient:
         """
         return self._subscribe(keys.errors_key(scene_id, self._prefix), ObservationError, callback)
 
-    def _subscribe(self, key: str, model: type[M], callback: Callable[[M], Any]) -> BeliefSubscription:
+    def _subscribe(
+        self, key: str, model: type[M], callback: Callable[[M], Any], *, own: bool = False
+    ) -> BeliefSubscription:
+        """With `own`, only the publications that carry this client's attachment (its own puts' rejections)."""
+
         def on_sample(sample: zenoh.Sample) -> None:
+            if own and (sample.attachment is None or sample.attachment.to_bytes() != self._origin):
+                return
             try:
                 item = model.model_validate_json(sample.payload.to_bytes(), context=RESPONSE)
             except ValueError:
@@ -517,7 +527,8 @@ class ZenohBeliefClient:
             return BeliefSubscription(self._session.declare_subscriber(key, on_sample))
 
     def watch(self, scene_id: str) -> None:
-        """Start remembering the scene's beliefs and rejections (idempotent); wait_for_belief reads them."""
+        """Start remembering the scene's beliefs and this client's rejections (idempotent); wait_for_belief reads
+        them."""
         with self._lock:
             self._refuse_if_closed()
             if scene_id in self._watchers:
@@ -526,7 +537,7 @@ class ZenohBeliefClient:
             belief_log = self._logs.setdefault(scene_id, _BeliefLog())
         subscriptions = [
             self.subscribe_belief(scene_id, belief_log.add),
-            self.subscribe_errors(scene_id, belief_log.reject),
+            self._subscribe(keys.errors_key(scene_id, self._prefix), ObservationError, belief_log.reject, own=True),
         ]
         stale: list[zenoh.Subscriber[Any]] = []
         with self._lock:
@@ -554,8 +565,9 @@ class ZenohBeliefClient:
     def wait_for_belief(self, scene_id: str, seq: int, timeout: float = 30.0) -> ObservationResult:
         """The belief publication of `seq`, waiting up to `timeout` seconds (watching the scene from now on).
 
-        Raises the server's error when it rejected the observation (its errors publication), and
-        TransportError("timeout") when neither comes: the observation never arrived, or its rejection was lost.
+        Raises the server's error when it rejected the observation that this client published (the errors
+        publication that carries the put's attachment), and TransportError("timeout") when neither comes: the
+        observation never arrived, or its rejection was lost.
         A scene_not_found is checked with a scene query first, which prefers the owner's answer: with several
         servers, one that has not yet seen a new scene's owner token rejects what the owner goes on to apply.
         """

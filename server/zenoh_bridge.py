@@ -67,6 +67,7 @@ log = logging.getLogger(__name__)
 M = TypeVar("M", bound=BaseModel)
 
 _MAX_PENDING_OBSERVATIONS = 10_000  # across all scenes; beyond it a robot is flooding us and we drop (and count)
+_MAX_ORIGIN = 64  # bytes of a put's attachment echoed on its rejection (a client's id); a longer one is not echoed
 _PENDING_PAYLOADS = 8  # queued bytes across all scenes: at most this many full-size (max_body_bytes) observations
 # the seq of a payload too large to parse, read where every client here writes it: first (pydantic's field order)
 _LEADING_SEQ = re.compile(rb'\A\s*\{\s*"seq"\s*:\s*(\d{1,18})\s*[,}]')
@@ -172,7 +173,7 @@ class ZenohBridge:
         self._pool: ThreadPoolExecutor | None = None  # queries
         self._update_pool: ThreadPoolExecutor | None = None  # per-scene observation drains
         self._declared: list[Any] = []
-        self._queues: dict[str, deque[bytes]] = {}
+        self._queues: dict[str, deque[tuple[bytes, bytes | None]]] = {}  # (payload, origin) in arrival order
         self._draining: set[str] = set()
         self._pending = 0
         self._pending_bytes = 0
@@ -315,8 +316,9 @@ class ZenohBridge:
             log.warning("observation on an unusable key %s", sample.key_expr)
             return
         payload = sample.payload.to_bytes()
+        origin = _origin(sample)
         if len(payload) > self._max_payload:  # refused before it is queued: an oversize flood holds no memory
-            self._submit(self._reject_oversize, scene_id, len(payload), payload[:64])
+            self._submit(self._reject_oversize, scene_id, len(payload), payload[:64], origin)
             return
         with self._lock:
             full = self._pending >= _MAX_PENDING_OBSERVATIONS
@@ -324,7 +326,7 @@ class ZenohBridge:
             if full:
                 self.stats["observations_dropped"] += 1
             else:
-                self._queues.setdefault(scene_id, deque()).append(payload)
+                self._queues.setdefault(scene_id, deque()).append((payload, origin))
                 self._pending += 1
                 self._pending_bytes += len(payload)
                 if scene_id in self._draining:
@@ -333,7 +335,7 @@ class ZenohBridge:
         if full:  # told, so the robot can slow down and resend instead of waiting out its timeout
             log.error("observation queue full; dropped one for scene %s", scene_id)
             busy = Unavailable("the observation queue is full; resend later", code="overloaded")
-            self._submit(self._reject, scene_id, _leading_seq(payload), busy)
+            self._submit(self._reject, scene_id, _leading_seq(payload), busy, origin)
             return
         if not self._submit(self._drain, scene_id, updates=True):
             with self._lock:
@@ -348,32 +350,32 @@ class ZenohBridge:
                     self._draining.discard(scene_id)
                     dropped = self._queues.pop(scene_id, None) or ()
                     self._pending -= len(dropped)
-                    self._pending_bytes -= sum(len(p) for p in dropped)
+                    self._pending_bytes -= sum(len(p) for p, _ in dropped)
                     return
-                payload = queue.popleft()
+                payload, origin = queue.popleft()
                 self._pending -= 1
                 self._pending_bytes -= len(payload)
             try:
-                self._apply(scene_id, payload)
+                self._apply(scene_id, payload, origin)
             except Exception:  # a bug there must not leave the scene marked draining, its queue never read again
                 log.exception("observation for %s failed", scene_id)
-                self._reject(scene_id, _leading_seq(payload), ClaspError("internal server error"))
+                self._reject(scene_id, _leading_seq(payload), ClaspError("internal server error"), origin)
 
-    def _reject_oversize(self, scene_id: str, size: int, head: bytes) -> None:
+    def _reject_oversize(self, scene_id: str, size: int, head: bytes, origin: bytes | None) -> None:
         self._count("decode_errors")
         log.warning("observation for %s: %d bytes is above the limit", scene_id, size)
         limit = self._max_payload
         too_large = PayloadTooLarge(f"observation of {size} bytes above the {limit}-byte limit", {"limit": limit})
-        self._reject(scene_id, _leading_seq(head), too_large)
+        self._reject(scene_id, _leading_seq(head), too_large, origin)
 
-    def _apply(self, scene_id: str, payload: bytes) -> None:
+    def _apply(self, scene_id: str, payload: bytes, origin: bytes | None) -> None:
         try:
             obs = _parse(Observation, payload)
         except (ClaspError, ValidationError) as exc:
             self._count("decode_errors")
             error = error_from_body(_error_body(exc))
             log.warning("observation for %s does not decode: %s", scene_id, error)
-            self._reject(scene_id, _seq_of(payload), error)
+            self._reject(scene_id, _seq_of(payload), error, origin)
             return
         self._local.published = None
         try:
@@ -384,7 +386,7 @@ class ZenohBridge:
             level = logging.DEBUG if isinstance(exc, SceneNotFound) and self.missing_scene else logging.WARNING
             error = error_from_body(_error_body(exc))
             log.log(level, "observation %s/%s rejected: %s", scene_id, obs.seq, error)
-            self._reject(scene_id, obs.seq, error)
+            self._reject(scene_id, obs.seq, error, origin)
             return
         if getattr(self._local, "published", None) == (result.scene_id, result.seq):
             self._count("observations_applied")
@@ -394,11 +396,12 @@ class ZenohBridge:
             self._count("observations_repeated")
             self._publish(result)
 
-    def _reject(self, scene_id: str, seq: int | None, error: ClaspError) -> None:
+    def _reject(self, scene_id: str, seq: int | None, error: ClaspError, origin: bytes | None) -> None:
         """Publish why an observation was rejected, unless another live server holds the scene (it answers).
 
         A scene nobody holds is answered by every server that heard the put; the copies are the same body, so a
-        waiting robot takes the first.
+        waiting robot takes the first. The put's attachment (`origin`) goes back with it: robots sharing a scene
+        each tell their own rejections from another's of the same seq.
         """
         if self.missing_scene is not None:
             instead = self.missing_scene(scene_id)
@@ -411,7 +414,7 @@ class ZenohBridge:
             return
         body = ObservationError.model_validate({**error.to_body(), "scene_id": scene_id, "seq": seq})
         try:
-            session.put(keys.errors_key(scene_id, self._prefix), _dump(body))
+            session.put(keys.errors_key(scene_id, self._prefix), _dump(body), attachment=origin)
         except Exception:  # a closed session or transient failure: the robot's wait times out as before
             log.warning("could not publish the rejection of %s/%s", scene_id, seq, exc_info=True)
             return
@@ -477,7 +480,8 @@ class ZenohBridge:
         p = self._prefix
         payload = query.payload.to_bytes() if query.payload is not None else b""
         if len(payload) > self._max_payload:
-            raise PayloadTooLarge(f"query payload of {len(payload)} bytes is above the {self._max_payload} limit")
+            limit = self._max_payload
+            raise PayloadTooLarge(f"query payload of {len(payload)} bytes is above the {limit} limit", {"limit": limit})
         if key == keys.create_any_key(p):
             req = _parse(SceneCreate, payload)
             summary = self._service.create_scene(req)
@@ -511,6 +515,15 @@ class ZenohBridge:
             req = _parse(InformationGainRequest, payload)
             return reply_key, _dump(service.information_gain(scene_id, req))
         raise InvalidInput(f"unknown query {name!r}", code="invalid_request")
+
+
+def _origin(sample: zenoh.Sample) -> bytes | None:
+    """The put's attachment, which our clients set to their own id, if short enough to echo."""
+    attachment = sample.attachment
+    if attachment is None:
+        return None
+    origin = attachment.to_bytes()
+    return origin if len(origin) <= _MAX_ORIGIN else None
 
 
 def _leading_seq(payload: bytes) -> int | None:

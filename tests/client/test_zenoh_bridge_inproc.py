@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import threading
 import time
 
 import pytest
@@ -388,6 +389,37 @@ def test_rejections_are_published_with_the_error_body_and_the_seq(fake_service, 
             assert error.message
         assert fake_service.get_scene("s1").belief_version == 1  # nothing rejected was applied
         assert bridge.stats["errors_published"] == len(cases)
+        (body,) = _err_bodies(zc.session, "clasp/scenes/s1/likelihood", b" " * 3000)  # a query: as HTTP's 413
+        assert (body["code"], body["detail"]) == ("payload_too_large", {"limit": 2048})
+
+
+def test_observe_takes_only_its_own_rejection_when_robots_share_a_scene(fake_service, zenoh_endpoint, make_create):
+    """Another robot's bad body of the same seq used to be taken as this robot's answer, though its own
+    observation was applied: the server echoes each put's attachment on its rejection, and the client keeps its own."""
+    from server.settings import Settings
+    from server.zenoh_bridge import ZenohBridge
+
+    fake_service.create_scene(SceneCreate.model_validate(make_create("slow2")))
+    settings = Settings(zenoh_listen=[zenoh_endpoint])
+    with (
+        ZenohBridge(fake_service, settings, workers=1),
+        ZenohBeliefClient(connect=[zenoh_endpoint], timeout=10.0) as mine,
+        ZenohBeliefClient(connect=[zenoh_endpoint], timeout=10.0) as other,
+    ):
+        try:
+            mine.publish_observation("slow2", _obs(1))  # held in the service: what follows waits in the queue
+            other.session.put(keys.observations_key("slow2"), json.dumps({"seq": 2, "free": 7}).encode())
+            time.sleep(0.3)  # the bad put is queued before this robot's seq 2
+            answer: list[object] = []
+            waiter = threading.Thread(target=lambda: answer.append(mine.observe("slow2", _obs(2))))
+            waiter.start()
+            time.sleep(0.3)
+        finally:
+            fake_service.release.set()
+        waiter.join(15)
+        assert answer and answer[0].seq == 2 and answer[0].belief_version == 2, answer
+        with pytest.raises(SeqConflict):  # its own rejection is still its answer
+            mine.observe("slow2", _obs(0))
 
 
 def test_a_full_observation_queue_drops_with_a_published_overloaded(fake_service, zenoh_endpoint, make_create):
