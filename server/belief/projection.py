@@ -463,6 +463,12 @@ class BatchedAdam:
         self.t = torch.zeros(shape[0], dtype=torch.int64, device=device)
         self.s = settings
 
+    def state(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return self.m.clone(), self.v.clone(), self.t.clone()
+
+    def restore(self, state: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> None:
+        self.m, self.v, self.t = (x.clone() for x in state)
+
     def step(self, param: torch.Tensor, rows: torch.Tensor, grad: torch.Tensor) -> None:
         """param: (B, L), updated in place at `rows`; grad: (len(rows), L)."""
         s = self.s
@@ -475,6 +481,19 @@ class BatchedAdam:
         denom = (v.sqrt() / bc2.sqrt().to(param.dtype)[:, None]).add_(s.eps)
         param[rows] = param[rows] - (s.lr / bc1).to(param.dtype)[:, None] * m / denom
         self.m[rows], self.v[rows], self.t[rows] = m, v, t
+
+
+@dataclass
+class _Refresh:
+    """The batch at a refresh of the active set (before its rows are judged), and the hot set it chose."""
+
+    t: int
+    z: torch.Tensor
+    adam: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+    rows: tuple[np.ndarray, np.ndarray, np.ndarray]  # success, steps, last loss
+    prev: torch.Tensor
+    active: torch.Tensor
+    hot: torch.Tensor | None = None
 
 
 def _project_batched(
@@ -493,6 +512,11 @@ def _project_batched(
     current. It is refreshed by a no-grad decode of every constrained voxel at step 0, every `active_refresh`
     steps, and whenever a row that looks satisfied on the hot voxels fails the check on all of them (every exit
     is confirmed that way), so accept/reject is always decided on every constrained voxel.
+
+    A large step can carry a cold voxel past δ between refreshes, and its gradient was then missed: a refresh that
+    finds one above δ rolls every row back to the previous refresh and takes those steps again refreshing at each
+    (where the hot set is current by construction), so the trajectory is the full gradient's. Only a voxel that
+    crosses δ and falls back below it before the refresh goes unseen.
     """
     if view is None:
         full_decode, full_problem = (lambda q: _decode_flat(model, q, settings.box_grad_tau)), problem
@@ -511,6 +535,14 @@ def _project_batched(
     active = torch.arange(b, device=device)
     sub: _SparseView | None = None
     force_full = True
+    saved: _Refresh | None = None  # the last refresh: what a missed crossing goes back to
+    exact_until = -1  # steps up to here are being taken again, refreshing at each
+
+    def crossed(logits: torch.Tensor, t: int) -> bool:
+        """Whether a free voxel cold at the last refresh (more than one step back) is above δ now."""
+        if saved is None or t - saved.t <= 1 or t <= exact_until:
+            return False
+        return bool((logits[:, full_problem.free_idx[~saved.hot]] > delta_logit).any())
 
     def settle(rows: torch.Tensor, loss: torch.Tensor, sat: torch.Tensor, t: int) -> torch.Tensor:
         """Record step t's loss and satisfaction of `rows`; returns (len(rows),) bool: the rows that go on."""
@@ -525,21 +557,37 @@ def _project_batched(
         prev[r_np] = value
         return (~torch.as_tensor(sat_np) & ~failed).to(device)
 
-    for t in range(settings.max_steps + 1):
-        refresh = use_active and (sub is None or force_full or t % settings.active_refresh == 0)
+    t = 0
+    while t <= settings.max_steps:
+        refresh = use_active and (sub is None or force_full or t <= exact_until or t % settings.active_refresh == 0)
         force_full = False
         keep_rows, grads = [], []
         if refresh:  # judge every row on every constrained voxel, then descend through the hot ones only
+            state = _Refresh(
+                t, z.clone(), adam.state(), (success.copy(), steps.copy(), last.copy()), prev.clone(), active
+            )
             hot = torch.zeros(full_problem.free_idx.numel(), dtype=torch.bool, device=device)
-            going = []
+            going, missed = [], False
             with torch.no_grad():
                 for start in range(0, len(active), settings.chunk):
                     rows = active[start : start + settings.chunk]
                     logits = full_decode(z[rows])
+                    if crossed(logits, t):
+                        missed = True
+                        break
                     loss, sat = losses(logits, z[rows], full_problem.rows(rows), settings, tau)
                     keep = settle(rows, loss, sat, t)
                     hot |= (logits[keep][:, full_problem.free_idx] > delta_logit - settings.active_margin).any(0)
                     going.append(rows[keep])
+            if missed:  # back to the last refresh (whatever settle wrote since goes with it), refreshing each step
+                assert saved is not None
+                z.copy_(saved.z)
+                adam.restore(saved.adam)
+                success[:], steps[:], last[:] = saved.rows
+                prev, active = saved.prev.clone(), saved.active
+                exact_until, t, saved = t - 1, saved.t, None
+                continue
+            state.hot, saved = hot, state
             active = torch.cat(going)
             if len(active) == 0:
                 break
@@ -574,4 +622,5 @@ def _project_batched(
             break
         active = torch.cat(keep_rows)
         adam.step(z, active, torch.cat(grads))
+        t += 1
     return ProjectionResult(z, success, steps, last)

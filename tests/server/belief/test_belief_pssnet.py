@@ -212,3 +212,33 @@ def test_satisfaction_answers_as_the_full_test_whatever_its_screen(tiny, margin:
     later = torch.cat([projected[rows[:2]], z0[rows[2:]]])  # satisfying and free-space-violating, in any row order
     np.testing.assert_array_equal(check(later, rows), truth(later))
     assert not truth(later).all() and truth(later).any()
+
+
+def test_the_active_set_follows_the_full_gradient_when_a_step_carries_a_cold_voxel_past_delta() -> None:
+    """With `cpu`'s large steps and a sharp box gradient, one Adam step lifts free voxels more than `active_margin`
+    above their last refresh: their gradient was missed and particle 0 failed at the step limit, where the reference
+    backend satisfies it in 3 steps. A refresh that finds such a voxel now takes those steps again."""
+    from server.belief.projection import Problem, project
+    from server.nets.pssnet import box_corners
+
+    r = 32
+    net = build_untrained("pssnet", "tiny", resolution=r)
+    torch.manual_seed(3)
+    mu, log_var = torch.zeros(net.latent_size), torch.full((net.latent_size,), -3.0)
+    mu[-24:] = box_corners(torch.tensor([[10, 10, 10]]), torch.tensor([[20, 20, 20]]), r)[0]
+    log_var[-24:] = -5.0
+    z0 = mu + torch.exp(0.5 * log_var) * torch.randn(7, net.latent_size)
+    free = np.zeros((r,) * 3, bool)
+    free[:8] = free[22:] = True
+    side, top = np.zeros((r,) * 3, bool), np.zeros((r,) * 3, bool)
+    side[21, 14:16, 14:16] = True
+    top[12:14, 21, 14:16] = True
+    chs = [np.flatnonzero((side & ~free).ravel()), np.flatnonzero(top.ravel())]
+    prob = Problem.build(np.flatnonzero(free.ravel()), chs, np.array([[1, 1]] * 4 + [[1, 0]] * 3, bool), mu, log_var)
+    s = make_settings("cpu", box_grad_tau=3.0, max_steps=80)
+    reference = project(net, z0, prob, make_settings(s, backend="reference"))
+    active = project(net, z0, prob, make_settings(s, backend="batched"))
+    assert reference.success.all()
+    np.testing.assert_array_equal(active.success, reference.success)
+    np.testing.assert_array_equal(active.steps, reference.steps)
+    torch.testing.assert_close(active.z, reference.z, rtol=0, atol=1e-5)
