@@ -88,8 +88,8 @@ def preflight(settings: Settings) -> None:
         check_usable(settings.store_path)
     except RuntimeError as exc:
         raise ValueError(str(exc)) from None
-    except OSError as exc:
-        raise ValueError(f"state directory {settings.state_dir}: {exc.strerror or exc}") from None
+    except OSError as exc:  # a path it cannot write: exit 1, as every command's
+        raise OSError(f"state directory {settings.state_dir}: {exc.strerror or exc}") from None
 
 
 def _check_free_port(what: str, endpoint: str) -> None:

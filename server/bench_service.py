@@ -109,7 +109,7 @@ def service_bench(
     results = []
     say("starting the server …")
     env = {k: v for k, v in os.environ.items() if k != "CLASP_API_TOKEN"}
-    if torch_threads:
+    if torch_threads is not None:
         env["CLASP_TORCH_THREADS"] = str(torch_threads)
     # free loopback ports and a temporary state directory (removed on exit); entering waits for /readyz
     args = ("--models", model, "--log-level", "warning", "--device", device)

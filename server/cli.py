@@ -264,7 +264,7 @@ def models(
         "IoU best-of-10",
         "visible recall",
     ):
-        table.add_column(col, no_wrap=col == "name")  # a name is what a user types: never cut
+        table.add_column(col, no_wrap=True)  # a name is what a user types, a figure what the table is for
 
     def fmt(metrics: dict, key: str) -> str:
         v = metrics.get(key)
@@ -283,7 +283,8 @@ def models(
             fmt(m, "iou_best_of_n"),
             fmt(m, "visible_recall"),
         )
-    Console().print(table)
+    needed = Console(width=10_000).measure(table).maximum
+    Console(width=max(Console().width, needed)).print(table)  # wider than the terminal rather than cut
 
 
 MODEL_HELP = (
@@ -642,7 +643,7 @@ def service(
     particles: int = typer.Option(20, min=1, help="Particles of the bench scene."),
     requests: int = typer.Option(20, min=1, help="Timed requests per client in each cell."),
     concurrency: list[int] = typer.Option([1, 16], min=1, help="Concurrent clients, repeatable."),
-    torch_threads: int | None = typer.Option(None, help="torch threads of the server under test."),
+    torch_threads: int | None = typer.Option(None, min=1, help="torch threads of the server under test."),
     device: str = DEVICE_OPTION,
 ) -> None:
     """Latency (p50/p99) of samples(n=10), likelihood and IG over HTTP and Zenoh, from 1 and 16 clients."""
@@ -650,7 +651,7 @@ def service(
 
     from server.bench_service import format_service, service_bench
 
-    with one_line_errors("clasp bench service"):
+    with one_line_errors("clasp bench service", RuntimeError):  # RuntimeError: its server did not come up
         result = service_bench(
             model=model,
             particles=particles,

@@ -17,7 +17,7 @@ Two scenes are built for one experiment each (paper §5):
   `aab` prior of a 16 × 21 cm face draws depths of ~14…27 voxels (10th…90th percentile, median 20; 3 boxes, 18 cm,
   sat inside that mass and rejection kept a quarter of its particles); 1 of the 500 vision-only draws of the five
   eval trials reaches the back face, so contacts far behind the face leave rejection with nothing.
-  It stands `DEEP_OFFSET_X` nearer the camera so its back stays on the table (x ≤ 0.67 with the jitter) and
+  It stands `DEEP_OFFSET_X` nearer the camera so its back stays on the table (x ≤ 0.64 with the jitter) and
   inside the object grid (face ~voxel 20 of 64 with noise, back ~56), still well inside the robot's reach.
 - `multi` puts the box and the mug `MULTI_GAP` apart in y, with one shared placement jitter so the gap holds for
   every seed: a contact near the gap then lies in both objects' unseen space and may be explained by either,
@@ -60,7 +60,7 @@ MESH_SURFACE_BAND = 0.3
 # cracker box (issue 6): 16 cm wide (y), 6 cm deep along the view (x), 21 cm tall
 CRACKER_HALF = (0.03, 0.08, 0.105)
 DEEP_BOXES = 6  # deep_box: 36 cm deep; 1 of 500 vision-only aab draws reaches that depth (see module doc)
-DEEP_OFFSET_X = -0.12  # deep_box's face nearer the camera: back at x 0.61…0.67 (table ends at 0.70)
+DEEP_OFFSET_X = -0.12  # deep_box's face nearer the camera: back at x 0.58…0.64 (table ends at 0.70)
 MULTI_GAP = 0.03  # metres between the box's −y side and the mug's +y side in `multi`
 
 SCENES = ("shallow_box", "deep_box", "mug", "pybullet_mug", "multi")

@@ -168,7 +168,7 @@ def test_a_path_that_cannot_be_a_directory_is_refused_in_one_line(command: list[
     taken.write_text("a file")
     flag = "--state-dir" if command[0] == "serve" else "--output"
     result = CliRunner().invoke(app, [*command, flag, str(taken)])
-    assert result.exit_code in (1, 2) and "Traceback" not in result.output, result.output
+    assert result.exit_code == 1 and "Traceback" not in result.output, result.output  # 1: a path it cannot write
     assert str(taken) in result.output and len(result.output.strip().splitlines()) == 1, result.output
 
 
@@ -188,3 +188,10 @@ def test_serve_loads_networks_from_a_weights_directory(tmp_path) -> None:
     result = CliRunner().invoke(app, ["serve", "--port", "0", "--weights-dir", str(tmp_path / "nowhere")])
     assert result.exit_code == 2 and "is not a directory" in result.output, result.output
     assert Settings(weights_dir="").weights_dir is None  # compose's `${CLASP_WEIGHTS_DIR:-}`: the shipped ones
+
+
+def test_models_prints_every_figure_whole_at_80_columns() -> None:
+    """The table fitted itself to the terminal (80 columns, or any pipe) by cutting its figures to `2,5…`."""
+    result = CliRunner().invoke(app, ["models"], env={"COLUMNS": "80"})
+    assert result.exit_code == 0, result.output
+    assert "…" not in result.output and "2,559,994" in result.output and "mug_overlap_7mm" in result.output
