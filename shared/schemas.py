@@ -23,6 +23,7 @@ import numpy as np
 from pydantic import (
     AfterValidator,
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Discriminator,
     Field,
@@ -173,6 +174,14 @@ def _coded(code: str, limit: tuple[int, str] | None = None) -> Any:
     return wrap
 
 
+def _not_bool(value: Any) -> Any:
+    # pydantic takes JSON's true as 1: a robot's `"seq": true` would be seq 1
+    if isinstance(value, bool):
+        raise _fail("invalid_request", f"must be an integer, not {str(value).lower()}")
+    return value
+
+
+Count = Annotated[int, BeforeValidator(_not_bool)]  # a request's scalar integers (lists of indices stay lax)
 FiniteFloat = Annotated[float, AfterValidator(_finite)]
 PositiveFloat = Annotated[float, AfterValidator(_positive)]
 Vec3 = Annotated[tuple[float, float, float], AfterValidator(_finite_vec)]
@@ -423,7 +432,7 @@ def _image_side(value: int) -> int:
     return value
 
 
-ImageSide = Annotated[int, Field(ge=1)]
+ImageSide = Annotated[Count, Field(ge=1)]
 
 
 class DepthImage(BaseModel):
@@ -524,7 +533,7 @@ class LabelledObject(BaseModel):
     model_config = _REQUEST
 
     object_id: Name
-    label: Annotated[int, Field(ge=-(2**31), le=2**31 - 1)]
+    label: Annotated[Count, Field(ge=-(2**31), le=2**31 - 1)]
     model: ObjectNetwork = None
 
 
@@ -561,8 +570,8 @@ class SceneCreate(BaseModel):
     scene_id: str | None = None
     model: Name
     method: str = "clasp"
-    num_particles: int = 100
-    seed: Annotated[int, Field(ge=0, le=MAX_SEED)] | None = None
+    num_particles: Count = 100
+    seed: Annotated[Count, Field(ge=0, le=MAX_SEED)] | None = None
     objects: SceneObjects
     depth_image: DepthImage | None = None
     segmentation: Segmentation | None = None
@@ -718,7 +727,7 @@ class Observation(BaseModel):
 
     model_config = _REQUEST
 
-    seq: Annotated[int, Field(ge=0, le=MAX_SEQ)]
+    seq: Annotated[Count, Field(ge=0, le=MAX_SEQ)]
     free: list[PointSet] = Field(default_factory=list)
     contacts: list[PointSet] = Field(default_factory=list)
     true_contacts: list[PointSet] | None = None
@@ -781,7 +790,7 @@ class SamplesQuery(BaseModel):
 
     model_config = _REQUEST
 
-    n: Annotated[int, Field(ge=1)] = 10
+    n: Annotated[Count, Field(ge=1)] = 10
     format: Literal["grid", "points"] = "grid"
 
     @field_validator("n")

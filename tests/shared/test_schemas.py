@@ -283,6 +283,12 @@ def test_scene_create_rejections() -> None:
     assert S.SceneCreate.model_validate({**base, "num_particles": limits.MAX_PARTICLES}).num_particles == 1000
     assert code(S.SceneCreate, {**base, "num_particles": 0}) == "invalid_request"
     assert code(S.SceneCreate, {**base, "seed": -1}) == "invalid_request"
+    # JSON's true was taken as 1 (pydantic's lax ints): a one-particle scene, a seq 1
+    assert code(S.SceneCreate, {**base, "num_particles": True}) == "invalid_request"
+    assert code(S.SceneCreate, {**base, "seed": False}) == "invalid_request"
+    assert code(S.Observation, {"seq": True}) == "invalid_request"
+    assert code(S.SamplesQuery, {"n": True}) == "invalid_request"
+    assert S.Observation.model_validate({"seq": 2.0}).seq == 2  # a whole float still counts, as before
     assert code(S.SceneCreate, {**base, "scene_id": "a/b"}) == "invalid_request"
     assert code(S.SceneCreate, {**base, "objects": []}) == "invalid_request"
     assert code(S.SceneCreate, {**base, "objects": [view_body(), view_body()]}) == "invalid_request"
