@@ -15,6 +15,7 @@ measured in the same process with the same threads (`peak_sgemm`). A memory-boun
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -102,6 +103,7 @@ def projection_bench(
     device: str = "cpu",
     threads: int = 0,
     repeats: int = 5,
+    progress: Callable[[str], None] | None = None,
 ) -> dict:
     """Run both backends; returns the figures (JSON keys reference_s, batched_s, ratio, agreement, ...).
 
@@ -111,16 +113,22 @@ def projection_bench(
     up to 50 %, so it runs `repeats` times from the same seed (the same work each time) and its median counts;
     the reference takes 20× as long, which averages such bursts out, and runs once.
     """
+    say = progress or (lambda _msg: None)
     if threads > 0:
         torch.set_num_threads(threads)
     device = str(resolve_device(device))
     model, label = load_bench_model(model_name, device)
     # untimed, so the reference's first Adam step does not time torch's lazy imports (~800 modules, 1-3 s)
     run_backend(model, "reference", 1, seed, device)
+    say(f"reference backend, {particles} particles (one at a time) …")
     ref = run_backend(model, "reference", particles, seed, device)
-    batched = sorted((run_backend(model, "batched", particles, seed, device) for _ in range(repeats)),
-                     key=lambda run: run.seconds)  # fmt: skip
+    runs = []
+    for i in range(repeats):
+        say(f"batched backend, run {i + 1} of {repeats} …")
+        runs.append(run_backend(model, "batched", particles, seed, device))
+    batched = sorted(runs, key=lambda run: run.seconds)
     bat = batched[len(batched) // 2]
+    say("FLOPs of the batched update, and the sgemm peak …")
     flops = update_flops(model, "batched", particles, seed, device)
     peak = peak_sgemm(device)
     return {
@@ -230,6 +238,7 @@ def decode_bench(
     seed: int = 0,
     device: str = "cpu",
     threads: int = 1,
+    progress: Callable[[str], None] | None = None,
 ) -> dict:
     """The decode a projection step runs, at the standard update's constrained voxels S (the sweep's free voxels
     and the contact's CHS): the dense decode indexed at S against `SparseDecode`, forward alone (a rejuvenation
@@ -257,6 +266,7 @@ def decode_bench(
     times: dict[str, dict[str, float]] = {}
     out: dict[str, torch.Tensor] = {}
     for name, fn in paths.items():
+        (progress or (lambda _msg: None))(f"{name} decode of {idx.numel()} voxels, {repeats} repeats …")
         with torch.no_grad():
             out[name] = fn(z)
             forward = _median_time(lambda fn=fn: fn(z), repeats, device)

@@ -116,13 +116,18 @@ def update_bench(
     seed: int = 0,
     device: str = "cpu",
     threads: int = 1,
+    progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """`repeats` standard updates; medians of every timing, all update times, the last run's memory."""
+    say = progress or (lambda _msg: None)
     if threads > 0:
         torch.set_num_threads(threads)
     device = str(resolve_device(device))
     model, label = load_bench_model(model_name, device)
-    runs = [measure(model, particles, objects, seed, device, reference=i == repeats - 1) for i in range(repeats)]
+    runs = []
+    for i in range(repeats):
+        say(f"update {i + 1} of {repeats}{' and the reference queries' if i == repeats - 1 else ''} …")
+        runs.append(measure(model, particles, objects, seed, device, reference=i == repeats - 1))
     timings = ("update_s", "first_query_s", "samples_s", "likelihood_s")
     ref_keys = ("decode_reference_s", "decode_s", "decode_voxels_differing", "likelihood_reference_s")
     return {

@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -534,6 +534,11 @@ def evaluate(
         evaluate(config, out, typer.echo, command=shlex.join(["clasp", *sys.argv[1:]]))
 
 
+def _progress(quiet: bool) -> Callable[[str], None] | None:
+    """A bench's stages as lines on stderr, so a run of a minute is not silent; none with --json."""
+    return None if quiet else lambda msg: typer.echo(msg, err=True)
+
+
 @bench_app.command()
 def projection(
     json_out: bool = typer.Option(False, "--json", help="Print the figures as one JSON object."),
@@ -553,7 +558,13 @@ def projection(
 
     with one_line_errors("clasp bench projection"):
         result = projection_bench(
-            model, particles=particles, seed=seed, device=device, threads=threads, repeats=repeats
+            model,
+            particles=particles,
+            seed=seed,
+            device=device,
+            threads=threads,
+            repeats=repeats,
+            progress=_progress(json_out),
         )
     typer.echo(json.dumps(result) if json_out else format_projection(result))
 
@@ -577,7 +588,15 @@ def decode(
     from server.bench import decode_bench, format_decode
 
     with one_line_errors("clasp bench decode"):
-        result = decode_bench(model, particles=particles, repeats=repeats, seed=seed, device=device, threads=threads)
+        result = decode_bench(
+            model,
+            particles=particles,
+            repeats=repeats,
+            seed=seed,
+            device=device,
+            threads=threads,
+            progress=_progress(json_out),
+        )
     typer.echo(json.dumps(result) if json_out else format_decode(result))
 
 
@@ -598,7 +617,9 @@ def update(
     from server.bench_update import format_update, update_bench
 
     with one_line_errors("clasp bench update"):
-        result = update_bench(model, particles, objects, repeats, seed=seed, device=device, threads=threads)
+        result = update_bench(
+            model, particles, objects, repeats, seed=seed, device=device, threads=threads, progress=_progress(json_out)
+        )
     typer.echo(json.dumps(result) if json_out else format_update(result))
 
 
@@ -628,7 +649,7 @@ def scaling(
     with one_line_errors("clasp bench scaling"):
         result = scaling_bench(
             model, particles, resolution, objects, seed=seed, device=device, threads=threads,
-            progress=lambda msg: typer.echo(msg, err=True),
+            progress=_progress(json_out and not markdown),
         )  # fmt: skip
     if json_out and not markdown:
         typer.echo(json.dumps(result))
@@ -659,7 +680,7 @@ def service(
             concurrency=concurrency,
             torch_threads=torch_threads,
             device=device,
-            progress=None if json_out else lambda msg: typer.echo(msg, err=True),
+            progress=_progress(json_out),
         )
     typer.echo(json.dumps(result) if json_out else format_service(result))
 

@@ -23,7 +23,9 @@ def _one_thread():
 
 
 def test_projection_bench_reports_flops_and_fraction_of_peak() -> None:
-    r = projection_bench("tiny", particles=3, seed=0, threads=1, repeats=3)
+    said: list[str] = []
+    r = projection_bench("tiny", particles=3, seed=0, threads=1, repeats=3, progress=said.append)
+    assert len(said) == 5 and said[0].startswith("reference") and "run 3 of 3" in said[3]  # a minute, not silent
     for key in ("reference_s", "batched_s", "ratio", "agreement"):  # the keys scripts already read
         assert key in r
     runs = r["batched_all_s"]
@@ -54,7 +56,9 @@ def test_peak_sgemm_is_a_rate() -> None:
 
 
 def test_update_bench_medians_and_memory() -> None:
-    r = update_bench("tiny", particles=20, objects=2, repeats=3, threads=1)
+    said: list[str] = []
+    r = update_bench("tiny", particles=20, objects=2, repeats=3, threads=1, progress=said.append)
+    assert len(said) == 3 and "reference queries" in said[-1]
     assert r["kept"] > 0, "the reference Chamfer loop runs only over kept particles"
     assert len(r["update_all_s"]) == 3 and r["update_s"] > 0
     assert r["first_query_s"] > 0 and r["likelihood_s"] > 0
