@@ -247,6 +247,7 @@ def decode_bench(
 
     from server.belief.sparse import SparseDecode
 
+    say = progress or (lambda _msg: None)
     if threads > 0:
         torch.set_num_threads(threads)
     device = str(resolve_device(device))
@@ -266,7 +267,7 @@ def decode_bench(
     times: dict[str, dict[str, float]] = {}
     out: dict[str, torch.Tensor] = {}
     for name, fn in paths.items():
-        (progress or (lambda _msg: None))(f"{name} decode of {idx.numel()} voxels, {repeats} repeats …")
+        say(f"{name} decode of {idx.numel()} voxels, {repeats} repeats …")
         with torch.no_grad():
             out[name] = fn(z)
             forward = _median_time(lambda fn=fn: fn(z), repeats, device)
